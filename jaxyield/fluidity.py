@@ -1,0 +1,392 @@
+"""Thermal fluidity model (Eqs. 1-2 of the paper) under imposed mean shear rate.
+
+    d_t sigma = G gdot - sigma / tau
+    d_t tau   = 1 - |gdot| tau / (1 + |gdot| tau0) + (l0^2 / tau0) d_y^2 tau
+    gdot(y)   = gdot_mean + (mean_y sigma - sigma(y)) / eta         (force balance)
+    Sigma     = mean_y sigma + eta gdot_mean
+
+Units G = tau0 = Ly = 1 by default.  Start: sigma = 0, tau = tw.
+
+Three integrators, all returning a :class:`FluidityRun` on a common saved strain grid:
+
+* :func:`solve_homogeneous` -- banding forbidden, a 0-D ODE in (sigma, log tau) with
+  diffrax (adaptive Tsit5); :func:`homogeneous_exact` is its closed form.
+* :func:`solve_banded` with ``method="fast"`` -- method of lines on N cells, the noise as
+  the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma, integrated by
+  drift-implicit Euler-Maruyama in diffrax with an O(N) structured linear solver.
+* :func:`solve_banded` with ``method="paper"`` -- the published scheme: explicit Euler,
+  Dt = 0.01, after every step sigma += r delta sqrt(Dt) cos(pi y), r ~ U(-1/2, 1/2).
+
+Each integrates one run; batches over seeds or parameters come from ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import _validate as V
+from . import observables as obs
+from ._structured import StructuredSolver
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class FluidityParams(eqx.Module):
+    """Parameters of one fluidity run (all array leaves: jit/vmap/grad pass through).
+
+    gdot: imposed mean shear rate [1/tau0]; tw: sample age at the start of shear [tau0];
+    eta: solvent viscosity [G tau0]; l0: mesoscopic length [Ly]; delta: noise amplitude
+    relative to gdot (the paper's delta = 0.01 gdot is delta=0.01 here); G, tau0: modulus
+    and microscopic time.
+    """
+
+    gdot: jax.Array = eqx.field(converter=_f64)
+    tw: jax.Array = eqx.field(converter=_f64)
+    eta: jax.Array = eqx.field(converter=_f64, default=0.05)
+    l0: jax.Array = eqx.field(converter=_f64, default=1e-3)
+    delta: jax.Array = eqx.field(converter=_f64, default=0.01)
+    G: jax.Array = eqx.field(converter=_f64, default=1.0)
+    tau0: jax.Array = eqx.field(converter=_f64, default=1.0)
+
+
+def fluidity_params(gdot, tw, eta=0.05, l0=1e-3, delta=0.01, G=1.0, tau0=1.0):
+    """Validated :class:`FluidityParams` (ValueError naming any bad argument)."""
+    return FluidityParams(
+        gdot=V.number("gdot", gdot, lo=0, lo_open=True),
+        tw=V.number("tw", tw, lo=0),
+        eta=V.number("eta", eta, lo=0, lo_open=True),
+        l0=V.number("l0", l0, lo=0),
+        delta=V.number("delta", delta, lo=0),
+        G=V.number("G", G, lo=0, lo_open=True),
+        tau0=V.number("tau0", tau0, lo=0, lo_open=True),
+    )
+
+
+class FluidityRun(eqx.Module):
+    """Saved curves of a run: Sigma(gamma) and B(gamma) on the strain grid.
+
+    strain: (T,) mean strain gamma = gdot t; stress: (..., T) total stress Sigma [G];
+    banding: (..., T) B = (gdot_max - gdot_min)/gdot (0 for homogeneous runs);
+    n_steps: solver steps taken; ok: False if the solver failed.
+    """
+
+    strain: jax.Array
+    stress: jax.Array
+    banding: jax.Array
+    n_steps: jax.Array
+    ok: jax.Array
+
+    def observables(self, tail=0.1):
+        """Scalar observables (peak, overshoot, S_max, B_max, ...) as a dict."""
+        return obs.summarize(self.strain, self.stress, self.banding, tail)
+
+
+# --------------------------------------------------------------------------- strain grid
+
+def strain_grid(strain_max, dstrain=0.01):
+    """Saved strain points 0, dstrain, ..., strain_max (numpy float64, static shape)."""
+    strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
+    dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
+    n = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
+    return np.linspace(0.0, n * dstrain, n + 1)
+
+
+def default_strain_max(p: FluidityParams):
+    """A strain window past the homogeneous peak and its decay: 1.5 gamma_peak + 5."""
+    g = np.linspace(0.0, 200.0, 20001)
+    s = np.asarray(homogeneous_exact(p, jnp.asarray(g)))
+    return float(1.5 * g[int(np.argmax(s))] + 5.0)
+
+
+# --------------------------------------------------------------------------- homogeneous
+
+def homogeneous_exact(p: FluidityParams, strain):
+    """Closed-form homogeneous Sigma(gamma) [G].
+
+    With a = gdot/(1 + gdot tau0), A = 1/a, B = tw - A:  tau = A + B exp(-a t) and
+    sigma = G gdot [A^2 (1 - e^{-at}) + B t e^{-at}] / (A + B e^{-at}).
+    """
+    t = strain / p.gdot
+    a = p.gdot / (1.0 + p.gdot * p.tau0)
+    A = 1.0 / a
+    B = p.tw - A
+    e = jnp.exp(-a * t)
+    sigma = p.G * p.gdot * (-(A**2) * jnp.expm1(-a * t) + B * t * e) / (A + B * e)
+    return sigma + p.eta * p.gdot
+
+
+def homogeneous_tau_exact(p: FluidityParams, strain):
+    """Closed-form homogeneous tau(gamma) = A + (tw - A) exp(-a t) [tau0]."""
+    a = p.gdot / (1.0 + p.gdot * p.tau0)
+    return 1.0 / a + (p.tw - 1.0 / a) * jnp.exp(-a * strain / p.gdot)
+
+
+def steady_stress_exact(p: FluidityParams):
+    """Homogeneous steady state Sigma_ss = G (1 + gdot tau0) + eta gdot."""
+    return p.G * (1.0 + p.gdot * p.tau0) + p.eta * p.gdot
+
+
+def _homog_vf(t, y, p):
+    sigma, u = y  # u = log tau: keeps the ageing term exact in float32 at tau ~ 1e12
+    rate = jnp.exp(-u)
+    a = p.gdot / (1.0 + p.gdot * p.tau0)
+    return (p.G * p.gdot - sigma * rate, rate - a)
+
+
+def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtype=jnp.float64,
+                      max_steps=100_000):
+    """Homogeneous ("banding forbidden") run: adaptive Tsit5 on (sigma, log tau).
+
+    float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
+    agrees with float64 to ~1e-5 relative with rtol >= 1e-6.
+    """
+    strain = jnp.asarray(strain, dtype)
+    pc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
+    y0 = (jnp.zeros((), dtype), jnp.log(jnp.maximum(pc.tw, 1e-30)).astype(dtype))
+    ts = strain / pc.gdot
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(_homog_vf), dfx.Tsit5(), ts[0], ts[-1], None, y0, args=pc,
+        saveat=dfx.SaveAt(ts=ts), stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps, throw=False,
+    )
+    stress = sol.ys[0] + pc.eta * pc.gdot
+    return FluidityRun(strain, stress, jnp.zeros_like(stress), sol.stats["num_steps"],
+                       sol.result == dfx.RESULTS.successful)
+
+
+# --------------------------------------------------------------------------- banded
+
+def _cells(n):
+    return (jnp.arange(n, dtype=jnp.float64) + 0.5) / n
+
+
+def _laplacian_zero_flux(f, n):
+    pad = jnp.concatenate([f[:1], f, f[-1:]])
+    return (pad[2:] - 2.0 * f + pad[:-2]) * n**2
+
+
+def _banded_vf(t, y, p):
+    sigma, tau = y[0], y[1]
+    n = sigma.shape[0]
+    gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
+    agd = jnp.abs(gd)
+    dsigma = p.G * gd - sigma / tau
+    dtau = 1.0 - agd * tau / (1.0 + agd * p.tau0) + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)
+    return jnp.stack([dsigma, dtau])
+
+
+def _banded_vf_log(t, y, p):
+    """The same drift in (sigma, u = log tau): O(1) scales for the implicit solve (in
+    tau itself, Newton stalls on round-off when tau ~ 1e12)."""
+    sigma, u = y[0], y[1]
+    n = sigma.shape[0]
+    gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
+    agd = jnp.abs(gd)
+    rate = jnp.exp(-u)
+    tau = jnp.exp(u)
+    dsigma = p.G * gd - sigma * rate
+    du = rate * (1.0 + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)) - agd / (1.0 + agd * p.tau0)
+    return jnp.stack([dsigma, du])
+
+
+def _readout(y, p):
+    """Sigma and B from a (2, N) state."""
+    sigma = y[0]
+    return jnp.mean(sigma) + p.eta * p.gdot, (jnp.max(sigma) - jnp.min(sigma)) / (p.eta * p.gdot)
+
+
+def _initial_state(p, n, log_tau=False):
+    tau = jnp.log(jnp.maximum(p.tw, 1e-300)) if log_tau else p.tw
+    return jnp.stack([jnp.zeros((n,)), jnp.full((n,), 1.0) * tau])
+
+
+def _noise_amplitude(p):
+    # per unit time: variance of r*delta*sqrt(Dt) kicks is delta^2 Dt / 12
+    return p.delta * p.gdot / jnp.sqrt(12.0)
+
+
+def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps):
+    ts = strain / p.gdot
+    phi = jnp.cos(jnp.pi * _cells(n))
+    c = _noise_amplitude(p)
+    # The Brownian path is resolved to a strain of 1e-6, far below any accepted step.
+    bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=key)
+    noise = dfx.ControlTerm(lambda t, y, a: jnp.stack([c * phi, jnp.zeros_like(phi)]), bm)
+    terms = dfx.MultiTerm(dfx.ODETerm(_banded_vf_log), noise)
+    # Additive noise: Ito and Stratonovich coincide, so diffrax's warning does not apply.
+    warnings.filterwarnings("ignore", message=".*ImplicitEuler. is not marked as converging")
+    root = dfx.with_stepsize_controller_tols(optx.Chord)(linear_solver=StructuredSolver())
+    ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=1.5)
+    sol = dfx.diffeqsolve(
+        terms, dfx.ImplicitEuler(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
+        _initial_state(p, n, log_tau=True), args=p,
+        saveat=dfx.SaveAt(ts=ts, fn=lambda t, y, a: _readout(y, a)),
+        stepsize_controller=ctrl, max_steps=max_steps, throw=False,
+    )
+    stress, banding = sol.ys
+    return FluidityRun(strain, stress, banding, sol.stats["num_steps"],
+                       sol.result == dfx.RESULTS.successful)
+
+
+def _solve_paper(p, key, strain, n, dt):
+    """Explicit Euler at step ~dt (adjusted so a whole number of steps lands on each
+    saved strain), with the paper's per-step uniform kick."""
+    dt_save = (strain[1] - strain[0]) / p.gdot
+    n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
+    h = dt_save / n_inner
+    phi = jnp.cos(jnp.pi * _cells(n))
+    kick = p.delta * p.gdot * jnp.sqrt(h) * phi
+    D = p.l0**2 / p.tau0
+
+    def step(i, carry):
+        y, k = carry
+        sigma, tau = y[0], y[1]
+        gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
+        agd = jnp.abs(gd)
+        r = jax.random.uniform(jax.random.fold_in(k, i), dtype=jnp.float64) - 0.5
+        sigma = sigma + h * (p.G * gd - sigma / tau) + r * kick
+        tau = tau + h * (1.0 - agd * tau / (1.0 + agd * p.tau0) + D * _laplacian_zero_flux(tau, n))
+        return jnp.stack([sigma, tau]), k
+
+    def save(y, k):
+        y, _ = jax.lax.fori_loop(0, n_inner, step, (y, k))
+        return y, _readout(y, p)
+
+    y0 = _initial_state(p, n)
+    keys = jax.random.split(key, strain.shape[0] - 1)
+    _, (stress, banding) = jax.lax.scan(save, y0, keys)
+    s0, b0 = _readout(y0, p)
+    stress = jnp.concatenate([s0[None], stress])
+    banding = jnp.concatenate([b0[None], banding])
+    ok = jnp.all(jnp.isfinite(stress)) & jnp.all(jnp.isfinite(banding))
+    return FluidityRun(strain, stress, banding, n_inner * (strain.shape[0] - 1), ok)
+
+
+def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-3,
+                 dstrain_max=0.1, max_steps=100_000, dt=0.01):
+    """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
+
+    method="fast": drift-implicit Euler-Maruyama in (sigma, log tau), adaptive steps
+    (PID control at tolerance ``rtol``, at most ``dstrain_max`` strain a step), an O(N)
+    structured linear solver for the Newton (chord) iterations.
+    method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
+    Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
+    """
+    strain = jnp.asarray(strain, jnp.float64)
+    if method == "fast":
+        return _solve_fast(p, key, strain, grid, rtol, dstrain_max, max_steps)
+    if method == "paper":
+        return _solve_paper(p, key, strain, grid, dt)
+    raise ValueError(f"method must be one of fast, paper (got {method!r})")
+
+
+# --------------------------------------------------------------------------- high level
+
+class FluidityResult(eqx.Module):
+    """What :func:`run_fluidity` returns: the run's curves over seeds plus bookkeeping.
+
+    params: the FluidityParams; strain (T,); stress, banding: (K, T) over K seeds
+    (K = 1 for homogeneous runs); n_steps (K,); ok (K,); wall_s: computation time
+    including compilation; compile_s: the compilation part; config: static settings.
+    """
+
+    params: FluidityParams
+    strain: jax.Array
+    stress: jax.Array
+    banding: jax.Array
+    n_steps: jax.Array
+    ok: jax.Array
+    wall_s: float = eqx.field(static=True)
+    compile_s: float = eqx.field(static=True)
+    config: dict = eqx.field(static=True)
+
+    def observables(self, tail=0.1):
+        """Per-seed scalar observables, each an array of shape (K,)."""
+        return obs.summarize(self.strain, self.stress, self.banding, tail)
+
+    def summary(self):
+        """JSON-ready dict: means over seeds (and std of S_max, B_max when K > 1)."""
+        o = {k: np.asarray(v) for k, v in self.observables().items()}
+        k = int(self.stress.shape[0])
+        out = dict(model="fluidity", gdot=float(self.params.gdot), tw=float(self.params.tw),
+                   eta=float(self.params.eta), l0=float(self.params.l0),
+                   delta=float(self.params.delta), **self.config)
+        for name, v in o.items():
+            out[name] = float(np.mean(v))
+        if k > 1:
+            out["S_max_std"] = float(np.std(o["S_max"], ddof=1))
+            out["B_max_std"] = float(np.std(o["B_max"], ddof=1))
+        out.update(n_seeds=k, n_steps=int(np.max(self.n_steps)), ok=bool(np.all(self.ok)),
+                   wall_s=self.wall_s, compile_s=self.compile_s)
+        return out
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(kind, static, fn, *args):
+    """Compile ``fn`` once per static configuration and argument shapes; later calls
+    with new parameter values reuse it.  Returns (executable, seconds spent compiling)."""
+    shapes = tuple(jax.tree_util.tree_map(lambda a: (jnp.shape(a), jnp.result_type(a)),
+                                          jax.tree_util.tree_leaves(args)))
+    key = (kind, static, shapes)
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    t = time.perf_counter()
+    exe = jax.jit(fn).lower(*args).compile()
+    _COMPILED[key] = exe
+    return exe, time.perf_counter() - t
+
+
+def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, grid=None,
+                 seeds=1, seed=0, strain_max=None, method="fast", rtol=None, dstrain=0.01):
+    """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations.
+
+    homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
+    banding variant on ``grid`` cells (default 300 for method="fast", 3000 for "paper"),
+    all seeds in one vmapped call.  strain_max defaults to 1.5x the homogeneous peak
+    strain + 5; curves are saved every ``dstrain``.  rtol: the fast method's step
+    tolerance (default 1e-5) or the homogeneous solve's (default 1e-10).
+    """
+    p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
+    V.choice("method", method, ("fast", "paper"))
+    seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
+    seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+    if strain_max is None:
+        strain_max = default_strain_max(p)
+    strain = strain_grid(strain_max, dstrain)
+    if len(strain) > 2_000_001:
+        raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {len(strain) - 1})")
+    t0 = time.perf_counter()
+    if homogeneous:
+        rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
+        cfg = dict(homogeneous=True, method="adaptive-tsit5", grid=1, rtol=rtol)
+        fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol)
+        exe, comp = _compiled("fl-hom", (rtol,), fn, p, jnp.asarray(strain))
+        run = exe(p, jnp.asarray(strain))
+        run = jax.tree_util.tree_map(lambda a: a[None], run)
+    else:
+        grid = (300 if method == "fast" else 3000) if grid is None else grid
+        grid = V.integer("grid", grid, lo=2, hi=100_000)
+        rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
+        cfg = dict(homogeneous=False, method=method, grid=grid, rtol=rtol if method == "fast" else None)
+        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+        one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol)
+        fn = jax.vmap(one, in_axes=(None, 0, None))
+        exe, comp = _compiled("fl-band", (grid, method, rtol), fn, p, keys, jnp.asarray(strain))
+        run = exe(p, keys, jnp.asarray(strain))
+    jax.block_until_ready(run)
+    wall = time.perf_counter() - t0
+    return FluidityResult(p, jnp.asarray(strain), run.stress, run.banding, run.n_steps, run.ok,
+                          wall_s=wall, compile_s=comp, config=cfg)
