@@ -103,10 +103,10 @@ def strain_grid(strain_max, dstrain=0.01):
 
 
 def default_strain_max(p: FluidityParams):
-    """A strain window past the homogeneous peak and its decay: 1.5 gamma_peak + 5."""
+    """A strain window past the homogeneous peak and its decay: 1.5 gamma_peak + 10."""
     g = np.linspace(0.0, 200.0, 20001)
     s = np.asarray(homogeneous_exact(p, jnp.asarray(g)))
-    return float(1.5 * g[int(np.argmax(s))] + 5.0)
+    return float(1.5 * g[int(np.argmax(s))] + 10.0)
 
 
 # --------------------------------------------------------------------------- homogeneous
@@ -120,7 +120,7 @@ def homogeneous_exact(p: FluidityParams, strain):
     t = strain / p.gdot
     a = p.gdot / (1.0 + p.gdot * p.tau0)
     A = 1.0 / a
-    B = p.tw - A
+    B = _tau_start(p) - A
     e = jnp.exp(-a * t)
     sigma = p.G * p.gdot * (-(A**2) * jnp.expm1(-a * t) + B * t * e) / (A + B * e)
     return sigma + p.eta * p.gdot
@@ -129,7 +129,7 @@ def homogeneous_exact(p: FluidityParams, strain):
 def homogeneous_tau_exact(p: FluidityParams, strain):
     """Closed-form homogeneous tau(gamma) = A + (tw - A) exp(-a t) [tau0]."""
     a = p.gdot / (1.0 + p.gdot * p.tau0)
-    return 1.0 / a + (p.tw - 1.0 / a) * jnp.exp(-a * strain / p.gdot)
+    return 1.0 / a + (_tau_start(p) - 1.0 / a) * jnp.exp(-a * strain / p.gdot)
 
 
 def steady_stress_exact(p: FluidityParams):
@@ -153,7 +153,7 @@ def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtyp
     """
     strain = jnp.asarray(strain, dtype)
     pc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
-    y0 = (jnp.zeros((), dtype), jnp.log(jnp.maximum(pc.tw, 1e-30)).astype(dtype))
+    y0 = (jnp.zeros((), dtype), jnp.log(_tau_start(pc)).astype(dtype))
     ts = strain / pc.gdot
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_homog_vf), dfx.Tsit5(), ts[0], ts[-1], None, y0, args=pc,
@@ -206,8 +206,15 @@ def _readout(y, p):
     return jnp.mean(sigma) + p.eta * p.gdot, (jnp.max(sigma) - jnp.min(sigma)) / (p.eta * p.gdot)
 
 
+TAU_FLOOR = 1e-3  # [tau0]: tau = 0 is singular (sigma/tau); younger samples start here
+
+
+def _tau_start(p):
+    return jnp.maximum(p.tw, TAU_FLOOR * p.tau0)
+
+
 def _initial_state(p, n, log_tau=False):
-    tau = jnp.log(jnp.maximum(p.tw, 1e-300)) if log_tau else p.tw
+    tau = jnp.log(_tau_start(p)) if log_tau else _tau_start(p)
     return jnp.stack([jnp.zeros((n,)), jnp.full((n,), 1.0) * tau])
 
 
@@ -273,6 +280,12 @@ def _solve_paper(p, key, strain, n, dt):
     return FluidityRun(strain, stress, banding, n_inner * (strain.shape[0] - 1), ok)
 
 
+def _require_x64():
+    if not jax.config.jax_enable_x64:
+        raise ValueError("dtype must be float64 for banded fluidity runs (tau spans 1..1e12 and "
+                         "float32 loses the ageing term); enable jax_enable_x64")
+
+
 def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-3,
                  dstrain_max=0.1, max_steps=100_000, dt=0.01):
     """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
@@ -283,6 +296,7 @@ def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rto
     method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
     Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
     """
+    _require_x64()
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
         return _solve_fast(p, key, strain, grid, rtol, dstrain_max, max_steps)
@@ -356,9 +370,10 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
     banding variant on ``grid`` cells (default 300 for method="fast", 3000 for "paper"),
     all seeds in one vmapped call.  strain_max defaults to 1.5x the homogeneous peak
-    strain + 5; curves are saved every ``dstrain``.  rtol: the fast method's step
+    strain + 10; curves are saved every ``dstrain``.  rtol: the fast method's step
     tolerance (default 1e-5) or the homogeneous solve's (default 1e-10).
     """
+    _require_x64()
     p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
     V.choice("method", method, ("fast", "paper"))
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)

@@ -1,0 +1,127 @@
+"""Command line: a thin layer over the public API.
+
+    jaxyield run fluidity --gdot G --tw T [--homogeneous] [--eta E] [--l0 L] [--delta D]
+        [--grid N] [--seeds K] [--seed S] [--strain-max X] [--method fast|paper]
+        [--rtol R] [--json] [--out FILE]
+
+Bad input: one line on stderr, exit status 2.  A run whose solver failed: exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise _UsageError(message)
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _parser():
+    p = _Parser(prog="jaxyield", description="Ductile and brittle yielding simulator.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="run one model at one state point")
+    models = run.add_subparsers(dest="model", required=True, parser_class=_Parser)
+    fl = models.add_parser("fluidity", help="thermal fluidity model (paper Eqs. 1-2)")
+    fl.add_argument("--gdot", required=True, help="imposed mean shear rate (> 0)")
+    fl.add_argument("--tw", required=True, help="sample age before shear (>= 0)")
+    fl.add_argument("--homogeneous", action="store_true", help="forbid banding (0-D problem)")
+    fl.add_argument("--eta", default="0.05", help="solvent viscosity (> 0), default 0.05")
+    fl.add_argument("--l0", default="1e-3", help="mesoscopic length (>= 0), default 1e-3")
+    fl.add_argument("--delta", default="0.01", help="noise amplitude / gdot (>= 0), default 0.01")
+    fl.add_argument("--grid", default=None, help="cells across the gap (default 300 fast, 3000 paper)")
+    fl.add_argument("--seeds", default="1", help="noise realisations (>= 1)")
+    fl.add_argument("--seed", default="0", help="base random seed (>= 0)")
+    fl.add_argument("--strain-max", default=None, help="strain window (default 1.5 x peak strain + 10)")
+    fl.add_argument("--method", default="fast", help="fast (ours) or paper (explicit Euler, Dt=0.01)")
+    fl.add_argument("--rtol", default=None, help="step tolerance of the fast / homogeneous solver")
+    fl.add_argument("--json", action="store_true", help="print one JSON object")
+    fl.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
+    return p
+
+
+def write_curves(path, result, meta):
+    """Write strain, Sigma and B per seed.  .csv: '#'-commented JSON header, then columns
+    strain, stress_seed0.., banding_seed0..; otherwise .npz with arrays strain (T,),
+    stress (K,T), banding (K,T) and 'meta' (a JSON string naming units and parameters)."""
+    strain = np.asarray(result.strain)
+    stress, banding = np.asarray(result.stress), np.asarray(result.banding)
+    meta = dict(meta, columns="strain: mean strain gdot*t; stress: total shear stress Sigma [G]; "
+                              "banding: B = (gdot_max - gdot_min)/gdot per seed",
+                shape="stress, banding: (seeds, strain points)")
+    if str(path).endswith(".csv"):
+        k = stress.shape[0]
+        cols = ["strain"] + [f"stress_seed{i}" for i in range(k)] + [f"banding_seed{i}" for i in range(k)]
+        data = np.column_stack([strain, stress.T, banding.T])
+        header = "jaxyield curves\n" + json.dumps(meta) + "\n" + ",".join(cols)
+        np.savetxt(path, data, delimiter=",", header=header, comments="# ")
+    else:
+        with open(path, "wb") as fh:
+            np.savez(fh, strain=strain, stress=stress, banding=banding, meta=json.dumps(meta))
+
+
+def _run_fluidity(a):
+    from . import run_fluidity
+
+    kw = dict(homogeneous=a.homogeneous, eta=a.eta, l0=a.l0, delta=a.delta, seeds=a.seeds,
+              seed=a.seed, method=a.method)
+    for name in ("grid", "strain_max", "rtol"):
+        v = getattr(a, name)
+        if v is not None:
+            kw[name] = v
+    if a.method not in ("fast", "paper"):
+        raise ValueError(f"--method must be one of fast, paper (got {a.method!r})")
+    for name in ("grid", "seeds", "seed"):
+        if name in kw:
+            try:
+                f = float(kw[name])
+            except ValueError:
+                raise ValueError(f"--{name} must be an integer (got {kw[name]!r})") from None
+            if not np.isfinite(f) or not f.is_integer():
+                raise ValueError(f"--{name} must be an integer (got {kw[name]!r})")
+            kw[name] = int(f)
+    res = run_fluidity(a.gdot, a.tw, **kw)
+    summary = res.summary()
+    if a.out:
+        write_curves(a.out, res, summary)
+    if a.json:
+        print(json.dumps(summary))
+    else:
+        kind = "homogeneous" if a.homogeneous else f"banded ({summary['method']}, grid {summary['grid']})"
+        print(f"fluidity gdot={summary['gdot']:g} tw={summary['tw']:g} {kind}, {summary['n_seeds']} seed(s)")
+        for k in ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max"):
+            extra = f" +- {summary[k + '_std']:.4g}" if k + "_std" in summary else ""
+            print(f"  {k:15s} {summary[k]:.6g}{extra}")
+        print(f"  steps {summary['n_steps']}, wall {summary['wall_s']:.2f} s (compile {summary['compile_s']:.2f} s)")
+    if not summary["ok"]:
+        print("jaxyield: error: the solver failed on at least one run (see n_steps); "
+              "try a smaller --rtol or --strain-max", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv=None):
+    try:
+        a = _parser().parse_args(argv)
+        if a.command == "run" and a.model == "fluidity":
+            return _run_fluidity(a)
+    except (_UsageError, ValueError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"jaxyield: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxyield: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""Reproduce the SI figure "Effect of noise level on yielding onset" (fluidity model).
+
+Sigma(gamma) at gdot = 1e-3, tw = 1e12: homogeneous flow enforced (dashed) and banding
+allowed (solid) for absolute noise levels delta = 10^-n, n = 3.0, 3.167, 3.33, 3.5, 4.0,
+4.5, 5.0.  ``run_fluidity`` takes delta relative to gdot, so it is passed 10^-n / gdot.
+
+Writes DIR/fig_si4.png and DIR/fig_si4.json.  Usage:
+    python scripts/fig_si4_noise.py [--out DIR] [--grid N] [--seed S] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxyield as jy
+from jaxyield import plotting
+
+GDOT = 1e-3
+TW = 1e12
+NS = [3.0, 3.167, 3.33, 3.5, 4.0, 4.5, 5.0]
+
+
+def drop_strain(strain, stress):
+    """Strain at the steepest stress drop (where -dSigma/dgamma is largest)."""
+    slope = np.diff(stress) / np.diff(strain)
+    i = int(np.argmin(slope))
+    return float(0.5 * (strain[i] + strain[i + 1]))
+
+
+def retry_banded(band, seed, max_steps=1_000_000):
+    """Re-run a failed ``run_fluidity`` result with a larger step budget.
+
+    At the largest noise levels the adaptive SDE solver needs more than the 100 000
+    steps ``run_fluidity`` allows (it does not expose ``max_steps``), and the curve past
+    that point comes back as inf.  This calls ``solve_banded`` with the same
+    parameters, grid, tolerance and noise key (so the same Brownian path)."""
+    cfg = band.config
+    key = jax.random.split(jax.random.PRNGKey(seed), 1)[0]
+    fn = jax.jit(lambda q, k, s: jy.solve_banded(q, k, s, grid=cfg["grid"], method=cfg["method"],
+                                                   rtol=cfg["rtol"], max_steps=max_steps))
+    t0 = time.perf_counter()
+    run = jax.block_until_ready(fn(band.params, key, jnp.asarray(band.strain)))
+    return run, time.perf_counter() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="out", help="output folder (default: out)")
+    ap.add_argument("--grid", type=int, default=None, help="cells (default: library default)")
+    ap.add_argument("--seed", type=int, default=0, help="noise seed of the curves shown")
+    ap.add_argument("--quick", action="store_true", help="three noise levels (smoke test)")
+    args = ap.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+
+    ns = [3.0, 4.0, 5.0] if args.quick else NS
+    strain_max = jy.default_strain_max(jy.fluidity_params(GDOT, TW))
+    hom = jy.run_fluidity(GDOT, TW, homogeneous=True, strain_max=strain_max)
+    strain = np.asarray(hom.strain)
+    s_hom = np.asarray(hom.stress[0])
+    rows, curves = [], []
+    for i, n in enumerate(ns):
+        delta_abs = 10.0**-n
+        band = jy.run_fluidity(GDOT, TW, delta=delta_abs / GDOT, grid=args.grid, seed=args.seed,
+                               strain_max=strain_max)
+        run, wall, retried = band, band.wall_s, False
+        if not bool(np.all(np.asarray(band.ok))):
+            print(f"    delta=10^-{n:g}: solver ran out of steps ({int(band.n_steps[0])}); "
+                  "retrying with max_steps=1e6", flush=True)
+            run, extra = retry_banded(band, args.seed)
+            run = jax.tree_util.tree_map(lambda a: jnp.atleast_1d(a)[None] if jnp.ndim(a) == 0
+                                         else a[None], run)
+            wall, retried = wall + extra, True
+        s = np.asarray(run.stress[0])
+        o = {k: float(np.asarray(v)[0]) for k, v in run.observables().items()}
+        row = dict(n=n, delta_abs=delta_abs, delta_rel=delta_abs / GDOT, S_max=o["S_max"],
+                   B_max=o["B_max"], strain_at_drop=drop_strain(strain, s),
+                   strain_at_peak=o["strain_at_peak"], peak_stress=o["peak_stress"],
+                   ok=bool(np.all(np.asarray(run.ok))), n_steps=int(np.max(np.asarray(run.n_steps))),
+                   retried=retried, wall_s=wall)
+        rows.append(row)
+        curves.append(s)
+        print(f"[{i + 1}/{len(ns)}] delta=10^-{n:g}: peak={row['peak_stress']:.2f} at "
+              f"{row['strain_at_peak']:.2f}, steepest drop at {row['strain_at_drop']:.2f}, "
+              f"S_max={row['S_max']:.3g}, B_max={row['B_max']:.3g} ({wall:.1f} s)"
+              + ("" if row["ok"] else "  [SOLVER FAILED]"), flush=True)
+
+    import matplotlib
+
+    matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    ax.plot(strain, s_hom, "k--", lw=1.2, label="homogeneous")
+    for row, s, col in zip(rows, curves, plotting.tw_colors(len(rows), "plasma")):
+        plotting.plot_curves(ax, strain, None, s, label=rf"$\delta=10^{{-{row['n']:g}}}$",
+                             color=col)
+    plotting.style_stress_axes(ax, rf"$\dot\gamma={GDOT:g}$, $t_w=10^{{12}}$")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    png = os.path.join(args.out, "fig_si4.png")
+    fig.savefig(png, dpi=130)
+    plt.close(fig)
+
+    total = time.perf_counter() - t0
+    with open(os.path.join(args.out, "fig_si4.json"), "w") as fh:
+        json.dump(dict(figure="fig_si4", gdot=GDOT, tw=TW, grid=args.grid, seed=args.seed,
+                       strain_max=strain_max, S_max_hom=float(np.asarray(hom.observables()["S_max"])[0]),
+                       points=rows, total_s=total), fh, indent=1)
+    print(f"wrote {png} and fig_si4.json in {total:.1f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""Banding-allowed fluidity runs: structure, limits, convergence, determinism, hard cases."""
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield._structured import StructuredSolver
+from jaxyield.fluidity import _banded_vf_log, _laplacian_zero_flux
+
+GRID = 48  # small grid shared by the tests below so compiled functions are reused
+
+
+def test_structured_solver_matches_dense_lu():
+    p = jy.fluidity_params(1e-2, 1e6, l0=0.05)
+    n = 9
+    y = jnp.stack([jnp.linspace(0.1, 2.0, n) + 0.05 * jnp.sin(jnp.arange(n)),
+                   jnp.log(jnp.linspace(1e3, 1e5, n))])
+    c = 3.0
+    op = lx.linearise(lx.JacobianLinearOperator(
+        lambda z, a: z - c * _banded_vf_log(0.0, y + z, p), jnp.zeros_like(y)))
+    M = np.asarray(op.as_matrix())
+    b = jnp.asarray(np.random.default_rng(0).normal(size=(2, n)))
+    solver = StructuredSolver()
+    state = solver.init(op, {})
+    x, _, _ = solver.compute(state, b, {})
+    np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, np.asarray(b).ravel()),
+                               rtol=1e-10, atol=1e-12)
+    state_t, _ = solver.transpose(state, {})
+    xt, _, _ = solver.compute(state_t, b, {})
+    np.testing.assert_allclose(np.asarray(xt).ravel(), np.linalg.solve(M.T, np.asarray(b).ravel()),
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_laplacian_second_order():
+    """Cell-centred zero-flux Laplacian of cos(pi y): error falls 4x per halving of Dy."""
+    errs = []
+    for n in (16, 32, 64):
+        y = (np.arange(n) + 0.5) / n
+        lap = np.asarray(_laplacian_zero_flux(jnp.cos(jnp.pi * jnp.asarray(y)), n))
+        errs.append(np.max(np.abs(lap + np.pi**2 * np.cos(np.pi * y))))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(np.abs(orders - 2.0) < 0.1), orders
+
+
+@pytest.mark.parametrize("method", ["fast", "paper"])
+def test_noise_off_stays_homogeneous_and_equals_homogeneous_variant(method):
+    p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
+    res = jy.run_fluidity(1e-2, 1e8, delta=0.0, grid=GRID, method=method, strain_max=30.0)
+    exact = np.asarray(jy.homogeneous_exact(p, res.strain))
+    # Identical cells stay identical up to round-off, which the banding instability
+    # amplifies (B = 1 corresponds to a stress difference of eta*gdot = 5e-4).
+    assert np.max(np.asarray(res.banding)) < 1e-5
+    rel = np.max(np.abs(np.asarray(res.stress[0]) - exact)) / np.max(exact)
+    assert rel < (2e-3 if method == "fast" else 5e-4), rel
+
+
+def test_paper_scheme_first_order_in_time():
+    p = jy.fluidity_params(1e-2, 1e4, delta=0.0)
+    strain = jy.strain_grid(10.0, 0.1)
+    exact = np.asarray(jy.homogeneous_exact(p, jnp.asarray(strain)))
+    key = jax.random.PRNGKey(0)
+    errs = []
+    for dt in (0.4, 0.2, 0.1):
+        run = jax.jit(lambda q: jy.solve_banded(q, key, strain, grid=4, method="paper", dt=dt))(p)
+        errs.append(np.max(np.abs(np.asarray(run.stress) - exact)))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(np.abs(orders - 1.0) < 0.15), orders
+
+
+def test_fast_scheme_first_order_in_steps():
+    """Drift-implicit Euler: error ~ 1 / (number of steps) as the tolerance tightens."""
+    p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
+    strain = jy.strain_grid(30.0, 0.05)
+    exact = np.asarray(jy.homogeneous_exact(p, jnp.asarray(strain)))
+    key = jax.random.PRNGKey(0)
+    errs, steps = [], []
+    for rtol in (1e-4, 1e-5, 1e-6):
+        run = jax.jit(lambda q: jy.solve_banded(q, key, strain, grid=4, rtol=rtol))(p)
+        errs.append(np.max(np.abs(np.asarray(run.stress) - exact)))
+        steps.append(int(run.n_steps))
+    order = -np.polyfit(np.log(steps), np.log(errs), 1)[0]
+    assert 0.75 < order < 1.5, (order, errs, steps)
+
+
+def test_grid_convergence_second_order():
+    """Same noise path on every grid (one kick per step): B_max converges at 2nd order."""
+    kw = dict(seeds=1, method="paper", strain_max=14.0, l0=0.05)
+    b = [float(jy.run_fluidity(1e-2, 1e6, grid=n, **kw).observables()["B_max"][0])
+         for n in (8, 16, 32)]
+    ratio = abs(b[0] - b[1]) / abs(b[1] - b[2])
+    assert 2.8 < ratio < 5.5, (b, ratio)
+
+
+STRAIN_MAX = 40.0  # common window: ductile and brittle runs share one compiled function
+
+
+def test_ductile_and_brittle():
+    duct = jy.run_fluidity(1e-3, 1e6, grid=GRID, seeds=3, strain_max=STRAIN_MAX)
+    brit = jy.run_fluidity(1e-3, 1e12, grid=GRID, seeds=3, strain_max=STRAIN_MAX)
+    assert bool(np.all(duct.ok)) and bool(np.all(brit.ok))
+    assert np.all(np.asarray(duct.observables()["B_max"]) < 1.0)
+    assert np.all(np.asarray(brit.observables()["B_max"]) > 100.0)
+    hom = np.asarray(jy.homogeneous_exact(brit.params, brit.strain))
+    drop = np.min(np.asarray(brit.stress) - hom, axis=-1)
+    assert np.all(drop < -5.0), drop  # banded stress falls far below the homogeneous one
+    assert brit.compile_s == 0.0  # reused the ductile run's executable
+
+
+def test_vmap_equals_loop_paper_scheme_exactly():
+    res = jy.run_fluidity(1e-2, 1e9, grid=GRID, seeds=3, seed=7, method="paper", strain_max=14.0)
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    one = jax.jit(lambda k: jy.solve_banded(res.params, k, res.strain, grid=GRID, method="paper"))
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(one(keys[i]).banding), np.asarray(res.banding[i]),
+                                   rtol=1e-9, atol=1e-8)  # B is a difference of stresses
+
+
+def test_vmap_equals_loop_fast_within_tolerance_and_keys_are_deterministic():
+    # Under vmap the batched Newton loop runs until every member converges, so members
+    # can take slightly different steps than alone: agreement is to solver tolerance.
+    res = jy.run_fluidity(1e-3, 1e6, grid=GRID, seeds=3, seed=7, strain_max=STRAIN_MAX)
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    one = jax.jit(lambda k: jy.solve_banded(res.params, k, np.asarray(res.strain), grid=GRID, rtol=1e-5))
+    for i in range(3):
+        r = one(keys[i])
+        np.testing.assert_allclose(np.asarray(r.stress), np.asarray(res.stress[i]), rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(r.banding), np.asarray(res.banding[i]), atol=1e-2)
+    again = jy.run_fluidity(1e-3, 1e6, grid=GRID, seeds=3, seed=7, strain_max=STRAIN_MAX)
+    np.testing.assert_array_equal(np.asarray(again.stress), np.asarray(res.stress))
+    other = jy.run_fluidity(1e-3, 1e6, grid=GRID, seeds=3, seed=8, strain_max=STRAIN_MAX)
+    assert not np.allclose(np.asarray(other.banding), np.asarray(res.banding), atol=1e-2)
+
+
+def test_no_recompilation_for_new_parameter_values():
+    a = jy.run_fluidity(3e-3, 1e10, grid=GRID, seeds=3, strain_max=STRAIN_MAX)
+    b = jy.run_fluidity(2e-2, 1e7, eta=0.03, l0=2e-3, delta=0.02, grid=GRID, seeds=3,
+                        strain_max=STRAIN_MAX)
+    assert b.compile_s == 0.0
+    assert not np.allclose(np.asarray(a.stress), np.asarray(b.stress))
+    h1 = jy.run_fluidity(1e-3, 1e9, homogeneous=True, strain_max=STRAIN_MAX)
+    h2 = jy.run_fluidity(1e-4, 1e11, homogeneous=True, strain_max=STRAIN_MAX)
+    assert h2.compile_s == 0.0
+    assert abs(h1.summary()["peak_stress"] - h2.summary()["peak_stress"]) > 0.1
+
+
+@pytest.mark.parametrize("gdot,tw,kw", [
+    (1e-5, 1e12, {}),            # slowest shear: a 4e6 time-unit run
+    (1e-3, 1e12, {"eta": 0.01}),  # faster force-balance mode
+    (1e-3, 1e12, {"l0": 1e-4}),   # weak diffusion: strongest banding
+])
+def test_hard_cases_run_clean(gdot, tw, kw):
+    res = jy.run_fluidity(gdot, tw, grid=GRID, seeds=2, strain_max=STRAIN_MAX, **kw)
+    s = res.summary()
+    assert s["ok"]
+    assert np.all(np.isfinite(np.asarray(res.stress))) and np.all(np.isfinite(np.asarray(res.banding)))
+    hom = np.asarray(jy.homogeneous_exact(res.params, res.strain))
+    # Before banding sets in the banded curve follows the homogeneous one.
+    early = np.asarray(res.strain) < 0.5 * s["strain_at_peak"]
+    assert np.max(np.abs(np.asarray(res.stress)[:, early] - hom[early])) < 1e-2 * np.max(hom)
