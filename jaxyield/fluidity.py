@@ -10,7 +10,7 @@ Units G = tau0 = Ly = 1 by default.  Start: sigma = 0, tau = tw.
 Three integrators, all returning a :class:`FluidityRun` on a common saved strain grid:
 
 * :func:`solve_homogeneous` -- banding forbidden, a 0-D ODE in (sigma, log tau) with
-  diffrax (adaptive Tsit5); :func:`homogeneous_exact` is its closed form.
+  diffrax (adaptive Kvaerno5, L-stable); :func:`homogeneous_exact` is its closed form.
 * :func:`solve_banded` with ``method="fast"`` -- method of lines on N cells, the noise as
   the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma, integrated by
   drift-implicit Euler-Maruyama in diffrax with an O(N) structured linear solver.
@@ -146,7 +146,7 @@ def _homog_vf(t, y, p):
 
 def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtype=jnp.float64,
                       max_steps=100_000):
-    """Homogeneous ("banding forbidden") run: adaptive Tsit5 on (sigma, log tau).
+    """Homogeneous ("banding forbidden") run: adaptive Kvaerno5 on (sigma, log tau).
 
     float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
     agrees with float64 to ~1e-5 relative with rtol >= 1e-6.
@@ -156,7 +156,7 @@ def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtyp
     y0 = (jnp.zeros((), dtype), jnp.log(_tau_start(pc)).astype(dtype))
     ts = strain / pc.gdot
     sol = dfx.diffeqsolve(
-        dfx.ODETerm(_homog_vf), dfx.Tsit5(), ts[0], ts[-1], None, y0, args=pc,
+        dfx.ODETerm(_homog_vf), dfx.Kvaerno5(), ts[0], ts[-1], None, y0, args=pc,
         saveat=dfx.SaveAt(ts=ts), stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps, throw=False,
     )
@@ -386,7 +386,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     t0 = time.perf_counter()
     if homogeneous:
         rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
-        cfg = dict(homogeneous=True, method="adaptive-tsit5", grid=1, rtol=rtol)
+        cfg = dict(homogeneous=True, method="adaptive-kvaerno5", grid=1, rtol=rtol)
         fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol)
         exe, comp = _compiled("fl-hom", (rtol,), fn, p, jnp.asarray(strain))
         run = exe(p, jnp.asarray(strain))

@@ -70,21 +70,19 @@ def main(argv=None):
         delta_abs = 10.0**-n
         band = jy.run_fluidity(GDOT, TW, delta=delta_abs / GDOT, grid=args.grid, seed=args.seed,
                                strain_max=strain_max)
-        run, wall, retried = band, band.wall_s, False
-        if not bool(np.all(np.asarray(band.ok))):
-            print(f"    delta=10^-{n:g}: solver ran out of steps ({int(band.n_steps[0])}); "
+        s, b = np.asarray(band.stress[0]), np.asarray(band.banding[0])
+        ok, steps, wall, retried = bool(band.ok[0]), int(band.n_steps[0]), band.wall_s, False
+        if not ok:
+            print(f"    delta=10^-{n:g}: solver stopped after {steps} steps; "
                   "retrying with max_steps=1e6", flush=True)
             run, extra = retry_banded(band, args.seed)
-            run = jax.tree_util.tree_map(lambda a: jnp.atleast_1d(a)[None] if jnp.ndim(a) == 0
-                                         else a[None], run)
-            wall, retried = wall + extra, True
-        s = np.asarray(run.stress[0])
-        o = {k: float(np.asarray(v)[0]) for k, v in run.observables().items()}
+            s, b = np.asarray(run.stress), np.asarray(run.banding)
+            ok, steps, wall, retried = bool(run.ok), int(run.n_steps), wall + extra, True
+        o = {k: float(v) for k, v in jy.observables.summarize(strain, s, b).items()}
         row = dict(n=n, delta_abs=delta_abs, delta_rel=delta_abs / GDOT, S_max=o["S_max"],
                    B_max=o["B_max"], strain_at_drop=drop_strain(strain, s),
                    strain_at_peak=o["strain_at_peak"], peak_stress=o["peak_stress"],
-                   ok=bool(np.all(np.asarray(run.ok))), n_steps=int(np.max(np.asarray(run.n_steps))),
-                   retried=retried, wall_s=wall)
+                   ok=ok, n_steps=steps, retried=retried, wall_s=wall)
         rows.append(row)
         curves.append(s)
         print(f"[{i + 1}/{len(ns)}] delta=10^-{n:g}: peak={row['peak_stress']:.2f} at "
