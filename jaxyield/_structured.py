@@ -35,16 +35,19 @@ class _State(eqx.Module):
     w: jnp.ndarray  # (2, N) row of the rank-one term
 
 
-def _probe(operator) -> _State:
-    (two, n) = operator.in_structure().shape
-    dtype = operator.in_structure().dtype
+def _probe(operator, mv=None) -> _State:
+    mv = operator.mv if mv is None else mv
+    struct = operator.in_structure()
+    struct = struct[0] if isinstance(struct, tuple) else struct
+    (two, n) = struct.shape
+    dtype = struct.dtype
     zero = jnp.zeros((n,), dtype)
     # A zero-mean probe with no zero entry: w^T v = 0, so M v = S v.
     z = jnp.ones((n,), dtype).at[-1].set(-(n - 1.0))
-    out = operator.mv(jnp.stack([z, zero]))
+    out = mv(jnp.stack([z, zero]))
     dss, dts = out[0] / z, out[1] / z
     ones = jnp.ones((n,), dtype)
-    u = operator.mv(jnp.stack([ones, zero])) - jnp.stack([dss, dts])
+    u = mv(jnp.stack([ones, zero])) - jnp.stack([dss, dts])
     idx = jnp.arange(n)
     dst = jnp.zeros((n,), dtype)
     lo = jnp.zeros((n,), dtype)
@@ -52,7 +55,7 @@ def _probe(operator) -> _State:
     up = jnp.zeros((n,), dtype)
     for c in range(3):  # three colours separate the tridiagonal's columns
         mask = (idx % 3 == c).astype(dtype)
-        o = operator.mv(jnp.stack([zero, mask]))
+        o = mv(jnp.stack([zero, mask]))
         dst = dst + o[0] * mask
         di = di + o[1] * mask
         lo = lo + o[1] * jnp.roll(mask, 1).at[0].set(0.0)
@@ -73,35 +76,74 @@ def _solve_s(s: _State, r):
     return jnp.stack([xs, xt])
 
 
+def _solve_m(s: _State, r):
+    """Solve (S + u w^T) x = r by Sherman-Morrison."""
+    sol = _solve_s(s, jnp.stack([r, s.u], axis=-1))
+    a, b = sol[..., 0], sol[..., 1]
+    return a - (jnp.sum(s.w * a) / (1.0 + jnp.sum(s.w * b))) * b
+
+
+def _transpose_state(s: _State) -> _State:
+    # S^T swaps the off-diagonal blocks and the tridiagonal's bands; u <-> w.
+    lo_t = jnp.roll(s.up, 1).at[0].set(0.0)
+    up_t = jnp.roll(s.lo, -1).at[-1].set(0.0)
+    return _State(s.dss, s.dts, s.dst, lo_t, s.di, up_t, s.w, s.u)
+
+
+def _apply(s: _State, v):
+    """M v for M = S + u w^T described by ``s`` (v of shape (2, N))."""
+    tri = s.di * v[1] + s.lo * jnp.roll(v[1], 1) + s.up * jnp.roll(v[1], -1)
+    sv = jnp.stack([s.dss * v[0] + s.dst * v[1], s.dts * v[0] + tri])
+    return sv + s.u * jnp.sum(s.w * v)
+
+
+class _PairState(eqx.Module):
+    """A (drift, diffusion) stage pair, as implicit Runge-Kutta methods hand over for
+    MultiTerm(ODETerm, ControlTerm) with additive noise: M = [[M11, M12], [0, I]],
+    where M12 is proportional to the drift Jacobian and so has the same structure."""
+
+    m11: _State
+    m12: _State
+    transposed: bool = eqx.field(static=True)
+
+
 class StructuredSolver(lx.AbstractLinearSolver):
     """O(N) solver for (diagonal blocks + tridiagonal + mean-coupling) operators.
 
-    Exact (not iterative) for operators with that sparsity; the test suite checks it
-    against a dense LU of the materialised Jacobian.
+    Also accepts the tuple-structured operators of implicit Runge-Kutta stages on
+    MultiTerm(ODETerm, ControlTerm) when the noise is additive (diffusion independent
+    of the state): then M = [[M11, M12], [0, I]] and only M11 needs the structure.
+    Exact (not iterative); the tests check it against a dense LU.
     """
 
     def init(self, operator, options: dict[str, Any]):
         del options
+        if isinstance(operator.in_structure(), tuple):
+            zeros = jnp.zeros(operator.in_structure()[1].shape, operator.in_structure()[1].dtype)
+            m11 = _probe(operator, lambda v: operator.mv((v, zeros))[0])
+            m12 = _probe(operator, lambda v: operator.mv((zeros, v))[0])
+            return _PairState(m11, m12, False)
         return _probe(operator)
 
-    def compute(self, state: _State, vector, options):
+    def compute(self, state, vector, options):
         del options
-        rhs = jnp.stack([vector, state.u], axis=-1)  # (2, N, 2)
-        sol = _solve_s(state, rhs)
-        a, b = sol[..., 0], sol[..., 1]
-        coef = jnp.sum(state.w * a) / (1.0 + jnp.sum(state.w * b))
-        return a - coef * b, lx.RESULTS.successful, {}
+        if isinstance(state, _PairState):
+            r1, r2 = vector
+            if not state.transposed:  # x2 = r2, M11 x1 = r1 - M12 r2
+                x1 = _solve_m(state.m11, r1 - _apply(state.m12, r2))
+                return (x1, r2), lx.RESULTS.successful, {}
+            # transposed: M11^T x1 = r1, x2 = r2 - M12^T x1
+            x1 = _solve_m(state.m11, r1)
+            return (x1, r2 - _apply(state.m12, x1)), lx.RESULTS.successful, {}
+        return _solve_m(state, vector), lx.RESULTS.successful, {}
 
-    def transpose(self, state: _State, options):
-        # S^T swaps the off-diagonal blocks and the tridiagonal's bands; u <-> w.
-        lo_t = jnp.roll(state.up, 1).at[0].set(0.0)
-        up_t = jnp.roll(state.lo, -1).at[-1].set(0.0)
-        return (
-            _State(state.dss, state.dts, state.dst, lo_t, state.di, up_t, state.w, state.u),
-            options,
-        )
+    def transpose(self, state, options):
+        if isinstance(state, _PairState):
+            return _PairState(_transpose_state(state.m11), _transpose_state(state.m12),
+                              not state.transposed), options
+        return _transpose_state(state), options
 
-    def conj(self, state: _State, options):
+    def conj(self, state, options):
         return state, options  # real operators only
 
     def assume_full_rank(self):

@@ -2,7 +2,7 @@
 
     jaxyield run fluidity --gdot G --tw T [--homogeneous] [--eta E] [--l0 L] [--delta D]
         [--grid N] [--seeds K] [--seed S] [--strain-max X] [--method fast|paper]
-        [--rtol R] [--json] [--out FILE]
+        [--rtol R] [--max-steps M] [--json] [--out FILE]
 
 Bad input: one line on stderr, exit status 2.  A run whose solver failed: exit 1.
 """
@@ -43,6 +43,7 @@ def _parser():
     fl.add_argument("--strain-max", default=None, help="strain window (default 1.5 x peak strain + 10)")
     fl.add_argument("--method", default="fast", help="fast (ours) or paper (explicit Euler, Dt=0.01)")
     fl.add_argument("--rtol", default=None, help="step tolerance of the fast / homogeneous solver")
+    fl.add_argument("--max-steps", default=None, help="cap on adaptive solver steps (default 200000)")
     fl.add_argument("--json", action="store_true", help="print one JSON object")
     fl.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
     return p
@@ -73,13 +74,13 @@ def _run_fluidity(a):
 
     kw = dict(homogeneous=a.homogeneous, eta=a.eta, l0=a.l0, delta=a.delta, seeds=a.seeds,
               seed=a.seed, method=a.method)
-    for name in ("grid", "strain_max", "rtol"):
+    for name in ("grid", "strain_max", "rtol", "max_steps"):
         v = getattr(a, name)
         if v is not None:
             kw[name] = v
     if a.method not in ("fast", "paper"):
         raise ValueError(f"--method must be one of fast, paper (got {a.method!r})")
-    for name in ("grid", "seeds", "seed"):
+    for name in ("grid", "seeds", "seed", "max_steps"):
         if name in kw:
             try:
                 f = float(kw[name])

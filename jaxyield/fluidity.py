@@ -286,8 +286,8 @@ def _require_x64():
                          "float32 loses the ageing term); enable jax_enable_x64")
 
 
-def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-3,
-                 dstrain_max=0.1, max_steps=100_000, dt=0.01):
+def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-5,
+                 dstrain_max=0.1, max_steps=200_000, dt=0.01):
     """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
 
     method="fast": drift-implicit Euler-Maruyama in (sigma, log tau), adaptive steps
@@ -364,20 +364,32 @@ def _compiled(kind, static, fn, *args):
 
 
 def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, grid=None,
-                 seeds=1, seed=0, strain_max=None, method="fast", rtol=None, dstrain=0.01):
+                 seeds=1, seed=0, strain_max=None, method="fast", rtol=None, dstrain=0.01,
+                 max_steps=200_000):
     """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations.
 
     homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
     banding variant on ``grid`` cells (default 300 for method="fast", 3000 for "paper"),
     all seeds in one vmapped call.  strain_max defaults to 1.5x the homogeneous peak
     strain + 10; curves are saved every ``dstrain``.  rtol: the fast method's step
-    tolerance (default 1e-5) or the homogeneous solve's (default 1e-10).
+    tolerance (default 1e-5) or the homogeneous solve's (default 1e-10); max_steps caps
+    the adaptive solvers' steps (a run that hits it comes back with ok=False).
+
+    The fast method is validated against the paper's scheme for small noise (delta up to
+    ~0.1, default 0.01).  At larger delta the noise-driven sigma fluctuations (relaxing at
+    G/eta) reach gdot itself and act on tau through |gdot| nonlinearly; large implicit
+    steps damp them, so such runs warn and method="paper" is the reference.
     """
     _require_x64()
     p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
     V.choice("method", method, ("fast", "paper"))
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+    max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
+    if not homogeneous and method == "fast" and delta > 0.1:
+        warnings.warn(f"delta={delta:g} > 0.1: the fast method damps the noise-driven stress "
+                      "fluctuations that matter at this noise level; use method='paper' as the "
+                      "reference", stacklevel=2)
     if strain_max is None:
         strain_max = default_strain_max(p)
     strain = strain_grid(strain_max, dstrain)
@@ -387,8 +399,8 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     if homogeneous:
         rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
         cfg = dict(homogeneous=True, method="adaptive-kvaerno5", grid=1, rtol=rtol)
-        fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol)
-        exe, comp = _compiled("fl-hom", (rtol,), fn, p, jnp.asarray(strain))
+        fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol, max_steps=max_steps)
+        exe, comp = _compiled("fl-hom", (rtol, max_steps), fn, p, jnp.asarray(strain))
         run = exe(p, jnp.asarray(strain))
         run = jax.tree_util.tree_map(lambda a: a[None], run)
     else:
@@ -397,9 +409,10 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
         cfg = dict(homogeneous=False, method=method, grid=grid, rtol=rtol if method == "fast" else None)
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol)
+        one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol,
+                                           max_steps=max_steps)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = _compiled("fl-band", (grid, method, rtol), fn, p, keys, jnp.asarray(strain))
+        exe, comp = _compiled("fl-band", (grid, method, rtol, max_steps), fn, p, keys, jnp.asarray(strain))
         run = exe(p, keys, jnp.asarray(strain))
     jax.block_until_ready(run)
     wall = time.perf_counter() - t0

@@ -63,7 +63,7 @@ def format_table(rows):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out", help="output folder (default: out)")
-    ap.add_argument("--seeds", type=int, default=4, help="noise seeds per tw (default 4)")
+    ap.add_argument("--seeds", type=int, default=10, help="noise seeds per tw (default 10)")
     ap.add_argument("--grid", type=int, default=None, help="cells (default: library default)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

@@ -4,8 +4,15 @@ Sigma(gamma) at gdot = 1e-3, tw = 1e12: homogeneous flow enforced (dashed) and b
 allowed (solid) for absolute noise levels delta = 10^-n, n = 3.0, 3.167, 3.33, 3.5, 4.0,
 4.5, 5.0.  ``run_fluidity`` takes delta relative to gdot, so it is passed 10^-n / gdot.
 
+The default integrator here is the paper's scheme (method="paper", explicit Euler,
+Dt = 0.01) on 300 cells: at the largest noise levels the "fast" drift-implicit solver
+under-resolves the noise-driven shear-rate fluctuations (its large implicit steps damp
+them) and its stress drop comes late -- after the homogeneous peak instead of before it,
+as the paper reports.  ``--method fast`` is available for comparison.
+
 Writes DIR/fig_si4.png and DIR/fig_si4.json.  Usage:
-    python scripts/fig_si4_noise.py [--out DIR] [--grid N] [--seed S] [--quick]
+    python scripts/fig_si4_noise.py [--out DIR] [--method paper|fast] [--grid N]
+                                    [--seed S] [--quick]
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from jaxyield import plotting
 GDOT = 1e-3
 TW = 1e12
 NS = [3.0, 3.167, 3.33, 3.5, 4.0, 4.5, 5.0]
+STRAIN_MAX = 28.0  # past the homogeneous peak (18.0) and every banded drop and recovery
 
 
 def drop_strain(strain, stress):
@@ -53,7 +61,9 @@ def retry_banded(band, seed, max_steps=1_000_000):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out", help="output folder (default: out)")
-    ap.add_argument("--grid", type=int, default=None, help="cells (default: library default)")
+    ap.add_argument("--method", choices=("paper", "fast"), default="paper",
+                    help="banded integrator (default: paper)")
+    ap.add_argument("--grid", type=int, default=300, help="cells (default 300)")
     ap.add_argument("--seed", type=int, default=0, help="noise seed of the curves shown")
     ap.add_argument("--quick", action="store_true", help="three noise levels (smoke test)")
     args = ap.parse_args(argv)
@@ -61,7 +71,7 @@ def main(argv=None):
     t0 = time.perf_counter()
 
     ns = [3.0, 4.0, 5.0] if args.quick else NS
-    strain_max = jy.default_strain_max(jy.fluidity_params(GDOT, TW))
+    strain_max = STRAIN_MAX
     hom = jy.run_fluidity(GDOT, TW, homogeneous=True, strain_max=strain_max)
     strain = np.asarray(hom.strain)
     s_hom = np.asarray(hom.stress[0])
@@ -69,10 +79,10 @@ def main(argv=None):
     for i, n in enumerate(ns):
         delta_abs = 10.0**-n
         band = jy.run_fluidity(GDOT, TW, delta=delta_abs / GDOT, grid=args.grid, seed=args.seed,
-                               strain_max=strain_max)
+                               strain_max=strain_max, method=args.method)
         s, b = np.asarray(band.stress[0]), np.asarray(band.banding[0])
         ok, steps, wall, retried = bool(band.ok[0]), int(band.n_steps[0]), band.wall_s, False
-        if not ok:
+        if not ok and args.method == "fast":
             print(f"    delta=10^-{n:g}: solver stopped after {steps} steps; "
                   "retrying with max_steps=1e6", flush=True)
             run, extra = retry_banded(band, args.seed)
@@ -100,7 +110,8 @@ def main(argv=None):
     for row, s, col in zip(rows, curves, plotting.tw_colors(len(rows), "plasma")):
         plotting.plot_curves(ax, strain, None, s, label=rf"$\delta=10^{{-{row['n']:g}}}$",
                              color=col)
-    plotting.style_stress_axes(ax, rf"$\dot\gamma={GDOT:g}$, $t_w=10^{{12}}$")
+    plotting.style_stress_axes(ax, rf"$\dot\gamma={GDOT:g}$, $t_w=10^{{12}}$, "
+                                   rf"method={args.method}, {args.grid} cells")
     ax.legend(fontsize=7)
     fig.tight_layout()
     png = os.path.join(args.out, "fig_si4.png")
@@ -109,7 +120,8 @@ def main(argv=None):
 
     total = time.perf_counter() - t0
     with open(os.path.join(args.out, "fig_si4.json"), "w") as fh:
-        json.dump(dict(figure="fig_si4", gdot=GDOT, tw=TW, grid=args.grid, seed=args.seed,
+        json.dump(dict(figure="fig_si4", gdot=GDOT, tw=TW, method=args.method, grid=args.grid,
+                       seed=args.seed, peak_hom=float(np.max(s_hom)),
                        strain_max=strain_max, S_max_hom=float(np.asarray(hom.observables()["S_max"])[0]),
                        points=rows, total_s=total), fh, indent=1)
     print(f"wrote {png} and fig_si4.json in {total:.1f} s", flush=True)
