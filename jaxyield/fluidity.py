@@ -386,8 +386,8 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
-    if not homogeneous and method == "fast" and delta > 0.1:
-        warnings.warn(f"delta={delta:g} > 0.1: the fast method damps the noise-driven stress "
+    if not homogeneous and method == "fast" and float(p.delta) > 0.1:
+        warnings.warn(f"delta={float(p.delta):g} > 0.1: the fast method damps the noise-driven stress "
                       "fluctuations that matter at this noise level; use method='paper' as the "
                       "reference", stacklevel=2)
     if strain_max is None:
