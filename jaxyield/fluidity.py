@@ -12,8 +12,10 @@ Three integrators, all returning a :class:`FluidityRun` on a common saved strain
 * :func:`solve_homogeneous` -- banding forbidden, a 0-D ODE in (sigma, log tau) with
   diffrax (adaptive Kvaerno5, L-stable); :func:`homogeneous_exact` is its closed form.
 * :func:`solve_banded` with ``method="fast"`` -- method of lines on N cells, the noise as
-  the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma, integrated by
-  drift-implicit Euler-Maruyama in diffrax with an O(N) structured linear solver.
+  the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma.  Its force-balance
+  fluctuation mode (rate G/eta) is eliminated adiabatically; the slow (sigma, log tau)
+  SDE is integrated by drift-implicit Euler-Maruyama in diffrax, adaptive steps, with an
+  O(N) structured linear solver.
 * :func:`solve_banded` with ``method="paper"`` -- the published scheme: explicit Euler,
   Dt = 0.01, after every step sigma += r delta sqrt(Dt) cos(pi y), r ~ U(-1/2, 1/2).
 
@@ -186,18 +188,44 @@ def _banded_vf(t, y, p):
     return jnp.stack([dsigma, dtau])
 
 
-def _banded_vf_log(t, y, p):
-    """The same drift in (sigma, u = log tau): O(1) scales for the implicit solve (in
-    tau itself, Newton stalls on round-off when tau ~ 1e12)."""
-    sigma, u = y[0], y[1]
-    n = sigma.shape[0]
-    gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
-    agd = jnp.abs(gd)
+# Gauss-Hermite rule for averages over a standard normal X: E f(X) ~ sum_k w_k f(x_k).
+_GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(20)
+_GH_W = _GH_W / _GH_W.sum()
+
+
+def _fast_mode_std(p, phi, tau):
+    """Std of the noise-driven shear-rate fluctuation -zeta*phi/eta in each cell.
+
+    zeta, the cos(pi y) amplitude of the sigma noise, is an Ornstein-Uhlenbeck process
+    relaxing at kappa = G/eta + 1/tau with stationary variance c^2 / (2 kappa)."""
+    kappa = p.G / p.eta + 1.0 / tau
+    return jnp.abs(phi) * _noise_amplitude(p) / (jnp.sqrt(2.0 * kappa) * p.eta)
+
+
+def _slow_vf(t, y, args):
+    """Drift of the slow variables (s, u = log tau) after eliminating the fast mode.
+
+    sigma = s + zeta*phi: s carries no noise, and tau's rejuvenation is averaged over
+    the fast fluctuation, E_X h(gdot_s + std*X) with h(x) = |x|/(1 + |x| tau0).
+    With delta = 0 this is exactly the fluidity model in (sigma, log tau)."""
+    p, phi = args[0], args[1]
+    s, u = y[0], y[1]
+    n = s.shape[0]
     rate = jnp.exp(-u)
     tau = jnp.exp(u)
-    dsigma = p.G * gd - sigma * rate
-    du = rate * (1.0 + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)) - agd / (1.0 + agd * p.tau0)
-    return jnp.stack([dsigma, du])
+    gd = p.gdot + (jnp.mean(s) - s) / p.eta
+    x = gd[:, None] + _fast_mode_std(p, phi, tau)[:, None] * _GH_X
+    rejuv = (jnp.abs(x) / (1.0 + jnp.abs(x) * p.tau0)) @ _GH_W
+    ds = p.G * gd - s * rate
+    du = rate * (1.0 + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)) - rejuv
+    return jnp.stack([ds, du])
+
+
+def _slow_diffusion(t, y, args):
+    """Seed noise on log tau: the strain the fast mode leaves behind, int dgdot dt =
+    -(c/G) phi W, acts on u through d(rejuvenation)/d(gdot) ~ 1 (gdot tau0 << 1)."""
+    p, phi = args[0], args[1]
+    return jnp.stack([jnp.zeros_like(phi), phi * _noise_amplitude(p) / p.G])
 
 
 def _readout(y, p):
@@ -223,22 +251,51 @@ def _noise_amplitude(p):
     return p.delta * p.gdot / jnp.sqrt(12.0)
 
 
+def _fast_mode_path(p, key, ts):
+    """Exact OU samples of the fast cos-mode amplitude zeta at the saved times."""
+    kappa = p.G / p.eta
+    v = _noise_amplitude(p) ** 2 / (2.0 * kappa)
+    decay = jnp.exp(-kappa * jnp.diff(ts))
+    xi = jax.random.normal(key, ts.shape, dtype=ts.dtype)
+
+    def step(z, inp):
+        a, x = inp
+        z = a * z + jnp.sqrt(v * (1.0 - a**2)) * x
+        return z, z
+
+    z0 = jnp.sqrt(v) * xi[0]
+    _, zs = jax.lax.scan(step, z0, (decay, xi[1:]))
+    return jnp.concatenate([z0[None], zs])
+
+
 def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps):
+    """Two-scale scheme.  The force-balance mode of the sigma noise relaxes at G/eta,
+    thousands of times faster than anything else; it is eliminated adiabatically
+    (its exact OU statistics enter tau's rejuvenation and B), and the slow (s, log tau)
+    SDE is integrated by drift-implicit Euler-Maruyama with adaptive steps."""
     ts = strain / p.gdot
     phi = jnp.cos(jnp.pi * _cells(n))
-    c = _noise_amplitude(p)
+    k_slow, k_fast = jax.random.split(key)
+    zs = _fast_mode_path(p, k_fast, ts)
     # The Brownian path is resolved to a strain of 1e-6, far below any accepted step.
-    bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=key)
-    noise = dfx.ControlTerm(lambda t, y, a: jnp.stack([c * phi, jnp.zeros_like(phi)]), bm)
-    terms = dfx.MultiTerm(dfx.ODETerm(_banded_vf_log), noise)
+    bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=k_slow)
+    terms = dfx.MultiTerm(dfx.ODETerm(_slow_vf), dfx.ControlTerm(_slow_diffusion, bm))
     # Additive noise: Ito and Stratonovich coincide, so diffrax's warning does not apply.
     warnings.filterwarnings("ignore", message=".*ImplicitEuler. is not marked as converging")
     root = dfx.with_stepsize_controller_tols(optx.Chord)(linear_solver=StructuredSolver())
     ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=1.5)
+    dt_save = ts[1] - ts[0]
+
+    def save(t, y, args):
+        q, ph = args[0], args[1]
+        s = y[0]
+        k = jnp.clip(jnp.round((t - ts[0]) / dt_save).astype(jnp.int32), 0, ts.shape[0] - 1)
+        gd = q.gdot + (jnp.mean(s) - s) / q.eta - zs[k] * ph / q.eta
+        return jnp.mean(s) + q.eta * q.gdot, (jnp.max(gd) - jnp.min(gd)) / q.gdot
+
     sol = dfx.diffeqsolve(
         terms, dfx.ImplicitEuler(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
-        _initial_state(p, n, log_tau=True), args=p,
-        saveat=dfx.SaveAt(ts=ts, fn=lambda t, y, a: _readout(y, a)),
+        _initial_state(p, n, log_tau=True), args=(p, phi), saveat=dfx.SaveAt(ts=ts, fn=save),
         stepsize_controller=ctrl, max_steps=max_steps, throw=False,
     )
     stress, banding = sol.ys
@@ -290,8 +347,9 @@ def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rto
                  dstrain_max=0.1, max_steps=200_000, dt=0.01):
     """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
 
-    method="fast": drift-implicit Euler-Maruyama in (sigma, log tau), adaptive steps
-    (PID control at tolerance ``rtol``, at most ``dstrain_max`` strain a step), an O(N)
+    method="fast": the fast force-balance mode eliminated adiabatically (exact OU
+    statistics), drift-implicit Euler-Maruyama on (sigma, log tau), adaptive steps (PID
+    control at tolerance ``rtol``, at most ``dstrain_max`` strain a step), an O(N)
     structured linear solver for the Newton (chord) iterations.
     method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
     Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
@@ -374,11 +432,6 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     strain + 10; curves are saved every ``dstrain``.  rtol: the fast method's step
     tolerance (default 1e-5) or the homogeneous solve's (default 1e-10); max_steps caps
     the adaptive solvers' steps (a run that hits it comes back with ok=False).
-
-    The fast method is validated against the paper's scheme for small noise (delta up to
-    ~0.1, default 0.01).  At larger delta the noise-driven sigma fluctuations (relaxing at
-    G/eta) reach gdot itself and act on tau through |gdot| nonlinearly; large implicit
-    steps damp them, so such runs warn and method="paper" is the reference.
     """
     _require_x64()
     p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
@@ -386,10 +439,6 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
-    if not homogeneous and method == "fast" and float(p.delta) > 0.1:
-        warnings.warn(f"delta={float(p.delta):g} > 0.1: the fast method damps the noise-driven stress "
-                      "fluctuations that matter at this noise level; use method='paper' as the "
-                      "reference", stacklevel=2)
     if strain_max is None:
         strain_max = default_strain_max(p)
     strain = strain_grid(strain_max, dstrain)

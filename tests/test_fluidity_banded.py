@@ -8,7 +8,7 @@ import pytest
 
 import jaxyield as jy
 from jaxyield._structured import StructuredSolver
-from jaxyield.fluidity import _banded_vf_log, _laplacian_zero_flux
+from jaxyield.fluidity import _cells, _laplacian_zero_flux, _slow_vf
 
 GRID = 48  # small grid shared by the tests below so compiled functions are reused
 
@@ -20,7 +20,7 @@ def test_structured_solver_matches_dense_lu():
                    jnp.log(jnp.linspace(1e3, 1e5, n))])
     c = 3.0
     op = lx.linearise(lx.JacobianLinearOperator(
-        lambda z, a: z - c * _banded_vf_log(0.0, y + z, p), jnp.zeros_like(y)))
+        lambda z, a: z - c * _slow_vf(0.0, y + z, (p, jnp.cos(jnp.pi * _cells(n)))), jnp.zeros_like(y)))
     M = np.asarray(op.as_matrix())
     b = jnp.asarray(np.random.default_rng(0).normal(size=(2, n)))
     solver = StructuredSolver()
@@ -160,3 +160,23 @@ def test_hard_cases_run_clean(gdot, tw, kw):
     # Before banding sets in the banded curve follows the homogeneous one.
     early = np.asarray(res.strain) < 0.5 * s["strain_at_peak"]
     assert np.max(np.abs(np.asarray(res.stress)[:, early] - hom[early])) < 1e-2 * np.max(hom)
+
+
+@pytest.mark.parametrize("method", ["fast", "paper"])
+def test_noise_floor_of_banding_matches_ou_closed_form(method):
+    """Early on (elastic regime, no instability yet) B is the range across y of the
+    noise-driven rate fluctuation zeta*cos(pi y)/eta, zeta an OU process of variance
+    c^2 eta / (2 G), c = delta gdot / sqrt 12: E B = 2 cos(pi/2N) sqrt(2/pi) std(zeta)/(eta gdot).
+    The paper's explicit Euler (lambda Dt = 0.2) inflates the variance by 1/(1 - lambda Dt/2)."""
+    gdot, eta, n = 1e-2, 0.05, GRID
+    res = jy.run_fluidity(gdot, 1e8, grid=n, seeds=2, method=method, strain_max=STRAIN_MAX
+                          if method == "fast" else 3.0)
+    b = np.asarray(res.banding)[:, (res.strain > 0.2) & (res.strain < 2.5)].ravel()
+    c = 0.01 * gdot / np.sqrt(12.0)
+    std_zeta = c * np.sqrt(eta / 2.0)
+    if method == "paper":
+        lam_dt = (1.0 / eta) * 0.01
+        std_zeta /= np.sqrt(1.0 - lam_dt / 2.0)
+    expect = 2 * np.cos(np.pi / (2 * n)) * np.sqrt(2 / np.pi) * std_zeta / (eta * gdot)
+    se = b.std(ddof=1) / np.sqrt(b.size)
+    assert abs(b.mean() - expect) < 4 * se, (b.mean(), expect, se)

@@ -26,3 +26,24 @@ def test_fast_matches_paper_scheme_in_distribution(gdot, tw):
     diff = np.abs(np.asarray(fast.stress).mean(0) - np.asarray(paper.stress).mean(0))
     scatter = np.asarray(paper.stress).std(0, ddof=1) + np.asarray(fast.stress).std(0, ddof=1)
     assert np.all(diff <= 3 * scatter / np.sqrt(k) + 0.01 * np.max(np.asarray(paper.stress)))
+
+
+def test_large_noise_matches_paper_scheme_converged_in_dt():
+    """SI Fig. 4 regime (delta = gdot): the noise-driven fluctuations reach gdot and act on
+    tau through |gdot|.  Ours (fast mode eliminated with exact OU statistics) against the
+    paper's explicit scheme at Dt = 0.0025, where its own O(Dt) variance error is ~2.5%."""
+    import jax
+
+    gdot, tw, k = 1e-3, 1e12, 4
+    p = jy.fluidity_params(gdot, tw, delta=1.0)
+    strain = jy.strain_grid(28.0)
+    fast = jy.run_fluidity(gdot, tw, delta=1.0, grid=100, seeds=k, strain_max=28.0)
+    keys = jax.random.split(jax.random.PRNGKey(3), k)
+    ref = jax.jit(jax.vmap(lambda q: jy.solve_banded(p, q, strain, grid=100, method="paper",
+                                                     dt=0.0025)))(keys)
+    drop = lambda s: strain[np.argmin(np.diff(np.asarray(s), axis=-1), axis=-1)]
+    assert abs(drop(fast.stress).mean() - drop(ref.stress).mean()) < 0.25
+    assert float(np.mean(fast.observables()["peak_stress"])) == pytest.approx(
+        float(np.mean(ref.observables()["peak_stress"])), rel=0.01)
+    lb = lambda r: np.log10(np.asarray(r.observables()["B_max"])).mean()
+    assert abs(lb(fast) - lb(ref)) < 0.05
