@@ -8,9 +8,7 @@
     gdot = 1e-5 ... 1e-1; tw for each gdot is found by a root solve on log10(tw).
 
 Banded runs use the library's "fast" integrator (the paper's explicit scheme is far too
-slow at gdot = 1e-5).  Caveat: its large drift-implicit steps damp the noise-driven
-stress fluctuations (by roughly sqrt(1 + h G / 2 eta) for a step h), more so the smaller
-gdot, so at gdot = 1e-5 in (c) banding is seeded too weakly and the drop is missed.
+slow at gdot = 1e-5: ~3e8 steps a run).
 
 Writes DIR/fig2.png and DIR/fig2.json.  Usage:
     python scripts/fig2_fluidity.py [--out DIR] [--seeds K] [--grid N] [--quick]

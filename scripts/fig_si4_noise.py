@@ -4,11 +4,10 @@ Sigma(gamma) at gdot = 1e-3, tw = 1e12: homogeneous flow enforced (dashed) and b
 allowed (solid) for absolute noise levels delta = 10^-n, n = 3.0, 3.167, 3.33, 3.5, 4.0,
 4.5, 5.0.  ``run_fluidity`` takes delta relative to gdot, so it is passed 10^-n / gdot.
 
-The default integrator here is the paper's scheme (method="paper", explicit Euler,
-Dt = 0.01) on 300 cells: at the largest noise levels the "fast" drift-implicit solver
-under-resolves the noise-driven shear-rate fluctuations (its large implicit steps damp
-them) and its stress drop comes late -- after the homogeneous peak instead of before it,
-as the paper reports.  ``--method fast`` is available for comparison.
+The default integrator is ours (method="fast": the force-balance noise mode eliminated
+with its exact OU statistics, which matter here because at the largest noise levels the
+noise-driven shear-rate fluctuations reach gdot itself).  ``--method paper`` runs the
+published explicit scheme (Dt = 0.01) for comparison.
 
 Writes DIR/fig_si4.png and DIR/fig_si4.json.  Usage:
     python scripts/fig_si4_noise.py [--out DIR] [--method paper|fast] [--grid N]
@@ -23,7 +22,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jaxyield as jy
@@ -42,27 +40,11 @@ def drop_strain(strain, stress):
     return float(0.5 * (strain[i] + strain[i + 1]))
 
 
-def retry_banded(band, seed, max_steps=1_000_000):
-    """Re-run a failed ``run_fluidity`` result with a larger step budget.
-
-    At the largest noise levels the adaptive SDE solver needs more than the 100 000
-    steps ``run_fluidity`` allows (it does not expose ``max_steps``), and the curve past
-    that point comes back as inf.  This calls ``solve_banded`` with the same
-    parameters, grid, tolerance and noise key (so the same Brownian path)."""
-    cfg = band.config
-    key = jax.random.split(jax.random.PRNGKey(seed), 1)[0]
-    fn = jax.jit(lambda q, k, s: jy.solve_banded(q, k, s, grid=cfg["grid"], method=cfg["method"],
-                                                   rtol=cfg["rtol"], max_steps=max_steps))
-    t0 = time.perf_counter()
-    run = jax.block_until_ready(fn(band.params, key, jnp.asarray(band.strain)))
-    return run, time.perf_counter() - t0
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out", help="output folder (default: out)")
-    ap.add_argument("--method", choices=("paper", "fast"), default="paper",
-                    help="banded integrator (default: paper)")
+    ap.add_argument("--method", choices=("paper", "fast"), default="fast",
+                    help="banded integrator (default: fast)")
     ap.add_argument("--grid", type=int, default=300, help="cells (default 300)")
     ap.add_argument("--seed", type=int, default=0, help="noise seed of the curves shown")
     ap.add_argument("--quick", action="store_true", help="three noise levels (smoke test)")
@@ -79,20 +61,14 @@ def main(argv=None):
     for i, n in enumerate(ns):
         delta_abs = 10.0**-n
         band = jy.run_fluidity(GDOT, TW, delta=delta_abs / GDOT, grid=args.grid, seed=args.seed,
-                               strain_max=strain_max, method=args.method)
+                               strain_max=strain_max, method=args.method, max_steps=2_000_000)
         s, b = np.asarray(band.stress[0]), np.asarray(band.banding[0])
-        ok, steps, wall, retried = bool(band.ok[0]), int(band.n_steps[0]), band.wall_s, False
-        if not ok and args.method == "fast":
-            print(f"    delta=10^-{n:g}: solver stopped after {steps} steps; "
-                  "retrying with max_steps=1e6", flush=True)
-            run, extra = retry_banded(band, args.seed)
-            s, b = np.asarray(run.stress), np.asarray(run.banding)
-            ok, steps, wall, retried = bool(run.ok), int(run.n_steps), wall + extra, True
+        ok, steps, wall = bool(band.ok[0]), int(band.n_steps[0]), band.wall_s
         o = {k: float(v) for k, v in jy.observables.summarize(strain, s, b).items()}
         row = dict(n=n, delta_abs=delta_abs, delta_rel=delta_abs / GDOT, S_max=o["S_max"],
                    B_max=o["B_max"], strain_at_drop=drop_strain(strain, s),
                    strain_at_peak=o["strain_at_peak"], peak_stress=o["peak_stress"],
-                   ok=ok, n_steps=steps, retried=retried, wall_s=wall)
+                   ok=ok, n_steps=steps, wall_s=wall)
         rows.append(row)
         curves.append(s)
         print(f"[{i + 1}/{len(ns)}] delta=10^-{n:g}: peak={row['peak_stress']:.2f} at "
