@@ -1,0 +1,311 @@
+"""Athermal elastoplastic ensemble (EPM) under imposed mean shear rate.
+
+N streamlines x M elements.  Element strains l are advected by their streamline's rate,
+l' = gdot_n; above threshold |l| > l_c = sqrt(2E/G) an element yields at rate 1/tau0 and
+resets to l = 0.  After a yield of size l on streamline n, one randomly chosen element on
+each of streamlines n-1, n, n+1 (periodic in y) changes by w*l*(-1, +2, -1).  Force
+balance: sigma_n = G <l>_n, gdot_n = gdot + (mean(sigma) - sigma_n)/eta,
+Sigma = mean(sigma) + eta*gdot.  Start: l ~ N(0, ltilde^2).  Units G = tau0 = E = 1.
+
+State layout.  Elements store l relative to their streamline's accumulated strain,
+l = l_rel + Gamma_n, so advection touches N numbers, not N*M; the streamline sums of l_rel
+are kept in float64 and updated by each yield and kick, so sigma_n costs nothing to read.
+l_rel is float32 (4 bytes an element); Gamma_n and the sums are float64.
+
+``method="paper"``: the published scheme, Dt = 0.05, explicit force balance, each element
+above threshold yields in a step with probability p = Dt/tau0, independently each step.
+Drawing those Bernoulli trials in advance is the same process: every element carries a
+clock, the number of above-threshold steps it will survive, K ~ Geometric(p), drawn at
+the start and at each rebirth; a step decrements the clocks of the elements above
+threshold and yields those that reach zero.  So random numbers are drawn per yield, not
+per element and step, and yields are processed in compacted chunks: a step costs one
+pass over the elements plus work proportional to the number of yields.
+
+``homogeneous=True`` in the ensemble: gdot_n = gdot on every streamline (coupling kept).
+The deterministic homogeneous limit (master equation) is in :mod:`jaxyield._epm_master`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _validate as V
+from . import observables as obs
+from ._epm_master import master_equation_curve
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class EPMParams(eqx.Module):
+    """Parameters of one EPM run (array leaves).
+
+    gdot: mean shear rate [1/tau0]; ltilde: width of the initial strain distribution
+    (annealing is 1/ltilde); eta: solvent viscosity [G tau0]; w: coupling strength;
+    tau0: yield time; G: modulus; E: yield energy (l_c = sqrt(2E/G)).
+    """
+
+    gdot: jax.Array = eqx.field(converter=_f64)
+    ltilde: jax.Array = eqx.field(converter=_f64)
+    eta: jax.Array = eqx.field(converter=_f64, default=0.05)
+    w: jax.Array = eqx.field(converter=_f64, default=0.05)
+    tau0: jax.Array = eqx.field(converter=_f64, default=1.0)
+    G: jax.Array = eqx.field(converter=_f64, default=1.0)
+    E: jax.Array = eqx.field(converter=_f64, default=1.0)
+
+    @property
+    def lc(self):
+        return jnp.sqrt(2.0 * self.E / self.G)
+
+
+def epm_params(gdot, ltilde, eta=0.05, w=0.05, tau0=1.0, G=1.0, E=1.0):
+    """Validated :class:`EPMParams` (ValueError naming any bad argument)."""
+    return EPMParams(
+        gdot=V.number("gdot", gdot, lo=0, lo_open=True),
+        ltilde=V.number("ltilde", ltilde, lo=0, lo_open=True),
+        eta=V.number("eta", eta, lo=0, lo_open=True),
+        w=V.number("w", w, lo=0, hi=0.5),
+        tau0=V.number("tau0", tau0, lo=0, lo_open=True),
+        G=V.number("G", G, lo=0, lo_open=True),
+        E=V.number("E", E, lo=0, lo_open=True),
+    )
+
+
+class EPMState(eqx.Module):
+    """l_rel (N, M) float32; clock (N, M) int32: above-threshold steps left before the
+    element yields; gamma (N,) accumulated strain of each streamline; lsum (N,) float64 sum
+    over the streamline of l_rel; key: the run's PRNG key."""
+
+    l_rel: jax.Array
+    clock: jax.Array
+    gamma: jax.Array
+    lsum: jax.Array
+    key: jax.Array
+
+
+class EPMRun(eqx.Module):
+    """Saved curves: strain (T,), stress Sigma (T,), banding B = var_n(gdot_n)/gdot^2 (T,),
+    n_steps, ok (False if a chunked yield loop overflowed its budget)."""
+
+    strain: jax.Array
+    stress: jax.Array
+    banding: jax.Array
+    n_steps: jax.Array
+    ok: jax.Array
+
+
+def _geometric(key, shape, prob):
+    """K ~ Geometric(prob) on {1, 2, ...}: the trial of the first success."""
+    u = jax.random.uniform(key, shape, dtype=jnp.float64, minval=1e-300)
+    k = jnp.floor(jnp.log(u) / jnp.log1p(-jnp.minimum(prob, 1.0 - 1e-16))) + 1.0
+    return jnp.clip(k, 1, 2**30).astype(jnp.int32)
+
+
+def epm_init(p: EPMParams, key, n, m, dt) -> EPMState:
+    """Initial state: l ~ N(0, ltilde^2) on every element, Gamma = 0, fresh clocks."""
+    k_init, k_clock, k_run = jax.random.split(key, 3)
+    l0 = (p.ltilde * jax.random.normal(k_init, (n, m), dtype=jnp.float64)).astype(jnp.float32)
+    clock = _geometric(k_clock, (n, m), dt / p.tau0)
+    return EPMState(l0, clock, jnp.zeros((n,)), jnp.sum(l0, axis=1, dtype=jnp.float64), k_run)
+
+
+def _sigma(p, s: EPMState):
+    m = s.l_rel.shape[1]
+    return p.G * (s.lsum / m + s.gamma)
+
+
+def _gdot_profile(p, s: EPMState, homogeneous):
+    sig = _sigma(p, s)
+    if homogeneous:
+        return jnp.full_like(sig, p.gdot)
+    return p.gdot + (jnp.mean(sig) - sig) / p.eta
+
+
+def _readout(p, s, homogeneous):
+    sig = _sigma(p, s)
+    gd = _gdot_profile(p, s, homogeneous)
+    return jnp.mean(sig) + p.eta * p.gdot, obs.banding_variance(gd, p.gdot)
+
+
+def _yield_chunks(p, s: EPMState, yields, prob, chunk, max_chunks):
+    """Apply every yield in the boolean mask: reset l to 0, draw a new clock, and kick one
+    random element on each of n-1, n, n+1 by w*l*(-1, +2, -1)."""
+    n, m = s.l_rel.shape
+    size = n * m
+    offsets = jnp.array([-1, 0, 1])
+    weights = jnp.array([-1.0, 2.0, -1.0])
+
+    def cond(c):
+        _, remaining, _, i = c
+        return jnp.any(remaining) & (i < max_chunks)
+
+    def body(c):
+        st, remaining, key, i = c
+        key, k_c, k_t = jax.random.split(key, 3)
+        idx = jnp.nonzero(remaining.ravel(), size=chunk, fill_value=size)[0]
+        yes = idx < size
+        row = jnp.minimum(idx // m, n - 1)
+        flat = st.l_rel.ravel()
+        l_abs = flat[jnp.minimum(idx, size - 1)].astype(jnp.float64) + st.gamma[row]
+        l_abs = jnp.where(yes, l_abs, 0.0)
+        # reset: l = 0  <=>  l_rel = -Gamma_n; a fresh clock
+        flat = flat.at[idx].set((-st.gamma[row]).astype(jnp.float32), mode="drop")
+        clock = st.clock.ravel().at[idx].set(_geometric(k_c, (chunk,), prob), mode="drop")
+        dsum = jnp.zeros((n,)).at[row].add(-l_abs)
+        # coupling kicks, one random element on each of n-1, n, n+1
+        rows = (row[:, None] + offsets[None, :]) % n
+        cols = jax.random.randint(k_t, (chunk, 3), 0, m)
+        kick = (p.w * l_abs[:, None] * weights[None, :]).astype(jnp.float32)
+        tgt = jnp.where(yes[:, None], rows * m + cols, size)
+        flat = flat.at[tgt.ravel()].add(kick.ravel(), mode="drop")
+        dsum = dsum.at[rows.ravel()].add(kick.astype(jnp.float64).ravel())
+        remaining = remaining.ravel().at[idx].set(False, mode="drop").reshape(n, m)
+        st = EPMState(flat.reshape(n, m), clock.reshape(n, m), st.gamma, st.lsum + dsum, st.key)
+        return st, remaining, key, i + 1
+
+    key, sub = jax.random.split(s.key)
+    s, remaining, _, _ = jax.lax.while_loop(cond, body, (s, yields, sub, 0))
+    return EPMState(s.l_rel, s.clock, s.gamma, s.lsum, key), ~jnp.any(remaining)
+
+
+def paper_step(p: EPMParams, s: EPMState, dt, homogeneous=False, chunk=512, max_chunks=4096):
+    """One step of the published scheme: explicit force balance, advect, then each element
+    above threshold spends one step of its clock and yields when it runs out.
+    Returns (state, ok); ok is False if the yields overflowed max_chunks * chunk."""
+    gd = _gdot_profile(p, s, homogeneous)
+    gamma = s.gamma + gd * dt
+    l_abs = s.l_rel + gamma[:, None].astype(jnp.float32)
+    above = jnp.abs(l_abs) > p.lc.astype(jnp.float32)
+    clock = s.clock - above.astype(jnp.int32)
+    s = EPMState(s.l_rel, clock, gamma, s.lsum, s.key)
+    return _yield_chunks(p, s, above & (clock <= 0), dt / p.tau0, chunk, max_chunks)
+
+
+def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, method="paper",
+              homogeneous=False, dt=0.05, chunk=512):
+    """One ensemble run; curves saved at the strains in ``strain`` (uniform grid from 0).
+    Not jitted itself: wrap in jax.jit / jax.vmap (``run_epm`` does)."""
+    strain = jnp.asarray(strain, jnp.float64)
+    if method != "paper":
+        raise ValueError(f"method must be 'paper' for the ensemble in this version (got {method!r})")
+    dt_save = (strain[1] - strain[0]) / p.gdot
+    n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
+    h = dt_save / n_inner
+    s0 = epm_init(p, key, streamlines, elements, h)
+
+    def inner(i, c):
+        st, ok = c
+        st, ok_i = paper_step(p, st, h, homogeneous, chunk)
+        return st, ok & ok_i
+
+    def save(c, _):
+        st, ok = jax.lax.fori_loop(0, n_inner, inner, c)
+        # resynchronise the float64 sums with the float32 elements (rounding drift)
+        st = EPMState(st.l_rel, st.clock, st.gamma, jnp.sum(st.l_rel, axis=1, dtype=jnp.float64), st.key)
+        return (st, ok), _readout(p, st, homogeneous)
+
+    (_, ok), (stress, banding) = jax.lax.scan(save, (s0, jnp.array(True)), None,
+                                              length=strain.shape[0] - 1)
+    st0, b0 = _readout(p, s0, homogeneous)
+    return EPMRun(strain, jnp.concatenate([st0[None], stress]),
+                  jnp.concatenate([b0[None], banding]), n_inner * (strain.shape[0] - 1), ok)
+
+
+# --------------------------------------------------------------------------- high level
+
+class EPMResult(eqx.Module):
+    """What :func:`run_epm` returns: curves over K seeds (K = 1 for the master equation)."""
+
+    params: EPMParams
+    strain: jax.Array
+    stress: jax.Array
+    banding: jax.Array
+    n_steps: jax.Array
+    ok: jax.Array
+    wall_s: float = eqx.field(static=True)
+    compile_s: float = eqx.field(static=True)
+    config: dict = eqx.field(static=True)
+
+    def observables(self, tail=0.3):
+        """Per-seed observables.  The steady state is the mean over the last 30% of the
+        window, which spans several periods of the homogeneous curve's persistent
+        oscillation (period ~ l_c in strain), so the oscillation averages out."""
+        return obs.summarize(self.strain, self.stress, self.banding, tail)
+
+    def summary(self):
+        o = {k: np.asarray(v) for k, v in self.observables().items()}
+        k = int(self.stress.shape[0])
+        out = dict(model="epm", gdot=float(self.params.gdot), ltilde=float(self.params.ltilde),
+                   eta=float(self.params.eta), w=float(self.params.w), **self.config)
+        for name, v in o.items():
+            out[name] = float(np.mean(v))
+        if k > 1:
+            out["S_max_std"] = float(np.std(o["S_max"], ddof=1))
+            out["B_max_std"] = float(np.std(o["B_max"], ddof=1))
+        out.update(n_seeds=k, n_steps=int(np.max(self.n_steps)), ok=bool(np.all(self.ok)),
+                   wall_s=self.wall_s, compile_s=self.compile_s)
+        return out
+
+
+def default_epm_strain_max(p: EPMParams):
+    """Window: past the first yield wave (l_c + 4 ltilde) and several oscillation periods."""
+    return float(3.0 * float(p.lc) + 4.0 * float(p.ltilde) + 2.0)
+
+
+def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
+            eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
+            chunk=512):
+    """Run the EPM at one (gdot, ltilde).
+
+    homogeneous=True uses the deterministic master equation unless method="ensemble"
+    (then the ensemble with gdot_n = gdot).  Banded runs: method "paper" (the default in
+    this version).  Curves are saved every ``dstrain`` (default 0.005)."""
+    from .fluidity import _compiled, _require_x64  # shared compile cache and x64 check
+
+    _require_x64()
+    p = epm_params(gdot, ltilde, eta=eta, w=w)
+    seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
+    seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+    n = V.integer("streamlines", streamlines, lo=1, hi=10_000)
+    m = V.integer("elements", elements, lo=1, hi=10_000_000)
+    allowed = ("ensemble", "paper") if homogeneous else ("paper", "fast")
+    method = ("master" if homogeneous else "paper") if method is None else V.choice("method", method, allowed)
+    if method == "fast":
+        raise ValueError("method 'fast' for the EPM ensemble is not implemented yet; use 'paper'")
+    if strain_max is None:
+        strain_max = default_epm_strain_max(p)
+    strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
+    t0 = time.perf_counter()
+    if method == "master":
+        n_per_lc = 1000
+        fn = lambda q: master_equation_curve(q.gdot, q.ltilde, strain_max, eta=q.eta, n_per_lc=n_per_lc)
+        exe, comp = _compiled("epm-master", (strain_max, n_per_lc), fn, p)
+        strain, stress = exe(p)
+        stress = stress[None]
+        banding = jnp.zeros_like(stress)
+        n_steps, ok = jnp.array([strain.shape[0] - 1]), jnp.isfinite(stress).all(axis=-1)
+        cfg = dict(homogeneous=True, method="master", streamlines=1, elements=0)
+    else:
+        dstrain = 0.005 if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
+        nsave = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
+        strain = jnp.asarray(np.linspace(0.0, nsave * dstrain, nsave + 1))
+        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+        one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method="paper",
+                                        homogeneous=homogeneous, chunk=chunk)
+        fn = jax.vmap(one, in_axes=(None, 0, None))
+        exe, comp = _compiled("epm-paper", (n, m, homogeneous, chunk), fn, p, keys, strain)
+        run = exe(p, keys, strain)
+        stress, banding, n_steps, ok = run.stress, run.banding, run.n_steps, run.ok
+        cfg = dict(homogeneous=homogeneous, method="paper" if not homogeneous else "ensemble",
+                   streamlines=n, elements=m)
+    jax.block_until_ready(stress)
+    wall = time.perf_counter() - t0
+    return EPMResult(p, jnp.asarray(strain), stress, banding, n_steps, ok, wall_s=wall,
+                     compile_s=comp, config=cfg)
