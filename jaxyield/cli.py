@@ -3,6 +3,9 @@
     jaxyield run fluidity --gdot G --tw T [--homogeneous] [--eta E] [--l0 L] [--delta D]
         [--grid N] [--seeds K] [--seed S] [--strain-max X] [--method fast|paper]
         [--rtol R] [--max-steps M] [--json] [--out FILE]
+    jaxyield run epm --gdot G --ltilde L [--homogeneous] [--streamlines N] [--elements M]
+        [--w W] [--eta E] [--seeds K] [--seed S] [--strain-max X]
+        [--method fast|paper|ensemble] [--json] [--out FILE]
 
 Bad input: one line on stderr, exit status 2.  A run whose solver failed: exit 1.
 """
@@ -46,6 +49,21 @@ def _parser():
     fl.add_argument("--max-steps", default=None, help="cap on adaptive solver steps (default 200000)")
     fl.add_argument("--json", action="store_true", help="print one JSON object")
     fl.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
+    ep = models.add_parser("epm", help="athermal elastoplastic ensemble")
+    ep.add_argument("--gdot", required=True, help="imposed mean shear rate (> 0)")
+    ep.add_argument("--ltilde", required=True, help="width of the initial strain distribution (> 0)")
+    ep.add_argument("--homogeneous", action="store_true",
+                    help="forbid banding (master equation, or the ensemble with --method ensemble)")
+    ep.add_argument("--streamlines", default="20", help="streamlines N (>= 1), default 20")
+    ep.add_argument("--elements", default="80000", help="elements per streamline M (>= 1), default 80000")
+    ep.add_argument("--w", default="0.05", help="coupling strength (0 .. 0.5), default 0.05")
+    ep.add_argument("--eta", default="0.05", help="solvent viscosity (> 0), default 0.05")
+    ep.add_argument("--seeds", default="1", help="realisations (>= 1)")
+    ep.add_argument("--seed", default="0", help="base random seed (>= 0)")
+    ep.add_argument("--strain-max", default=None, help="strain window (default 3 l_c + 4 ltilde + 2)")
+    ep.add_argument("--method", default=None, help="paper (default), fast, or ensemble (with --homogeneous)")
+    ep.add_argument("--json", action="store_true", help="print one JSON object")
+    ep.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
     return p
 
 
@@ -55,8 +73,10 @@ def write_curves(path, result, meta):
     stress (K,T), banding (K,T) and 'meta' (a JSON string naming units and parameters)."""
     strain = np.asarray(result.strain)
     stress, banding = np.asarray(result.stress), np.asarray(result.banding)
+    bdef = ("B = var_n(gdot_n)/gdot^2" if meta.get("model") == "epm"
+            else "B = (gdot_max - gdot_min)/gdot")
     meta = dict(meta, columns="strain: mean strain gdot*t; stress: total shear stress Sigma [G]; "
-                              "banding: B = (gdot_max - gdot_min)/gdot per seed",
+                              f"banding: {bdef} per seed",
                 shape="stress, banding: (seeds, strain points)")
     if str(path).endswith(".csv"):
         k = stress.shape[0]
@@ -80,7 +100,16 @@ def _run_fluidity(a):
             kw[name] = v
     if a.method not in ("fast", "paper"):
         raise ValueError(f"--method must be one of fast, paper (got {a.method!r})")
-    for name in ("grid", "seeds", "seed", "max_steps"):
+    _as_int(kw, ("grid", "seeds", "seed", "max_steps"))
+    res = run_fluidity(a.gdot, a.tw, **kw)
+    s = res.summary()
+    kind = "homogeneous" if a.homogeneous else f"banded ({s['method']}, grid {s['grid']})"
+    label = f"fluidity gdot={s['gdot']:g} tw={s['tw']:g} {kind}"
+    return _report(a, res, s, label, "see n_steps; try a smaller --rtol or --strain-max")
+
+
+def _as_int(kw, names):
+    for name in names:
         if name in kw:
             try:
                 f = float(kw[name])
@@ -89,24 +118,40 @@ def _run_fluidity(a):
             if not np.isfinite(f) or not f.is_integer():
                 raise ValueError(f"--{name} must be an integer (got {kw[name]!r})")
             kw[name] = int(f)
-    res = run_fluidity(a.gdot, a.tw, **kw)
-    summary = res.summary()
+
+
+def _report(a, res, summary, label, hint):
     if a.out:
         write_curves(a.out, res, summary)
     if a.json:
         print(json.dumps(summary))
     else:
-        kind = "homogeneous" if a.homogeneous else f"banded ({summary['method']}, grid {summary['grid']})"
-        print(f"fluidity gdot={summary['gdot']:g} tw={summary['tw']:g} {kind}, {summary['n_seeds']} seed(s)")
+        print(f"{label}, {summary['n_seeds']} seed(s)")
         for k in ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max"):
             extra = f" +- {summary[k + '_std']:.4g}" if k + "_std" in summary else ""
             print(f"  {k:15s} {summary[k]:.6g}{extra}")
         print(f"  steps {summary['n_steps']}, wall {summary['wall_s']:.2f} s (compile {summary['compile_s']:.2f} s)")
     if not summary["ok"]:
-        print("jaxyield: error: the solver failed on at least one run (see n_steps); "
-              "try a smaller --rtol or --strain-max", file=sys.stderr)
+        print(f"jaxyield: error: the solver failed on at least one run; {hint}", file=sys.stderr)
         return 1
     return 0
+
+
+def _run_epm(a):
+    from .epm import run_epm
+
+    kw = dict(homogeneous=a.homogeneous, streamlines=a.streamlines, elements=a.elements, w=a.w,
+              eta=a.eta, seeds=a.seeds, seed=a.seed, method=a.method)
+    if a.strain_max is not None:
+        kw["strain_max"] = a.strain_max
+    if a.method is not None and a.method not in ("fast", "paper", "ensemble"):
+        raise ValueError(f"--method must be one of fast, paper, ensemble (got {a.method!r})")
+    _as_int(kw, ("streamlines", "elements", "seeds", "seed"))
+    res = run_epm(a.gdot, a.ltilde, **kw)
+    s = res.summary()
+    kind = "homogeneous" if a.homogeneous else "banded"
+    label = f"epm gdot={s['gdot']:g} ltilde={s['ltilde']:g} {kind} ({s['method']})"
+    return _report(a, res, s, label, "a chunked yield loop overflowed")
 
 
 def main(argv=None):
@@ -114,6 +159,8 @@ def main(argv=None):
         a = _parser().parse_args(argv)
         if a.command == "run" and a.model == "fluidity":
             return _run_fluidity(a)
+        if a.command == "run" and a.model == "epm":
+            return _run_epm(a)
     except (_UsageError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxyield: error: {msg}", file=sys.stderr)
