@@ -134,6 +134,22 @@ def _readout(p, s, homogeneous):
     return jnp.mean(sig) + p.eta * p.gdot, obs.banding_variance(gd, p.gdot)
 
 
+def _compact(mask, chunk, block=256, max_blocks=256):
+    """Indices of up to ``chunk`` True entries of a flat boolean mask (fill: mask.size).
+
+    Two levels, because a flat jnp.nonzero over 1.6M elements costs ~10 ms: find the
+    blocks holding any True entry, gather at most ``max_blocks`` of them, compact inside."""
+    size = mask.shape[0]
+    nb = -(-size // block)
+    padded = jnp.zeros((nb * block,), bool).at[:size].set(mask)
+    blocks = padded.reshape(nb, block)
+    bidx = jnp.nonzero(jnp.any(blocks, axis=1), size=max_blocks, fill_value=nb)[0]
+    sub = blocks[jnp.minimum(bidx, nb - 1)] & (bidx < nb)[:, None]
+    loc = jnp.nonzero(sub.ravel(), size=chunk, fill_value=max_blocks * block)[0]
+    idx = bidx[jnp.minimum(loc // block, max_blocks - 1)] * block + loc % block
+    return jnp.where(loc < max_blocks * block, idx, size)
+
+
 def _yield_chunks(p, s: EPMState, yields, prob, chunk, max_chunks):
     """Apply every yield in the boolean mask: reset l to 0, draw a new clock, and kick one
     random element on each of n-1, n, n+1 by w*l*(-1, +2, -1)."""
@@ -149,7 +165,7 @@ def _yield_chunks(p, s: EPMState, yields, prob, chunk, max_chunks):
     def body(c):
         st, remaining, key, i = c
         key, k_c, k_t = jax.random.split(key, 3)
-        idx = jnp.nonzero(remaining.ravel(), size=chunk, fill_value=size)[0]
+        idx = _compact(remaining.ravel(), chunk)
         yes = idx < size
         row = jnp.minimum(idx // m, n - 1)
         flat = st.l_rel.ravel()
