@@ -150,13 +150,15 @@ def _compact(mask, chunk, block=256, max_blocks=256):
     return jnp.where(loc < max_blocks * block, idx, size)
 
 
-def _yield_chunks(p, s: EPMState, yields, prob, chunk, max_chunks):
-    """Apply every yield in the boolean mask: reset l to 0, draw a new clock, and kick one
-    random element on each of n-1, n, n+1 by w*l*(-1, +2, -1)."""
+def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks, after=None):
+    """Apply every yield in the boolean mask: the element restarts from l = 0 (it sits at
+    ``after`` at the end of the step, 0 unless given), draws a new clock, and kicks one
+    random element on each of n-1, n, n+1 by w*l*(-1, +2, -1), l the yield size."""
     n, m = s.l_rel.shape
     size = n * m
     offsets = jnp.array([-1, 0, 1])
     weights = jnp.array([-1.0, 2.0, -1.0])
+    after = jnp.zeros((), jnp.float32) if after is None else after
 
     def cond(c):
         _, remaining, _, i = c
@@ -167,18 +169,19 @@ def _yield_chunks(p, s: EPMState, yields, prob, chunk, max_chunks):
         key, k_c, k_t = jax.random.split(key, 3)
         idx = _compact(remaining.ravel(), chunk)
         yes = idx < size
-        row = jnp.minimum(idx // m, n - 1)
+        safe = jnp.minimum(idx, size - 1)
+        row = safe // m
         flat = st.l_rel.ravel()
-        l_abs = flat[jnp.minimum(idx, size - 1)].astype(jnp.float64) + st.gamma[row]
-        l_abs = jnp.where(yes, l_abs, 0.0)
-        # reset: l = 0  <=>  l_rel = -Gamma_n; a fresh clock
-        flat = flat.at[idx].set((-st.gamma[row]).astype(jnp.float32), mode="drop")
-        clock = st.clock.ravel().at[idx].set(_geometric(k_c, (chunk,), prob), mode="drop")
-        dsum = jnp.zeros((n,)).at[row].add(-l_abs)
+        post = jnp.broadcast_to(after, (n, m)).ravel()[safe].astype(jnp.float64)
+        l_end = flat[safe].astype(jnp.float64) + st.gamma[row]
+        l_y = jnp.where(yes, l_end - post, 0.0)  # strain released by the yield
+        flat = flat.at[idx].set((post - st.gamma[row]).astype(jnp.float32), mode="drop")
+        clock = st.clock.ravel().at[idx].set(new_clock(k_c, (chunk,)), mode="drop")
+        dsum = jnp.zeros((n,)).at[row].add(-l_y)
         # coupling kicks, one random element on each of n-1, n, n+1
         rows = (row[:, None] + offsets[None, :]) % n
         cols = jax.random.randint(k_t, (chunk, 3), 0, m)
-        kick = (p.w * l_abs[:, None] * weights[None, :]).astype(jnp.float32)
+        kick = (p.w * l_y[:, None] * weights[None, :]).astype(jnp.float32)
         tgt = jnp.where(yes[:, None], rows * m + cols, size)
         flat = flat.at[tgt.ravel()].add(kick.ravel(), mode="drop")
         dsum = dsum.at[rows.ravel()].add(kick.astype(jnp.float64).ravel())
@@ -201,16 +204,56 @@ def paper_step(p: EPMParams, s: EPMState, dt, homogeneous=False, chunk=512, max_
     above = jnp.abs(l_abs) > p.lc.astype(jnp.float32)
     clock = s.clock - above.astype(jnp.int32)
     s = EPMState(s.l_rel, clock, gamma, s.lsum, s.key)
-    return _yield_chunks(p, s, above & (clock <= 0), dt / p.tau0, chunk, max_chunks)
+    new_clock = lambda k, shape: _geometric(k, shape, dt / p.tau0)
+    return _yield_chunks(p, s, above & (clock <= 0), new_clock, chunk, max_chunks)
+
+
+def _exp_clock(key, shape):
+    return jax.random.exponential(key, shape, dtype=jnp.float32)
+
+
+def fast_step(p: EPMParams, s: EPMState, h, homogeneous=False, chunk=512, max_chunks=4096):
+    """One step of our scheme, the continuous-time model: each element carries an Exp(1)
+    clock of above-threshold time (units tau0); within the step l moves linearly, the time
+    it spends above threshold is computed exactly and spent from the clock, and a yield
+    happens at the exact instant the clock runs out (the element then restarts from 0 for
+    the rest of the step).  Force balance is implicit over the step (stable for h >> eta).
+    The caller keeps gdot_n h small against l_c, so an element crosses at most once."""
+    sig = _sigma(p, s)
+    if homogeneous:
+        gd = jnp.full_like(sig, p.gdot)
+    else:
+        gd = p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
+    lc = p.lc.astype(jnp.float32)
+    dl = (gd * h).astype(jnp.float32)[:, None]
+    a = s.l_rel + s.gamma[:, None].astype(jnp.float32)
+    b = a + dl
+    adl = jnp.maximum(jnp.abs(dl), 1e-30)
+    up = jnp.clip((jnp.maximum(a, b) - lc) / adl, 0.0, 1.0)
+    lo = jnp.clip((-lc - jnp.minimum(a, b)) / adl, 0.0, 1.0)
+    t_above = h * (up + lo)
+    clock = s.clock - (t_above / p.tau0).astype(jnp.float32)
+    yields = clock <= 0.0
+    # instant of the yield: entry time into |l| > l_c plus the clock that was left
+    s0 = jnp.where(jnp.abs(a) > lc, 0.0, jnp.clip((lc - jnp.abs(a)) / adl, 0.0, 1.0))
+    t_y = jnp.minimum(s0 * h + s.clock * p.tau0, h)
+    after = jnp.where(yields, (dl / h) * (h - t_y), 0.0).astype(jnp.float32)
+    s = EPMState(s.l_rel, clock, s.gamma + gd * h, s.lsum, s.key)
+    return _yield_chunks(p, s, yields, _exp_clock, chunk, max_chunks, after=after)
 
 
 def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, method="paper",
-              homogeneous=False, dt=0.05, chunk=512):
+              homogeneous=False, dt=0.05, chunk=512, h_max=0.5, dl_max=0.01):
     """One ensemble run; curves saved at the strains in ``strain`` (uniform grid from 0).
+
+    method="paper": fixed Dt = ``dt``.  method="fast": steps of h = min(h_max, dl_max /
+    max_n |gdot_n|) [tau0], i.e. at most ``dl_max`` strain on any streamline per step.
     Not jitted itself: wrap in jax.jit / jax.vmap (``run_epm`` does)."""
     strain = jnp.asarray(strain, jnp.float64)
+    if method == "fast":
+        return _solve_fast(p, key, strain, streamlines, elements, homogeneous, chunk, h_max, dl_max)
     if method != "paper":
-        raise ValueError(f"method must be 'paper' for the ensemble in this version (got {method!r})")
+        raise ValueError(f"method must be one of paper, fast (got {method!r})")
     dt_save = (strain[1] - strain[0]) / p.gdot
     n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
     h = dt_save / n_inner
@@ -232,6 +275,35 @@ def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, met
     st0, b0 = _readout(p, s0, homogeneous)
     return EPMRun(strain, jnp.concatenate([st0[None], stress]),
                   jnp.concatenate([b0[None], banding]), n_inner * (strain.shape[0] - 1), ok)
+
+
+def _solve_fast(p, key, strain, n, m, homogeneous, chunk, h_max, dl_max):
+    dt_save = (strain[1] - strain[0]) / p.gdot
+    s0 = epm_init(p, key, n, m, 0.05)
+    k_clock, k_run = jax.random.split(s0.key)
+    s0 = EPMState(s0.l_rel, _exp_clock(k_clock, (n, m)), s0.gamma, s0.lsum, k_run)
+
+    def step(c):
+        st, t, ok, count, t_end = c
+        sig = _sigma(p, st)
+        gmax = jnp.max(jnp.abs(p.gdot + (jnp.mean(sig) - sig) / p.eta))
+        h = jnp.minimum(jnp.minimum(h_max * p.tau0, dl_max / gmax), t_end - t)
+        st, ok_i = fast_step(p, st, h, homogeneous, chunk)
+        return st, t + h, ok & ok_i, count + 1, t_end
+
+    def save(c, k):
+        st, t, ok, count = c
+        t_end = (k + 1) * dt_save
+        st, t, ok, count, _ = jax.lax.while_loop(
+            lambda c: c[1] < c[4] * (1 - 1e-12), step, (st, t, ok, count, t_end))
+        st = EPMState(st.l_rel, st.clock, st.gamma, jnp.sum(st.l_rel, axis=1, dtype=jnp.float64), st.key)
+        return (st, t, ok, count), _readout(p, st, homogeneous)
+
+    init = (s0, jnp.zeros(()), jnp.array(True), jnp.array(0))
+    (_, _, ok, count), (stress, banding) = jax.lax.scan(save, init, jnp.arange(strain.shape[0] - 1))
+    st0, b0 = _readout(p, s0, homogeneous)
+    return EPMRun(strain, jnp.concatenate([st0[None], stress]),
+                  jnp.concatenate([b0[None], banding]), count, ok)
 
 
 # --------------------------------------------------------------------------- high level
@@ -277,12 +349,16 @@ def default_epm_strain_max(p: EPMParams):
 
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
             eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512):
+            chunk=512, h_max=0.5, dl_max=0.0025):
     """Run the EPM at one (gdot, ltilde).
 
     homogeneous=True uses the deterministic master equation unless method="ensemble"
-    (then the ensemble with gdot_n = gdot).  Banded runs: method "paper" (the default in
-    this version).  Curves are saved every ``dstrain`` (default 0.005)."""
+    (then the paper-scheme ensemble with gdot_n = gdot).  Banded runs: method "paper"
+    (default) or "fast" (EXPERIMENTAL: the continuous-time model with exact yield clocks
+    and implicit force balance, steps of at most ``dl_max`` strain and ``h_max`` tau0; its
+    homogeneous limit matches the master equation, but banded runs are not yet
+    validated against the paper's scheme, see README).  Curves are saved every
+    ``dstrain`` (default 0.005)."""
     from .fluidity import _compiled, _require_x64  # shared compile cache and x64 check
 
     _require_x64()
@@ -291,10 +367,8 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     n = V.integer("streamlines", streamlines, lo=1, hi=10_000)
     m = V.integer("elements", elements, lo=1, hi=10_000_000)
-    allowed = ("ensemble", "paper") if homogeneous else ("paper", "fast")
+    allowed = ("ensemble", "paper", "fast") if homogeneous else ("paper", "fast")
     method = ("master" if homogeneous else "paper") if method is None else V.choice("method", method, allowed)
-    if method == "fast":
-        raise ValueError("method 'fast' for the EPM ensemble is not implemented yet; use 'paper'")
     if strain_max is None:
         strain_max = default_epm_strain_max(p)
     strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
@@ -313,14 +387,18 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         nsave = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
         strain = jnp.asarray(np.linspace(0.0, nsave * dstrain, nsave + 1))
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method="paper",
-                                        homogeneous=homogeneous, chunk=chunk)
+        core = "fast" if method == "fast" else "paper"
+        h_max = V.number("h_max", h_max, lo=0, lo_open=True)
+        dl_max = V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1)
+        one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
+                                        homogeneous=homogeneous, chunk=chunk, h_max=h_max,
+                                        dl_max=dl_max)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = _compiled("epm-paper", (n, m, homogeneous, chunk), fn, p, keys, strain)
+        exe, comp = _compiled("epm-" + core, (n, m, homogeneous, chunk, h_max, dl_max), fn, p,
+                              keys, strain)
         run = exe(p, keys, strain)
         stress, banding, n_steps, ok = run.stress, run.banding, run.n_steps, run.ok
-        cfg = dict(homogeneous=homogeneous, method="paper" if not homogeneous else "ensemble",
-                   streamlines=n, elements=m)
+        cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
     jax.block_until_ready(stress)
     wall = time.perf_counter() - t0
     return EPMResult(p, jnp.asarray(strain), stress, banding, n_steps, ok, wall_s=wall,

@@ -70,18 +70,19 @@ def test_force_balance_to_round_off():
 STRAIN = 3.0
 
 
-def test_homogeneous_ensemble_equals_master_equation():
+@pytest.mark.parametrize("method", ["ensemble", "fast"])
+def test_homogeneous_ensemble_equals_master_equation(method):
     """No coupling (w = 0): the homogeneous ensemble's mean Sigma equals the master
     equation within 4 standard errors of the seed mean (plus the O(Dt) difference of
-    discrete-time yielding, ~1e-3 here)."""
+    the paper's discrete-time yielding, ~1e-3 here; the fast method is continuous-time)."""
     gdot, lt, k = 1e-2, 0.2, 6
-    res = epm.run_epm(gdot, lt, homogeneous=True, method="ensemble", w=0.0, streamlines=8,
+    res = epm.run_epm(gdot, lt, homogeneous=True, method=method, w=0.0, streamlines=8,
                       elements=4000, seeds=k, strain_max=STRAIN, dstrain=0.02)
     g_me, s_me = master_equation_curve(gdot, lt, 3.2, n_per_lc=400)
     me = np.interp(np.asarray(res.strain), np.asarray(g_me), np.asarray(s_me))
     mean = np.asarray(res.stress).mean(0)
     se = np.asarray(res.stress).std(0, ddof=1) / np.sqrt(k)
-    bad = np.abs(mean - me) > 4 * se + 2e-3
+    bad = np.abs(mean - me) > 4 * se + (2e-3 if method == "ensemble" else 2e-4)
     assert not bad.any(), (np.asarray(res.strain)[bad], (mean - me)[bad], se[bad])
 
 
@@ -106,13 +107,16 @@ def test_no_recompilation_for_new_parameter_values():
     assert not np.allclose(np.asarray(a.stress), np.asarray(b.stress))
 
 
-@pytest.mark.parametrize("gdot,lt,n,m", [
-    (1e-2, 0.02, 4, 500),   # near-delta start: one huge avalanche
-    (1e-2, 0.1, 1, 500),    # a single streamline: force balance is trivial
-    (1e-2, 0.1, 4, 100),    # few elements
+@pytest.mark.parametrize("gdot,lt,n,m,method", [
+    (1e-2, 0.02, 4, 500, "paper"),   # near-delta start: one huge avalanche
+    (1e-2, 0.02, 4, 500, "fast"),
+    (1e-2, 0.1, 1, 500, "paper"),    # a single streamline: force balance is trivial
+    (1e-2, 0.1, 4, 100, "paper"),    # few elements
+    (1e-2, 0.1, 4, 100, "fast"),
 ])
-def test_hard_cases_run_clean(gdot, lt, n, m):
-    res = epm.run_epm(gdot, lt, streamlines=n, elements=m, seeds=2, strain_max=STRAIN)
+def test_hard_cases_run_clean(gdot, lt, n, m, method):
+    res = epm.run_epm(gdot, lt, streamlines=n, elements=m, seeds=2, strain_max=STRAIN,
+                      method=method)
     s = res.summary()
     assert s["ok"] and np.all(np.isfinite(np.asarray(res.stress)))
     # elastic start: Sigma rises by exactly the strain before any element can yield
@@ -134,6 +138,7 @@ def test_hard_cases_run_clean(gdot, lt, n, m):
     ["--gdot", "1e-3", "--ltilde", "inf"], ["--gdot", "1e-3", "--ltilde", "0.1", "--w", "-1"],
     ["--gdot", "1e-3", "--ltilde", "0.1", "--method", "rk4"],
     ["--gdot", "1e-3", "--ltilde", "0.1", "--bogus"],
+    ["--gdot", "1e-3", "--ltilde", "0.1", "--method", "ensemble"],  # ensemble needs --homogeneous
 ])
 def test_epm_bad_input_one_line_exit_2(capsys, args):
     assert main(["run", "epm", *args]) == 2
