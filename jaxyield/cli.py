@@ -2,7 +2,7 @@
 
     jaxyield run fluidity --gdot G --tw T [--homogeneous] [--eta E] [--l0 L] [--delta D]
         [--grid N] [--seeds K] [--seed S] [--strain-max X] [--method fast|paper]
-        [--rtol R] [--max-steps M] [--json] [--out FILE]
+        [--rtol R] [--scheme kvaerno5|euler] [--max-steps M] [--json] [--out FILE]
     jaxyield run epm --gdot G --ltilde L [--homogeneous] [--streamlines N] [--elements M]
         [--w W] [--eta E] [--seeds K] [--seed S] [--strain-max X]
         [--method fast|paper|ensemble] [--json] [--out FILE]
@@ -46,6 +46,7 @@ def _parser():
     fl.add_argument("--strain-max", default=None, help="strain window (default 1.5 x peak strain + 10)")
     fl.add_argument("--method", default="fast", help="fast (ours) or paper (explicit Euler, Dt=0.01)")
     fl.add_argument("--rtol", default=None, help="step tolerance of the fast / homogeneous solver")
+    fl.add_argument("--scheme", default="kvaerno5", help="fast method's integrator: kvaerno5 (default) or euler")
     fl.add_argument("--max-steps", default=None, help="cap on adaptive solver steps (default 200000)")
     fl.add_argument("--json", action="store_true", help="print one JSON object")
     fl.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
@@ -93,7 +94,7 @@ def _run_fluidity(a):
     from . import run_fluidity
 
     kw = dict(homogeneous=a.homogeneous, eta=a.eta, l0=a.l0, delta=a.delta, seeds=a.seeds,
-              seed=a.seed, method=a.method)
+              seed=a.seed, method=a.method, scheme=a.scheme)
     for name in ("grid", "strain_max", "rtol", "max_steps"):
         v = getattr(a, name)
         if v is not None:

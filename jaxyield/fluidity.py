@@ -268,11 +268,16 @@ def _fast_mode_path(p, key, ts):
     return jnp.concatenate([z0[None], zs])
 
 
-def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps):
+_SCHEMES = {"euler": (dfx.ImplicitEuler, 1.5), "kvaerno5": (dfx.Kvaerno5, 5.0)}
+
+
+def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps, scheme="kvaerno5"):
     """Two-scale scheme.  The force-balance mode of the sigma noise relaxes at G/eta,
     thousands of times faster than anything else; it is eliminated adiabatically
     (its exact OU statistics enter tau's rejuvenation and B), and the slow (s, log tau)
-    SDE is integrated by drift-implicit Euler-Maruyama with adaptive steps."""
+    SDE is integrated with adaptive steps by an L-stable implicit method: Kvaerno5 (ESDIRK,
+    5th order in the drift; the additive noise enters each stage linearly), or
+    drift-implicit Euler-Maruyama with scheme="euler"."""
     ts = strain / p.gdot
     phi = jnp.cos(jnp.pi * _cells(n))
     k_slow, k_fast = jax.random.split(key)
@@ -281,9 +286,10 @@ def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps):
     bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=k_slow)
     terms = dfx.MultiTerm(dfx.ODETerm(_slow_vf), dfx.ControlTerm(_slow_diffusion, bm))
     # Additive noise: Ito and Stratonovich coincide, so diffrax's warning does not apply.
-    warnings.filterwarnings("ignore", message=".*ImplicitEuler. is not marked as converging")
+    warnings.filterwarnings("ignore", message=".*(ImplicitEuler|Kvaerno5). is not marked as converging")
     root = dfx.with_stepsize_controller_tols(optx.Chord)(linear_solver=StructuredSolver())
-    ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=1.5)
+    solver_cls, order = _SCHEMES[scheme]
+    ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=order)
     dt_save = ts[1] - ts[0]
 
     def save(t, y, args):
@@ -294,7 +300,7 @@ def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps):
         return jnp.mean(s) + q.eta * q.gdot, (jnp.max(gd) - jnp.min(gd)) / q.gdot
 
     sol = dfx.diffeqsolve(
-        terms, dfx.ImplicitEuler(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
+        terms, solver_cls(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
         _initial_state(p, n, log_tau=True), args=(p, phi), saveat=dfx.SaveAt(ts=ts, fn=save),
         stepsize_controller=ctrl, max_steps=max_steps, throw=False,
     )
@@ -344,20 +350,21 @@ def _require_x64():
 
 
 def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-5,
-                 dstrain_max=0.1, max_steps=200_000, dt=0.01):
+                 dstrain_max=0.25, max_steps=200_000, dt=0.01, scheme="kvaerno5"):
     """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
 
     method="fast": the fast force-balance mode eliminated adiabatically (exact OU
-    statistics), drift-implicit Euler-Maruyama on (sigma, log tau), adaptive steps (PID
-    control at tolerance ``rtol``, at most ``dstrain_max`` strain a step), an O(N)
-    structured linear solver for the Newton (chord) iterations.
+    statistics), the slow (sigma, log tau) SDE by ``scheme`` ("kvaerno5" or "euler")
+    with adaptive steps (PID control at tolerance ``rtol``, at most ``dstrain_max``
+    strain a step), an O(N) structured linear solver for the Newton (chord) iterations.
     method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
     Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
     """
     _require_x64()
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
-        return _solve_fast(p, key, strain, grid, rtol, dstrain_max, max_steps)
+        V.choice("scheme", scheme, tuple(_SCHEMES))
+        return _solve_fast(p, key, strain, grid, rtol, dstrain_max, max_steps, scheme)
     if method == "paper":
         return _solve_paper(p, key, strain, grid, dt)
     raise ValueError(f"method must be one of fast, paper (got {method!r})")
@@ -423,7 +430,7 @@ def _compiled(kind, static, fn, *args):
 
 def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, grid=None,
                  seeds=1, seed=0, strain_max=None, method="fast", rtol=None, dstrain=0.01,
-                 max_steps=200_000):
+                 max_steps=200_000, scheme="kvaerno5"):
     """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations.
 
     homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
@@ -456,12 +463,15 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         grid = (300 if method == "fast" else 3000) if grid is None else grid
         grid = V.integer("grid", grid, lo=2, hi=100_000)
         rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
-        cfg = dict(homogeneous=False, method=method, grid=grid, rtol=rtol if method == "fast" else None)
+        V.choice("scheme", scheme, tuple(_SCHEMES))
+        fast = method == "fast"
+        cfg = dict(homogeneous=False, method=method, grid=grid, rtol=rtol if fast else None,
+                   scheme=scheme if fast else None)
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol,
-                                           max_steps=max_steps)
+                                           max_steps=max_steps, scheme=scheme)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = _compiled("fl-band", (grid, method, rtol, max_steps), fn, p, keys, jnp.asarray(strain))
+        exe, comp = _compiled("fl-band", (grid, method, rtol, max_steps, scheme), fn, p, keys, jnp.asarray(strain))
         run = exe(p, keys, jnp.asarray(strain))
     jax.block_until_ready(run)
     wall = time.perf_counter() - t0

@@ -54,7 +54,7 @@ def test_noise_off_stays_homogeneous_and_equals_homogeneous_variant(method):
     # amplifies (B = 1 corresponds to a stress difference of eta*gdot = 5e-4).
     assert np.max(np.asarray(res.banding)) < 1e-5
     rel = np.max(np.abs(np.asarray(res.stress[0]) - exact)) / np.max(exact)
-    assert rel < (2e-3 if method == "fast" else 5e-4), rel
+    assert rel < (1e-5 if method == "fast" else 5e-4), rel
 
 
 def test_paper_scheme_first_order_in_time():
@@ -70,7 +70,7 @@ def test_paper_scheme_first_order_in_time():
     assert np.all(np.abs(orders - 1.0) < 0.15), orders
 
 
-def test_fast_scheme_first_order_in_steps():
+def test_euler_scheme_first_order_in_steps():
     """Drift-implicit Euler: error ~ 1 / (number of steps) as the tolerance tightens."""
     p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
     strain = jy.strain_grid(30.0, 0.05)
@@ -78,11 +78,26 @@ def test_fast_scheme_first_order_in_steps():
     key = jax.random.PRNGKey(0)
     errs, steps = [], []
     for rtol in (1e-4, 1e-5, 1e-6):
-        run = jax.jit(lambda q: jy.solve_banded(q, key, strain, grid=4, rtol=rtol))(p)
+        run = jax.jit(lambda q: jy.solve_banded(q, key, strain, grid=4, rtol=rtol, scheme="euler"))(p)
         errs.append(np.max(np.abs(np.asarray(run.stress) - exact)))
         steps.append(int(run.n_steps))
     order = -np.polyfit(np.log(steps), np.log(errs), 1)[0]
     assert 0.75 < order < 1.5, (order, errs, steps)
+
+
+def test_kvaerno5_scheme_error_follows_tolerance():
+    """The default fast scheme (5th-order ESDIRK): error against the closed form falls
+    with the tolerance and stays below ~10 rtol x peak."""
+    p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
+    strain = jy.strain_grid(30.0, 0.05)
+    exact = np.asarray(jy.homogeneous_exact(p, jnp.asarray(strain)))
+    key = jax.random.PRNGKey(0)
+    errs = []
+    for rtol in (1e-3, 1e-4, 1e-6):
+        run = jax.jit(lambda q: jy.solve_banded(q, key, strain, grid=4, rtol=rtol))(p)
+        errs.append(np.max(np.abs(np.asarray(run.stress) - exact)) / exact.max())
+        assert errs[-1] < 10 * rtol, (rtol, errs[-1])
+    assert errs[2] < errs[0]
 
 
 def test_grid_convergence_second_order():
