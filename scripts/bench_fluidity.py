@@ -12,7 +12,7 @@ Useful options: --seeds N (default 10), --repeats N (default 3), --fair-grid N (
 
 It prints one markdown table (also written to --out) with three sections:
 
-1. homogeneous: the adaptive Tsit5 solve at rtol 1e-4 ... 1e-10, timed and compared with
+1. homogeneous: the adaptive Kvaerno5 solve at rtol 1e-4 ... 1e-10, timed and compared with
    the closed form ``homogeneous_exact`` (max relative error of Sigma(gamma)).
 2. banded: for each (gdot, tw) the paper's scheme (explicit Euler, Dt = 0.01) on its
    published grid of 3000 cells, on the fair grid (the reference for every comparison)
@@ -125,6 +125,8 @@ def fill_stats(row, st, ref):
     if ref is not None:
         row.update(compare(st, ref))
         row["speedup"] = ref["per_seed_s"] / row["per_seed_s"]
+        rel = abs(st["S_mean"] - ref["S_mean"]) / abs(ref["S_mean"])
+        row["note"] = (row["note"] + "; " if row["note"] else "") + f"|ΔS_max|/S_max {rel:.1e}"
     if st["n_ok"] < st["n_seeds"]:
         row["note"] = (row["note"] + "; " if row["note"] else "") + \
             f"solver failed on {st['n_seeds'] - st['n_ok']}/{st['n_seeds']} seeds"
@@ -143,7 +145,7 @@ def bench_homogeneous(args):
                 gdot, tw, homogeneous=True, rtol=rtol, strain_max=strain_max), args.repeats)
             exact = np.asarray(jy.homogeneous_exact(p, res.strain))
             err = np.max(np.abs(np.asarray(res.stress[0]) - exact) / np.abs(exact))
-            row = make_row("homogeneous", gdot, tw, "homogeneous (Tsit5)", 1, rtol, 1, wall)
+            row = make_row("homogeneous", gdot, tw, "homogeneous (Kvaerno5)", 1, rtol, 1, wall)
             row.update(curve_err=float(err), n_steps=int(res.n_steps[0]))
             if not bool(res.ok[0]):
                 row["note"] = f"solver failed ({row['n_steps']} steps)"
@@ -156,8 +158,9 @@ def bench_banded_case(gdot, tw, args):
     p = jy.fluidity_params(gdot, tw)
     strain_max = jy.default_strain_max(p)   # one strain grid for every method
     seeds = args.seeds
-    run = lambda method, grid, rtol=None, k=seeds: (lambda: jy.run_fluidity(
-        gdot, tw, grid=grid, seeds=k, method=method, rtol=rtol, strain_max=strain_max))
+    run = lambda method, grid, rtol=None, k=seeds, scheme="kvaerno5": (lambda: jy.run_fluidity(
+        gdot, tw, grid=grid, seeds=k, method=method, rtol=rtol, strain_max=strain_max,
+        scheme=scheme))
 
     # Reference first: the paper scheme on the fair grid.
     log(f"banded gdot={gdot:g} tw={tw:g}: paper grid {args.fair_grid} (reference), {seeds} seeds")
@@ -190,6 +193,11 @@ def bench_banded_case(gdot, tw, args):
         row = make_row("banded", gdot, tw, "fast (ours)", args.grid, rtol, seeds, wall)
         fill_stats(row, seed_stats(res), ref)
         rows.append(row)
+    log(f"banded gdot={gdot:g} tw={tw:g}: fast (euler scheme) grid {args.grid} rtol=1e-5")
+    res, wall = timed_warm(run("fast", args.grid, 1e-5, scheme="euler"), args.repeats)
+    row = make_row("banded", gdot, tw, "fast (ours, euler)", args.grid, 1e-5, seeds, wall)
+    fill_stats(row, seed_stats(res), ref)
+    rows.append(row)
     return rows
 
 
