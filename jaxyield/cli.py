@@ -25,7 +25,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _UsageError(Exception):
-    pass
+    """A command-line usage error (reported in one line, exit status 2)."""
 
 
 def _parser():

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -38,6 +39,7 @@ import numpy as np
 from . import _validate as V
 from . import observables as obs
 from ._epm_master import master_equation_curve
+from ._runtime import RunResult, compiled, require_x64
 
 
 def _f64(x):
@@ -308,38 +310,15 @@ def _solve_fast(p, key, strain, n, m, homogeneous, chunk, h_max, dl_max):
 
 # --------------------------------------------------------------------------- high level
 
-class EPMResult(eqx.Module):
-    """What :func:`run_epm` returns: curves over K seeds (K = 1 for the master equation)."""
+class EPMResult(RunResult):
+    """What :func:`run_epm` returns (see :class:`RunResult`); K = 1 for the master
+    equation.  The steady state is the mean over the last 30% of the window, which spans
+    several periods of the homogeneous curve's persistent oscillation (period ~ l_c in
+    strain), so the oscillation averages out."""
 
-    params: EPMParams
-    strain: jax.Array
-    stress: jax.Array
-    banding: jax.Array
-    n_steps: jax.Array
-    ok: jax.Array
-    wall_s: float = eqx.field(static=True)
-    compile_s: float = eqx.field(static=True)
-    config: dict = eqx.field(static=True)
-
-    def observables(self, tail=0.3):
-        """Per-seed observables.  The steady state is the mean over the last 30% of the
-        window, which spans several periods of the homogeneous curve's persistent
-        oscillation (period ~ l_c in strain), so the oscillation averages out."""
-        return obs.summarize(self.strain, self.stress, self.banding, tail)
-
-    def summary(self):
-        o = {k: np.asarray(v) for k, v in self.observables().items()}
-        k = int(self.stress.shape[0])
-        out = dict(model="epm", gdot=float(self.params.gdot), ltilde=float(self.params.ltilde),
-                   eta=float(self.params.eta), w=float(self.params.w), **self.config)
-        for name, v in o.items():
-            out[name] = float(np.mean(v))
-        if k > 1:
-            out["S_max_std"] = float(np.std(o["S_max"], ddof=1))
-            out["B_max_std"] = float(np.std(o["B_max"], ddof=1))
-        out.update(n_seeds=k, n_steps=int(np.max(self.n_steps)), ok=bool(np.all(self.ok)),
-                   wall_s=self.wall_s, compile_s=self.compile_s)
-        return out
+    model: ClassVar[str] = "epm"
+    reported: ClassVar[tuple] = ("gdot", "ltilde", "eta", "w")
+    tail: ClassVar[float] = 0.3
 
 
 def default_epm_strain_max(p: EPMParams):
@@ -359,9 +338,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     homogeneous limit matches the master equation, but banded runs are not yet
     validated against the paper's scheme, see README).  Curves are saved every
     ``dstrain`` (default 0.005)."""
-    from .fluidity import _compiled, _require_x64  # shared compile cache and x64 check
-
-    _require_x64()
+    require_x64()
     p = epm_params(gdot, ltilde, eta=eta, w=w)
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
@@ -376,7 +353,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     if method == "master":
         n_per_lc = 1000
         fn = lambda q: master_equation_curve(q.gdot, q.ltilde, strain_max, eta=q.eta, n_per_lc=n_per_lc)
-        exe, comp = _compiled("epm-master", (strain_max, n_per_lc), fn, p)
+        exe, comp = compiled("epm-master", (strain_max, n_per_lc), fn, p)
         strain, stress = exe(p)
         stress = stress[None]
         banding = jnp.zeros_like(stress)
@@ -394,7 +371,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
                                         homogeneous=homogeneous, chunk=chunk, h_max=h_max,
                                         dl_max=dl_max)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = _compiled("epm-" + core, (n, m, homogeneous, chunk, h_max, dl_max), fn, p,
+        exe, comp = compiled("epm-" + core, (n, m, homogeneous, chunk, h_max, dl_max), fn, p,
                               keys, strain)
         run = exe(p, keys, strain)
         stress, banding, n_steps, ok = run.stress, run.banding, run.n_steps, run.ok

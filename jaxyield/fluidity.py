@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from typing import ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -37,6 +38,7 @@ import optimistix as optx
 
 from . import _validate as V
 from . import observables as obs
+from ._runtime import RunResult, compiled, require_x64
 from ._structured import StructuredSolver
 
 
@@ -343,12 +345,6 @@ def _solve_paper(p, key, strain, n, dt):
     return FluidityRun(strain, stress, banding, n_inner * (strain.shape[0] - 1), ok)
 
 
-def _require_x64():
-    if not jax.config.jax_enable_x64:
-        raise ValueError("dtype must be float64 for banded fluidity runs (tau spans 1..1e12 and "
-                         "float32 loses the ageing term); enable jax_enable_x64")
-
-
 def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-5,
                  dstrain_max=0.25, max_steps=200_000, dt=0.01, scheme="kvaerno5"):
     """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
@@ -360,7 +356,7 @@ def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rto
     method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
     Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
     """
-    _require_x64()
+    require_x64()
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
         V.choice("scheme", scheme, tuple(_SCHEMES))
@@ -372,60 +368,13 @@ def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rto
 
 # --------------------------------------------------------------------------- high level
 
-class FluidityResult(eqx.Module):
-    """What :func:`run_fluidity` returns: the run's curves over seeds plus bookkeeping.
+class FluidityResult(RunResult):
+    """What :func:`run_fluidity` returns (see :class:`RunResult`); K = 1 for homogeneous
+    runs; steady state: the mean over the last 10% of the window."""
 
-    params: the FluidityParams; strain (T,); stress, banding: (K, T) over K seeds
-    (K = 1 for homogeneous runs); n_steps (K,); ok (K,); wall_s: computation time
-    including compilation; compile_s: the compilation part; config: static settings.
-    """
-
-    params: FluidityParams
-    strain: jax.Array
-    stress: jax.Array
-    banding: jax.Array
-    n_steps: jax.Array
-    ok: jax.Array
-    wall_s: float = eqx.field(static=True)
-    compile_s: float = eqx.field(static=True)
-    config: dict = eqx.field(static=True)
-
-    def observables(self, tail=0.1):
-        """Per-seed scalar observables, each an array of shape (K,)."""
-        return obs.summarize(self.strain, self.stress, self.banding, tail)
-
-    def summary(self):
-        """JSON-ready dict: means over seeds (and std of S_max, B_max when K > 1)."""
-        o = {k: np.asarray(v) for k, v in self.observables().items()}
-        k = int(self.stress.shape[0])
-        out = dict(model="fluidity", gdot=float(self.params.gdot), tw=float(self.params.tw),
-                   eta=float(self.params.eta), l0=float(self.params.l0),
-                   delta=float(self.params.delta), **self.config)
-        for name, v in o.items():
-            out[name] = float(np.mean(v))
-        if k > 1:
-            out["S_max_std"] = float(np.std(o["S_max"], ddof=1))
-            out["B_max_std"] = float(np.std(o["B_max"], ddof=1))
-        out.update(n_seeds=k, n_steps=int(np.max(self.n_steps)), ok=bool(np.all(self.ok)),
-                   wall_s=self.wall_s, compile_s=self.compile_s)
-        return out
-
-
-_COMPILED: dict = {}
-
-
-def _compiled(kind, static, fn, *args):
-    """Compile ``fn`` once per static configuration and argument shapes; later calls
-    with new parameter values reuse it.  Returns (executable, seconds spent compiling)."""
-    shapes = tuple(jax.tree_util.tree_map(lambda a: (jnp.shape(a), jnp.result_type(a)),
-                                          jax.tree_util.tree_leaves(args)))
-    key = (kind, static, shapes)
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    t = time.perf_counter()
-    exe = jax.jit(fn).lower(*args).compile()
-    _COMPILED[key] = exe
-    return exe, time.perf_counter() - t
+    model: ClassVar[str] = "fluidity"
+    reported: ClassVar[tuple] = ("gdot", "tw", "eta", "l0", "delta")
+    tail: ClassVar[float] = 0.1
 
 
 def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, grid=None,
@@ -440,7 +389,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     tolerance (default 1e-5) or the homogeneous solve's (default 1e-10); max_steps caps
     the adaptive solvers' steps (a run that hits it comes back with ok=False).
     """
-    _require_x64()
+    require_x64()
     p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
     V.choice("method", method, ("fast", "paper"))
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
@@ -456,7 +405,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
         cfg = dict(homogeneous=True, method="adaptive-kvaerno5", grid=1, rtol=rtol)
         fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol, max_steps=max_steps)
-        exe, comp = _compiled("fl-hom", (rtol, max_steps), fn, p, jnp.asarray(strain))
+        exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, jnp.asarray(strain))
         run = exe(p, jnp.asarray(strain))
         run = jax.tree_util.tree_map(lambda a: a[None], run)
     else:
@@ -471,7 +420,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol,
                                            max_steps=max_steps, scheme=scheme)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = _compiled("fl-band", (grid, method, rtol, max_steps, scheme), fn, p, keys, jnp.asarray(strain))
+        exe, comp = compiled("fl-band", (grid, method, rtol, max_steps, scheme), fn, p, keys, jnp.asarray(strain))
         run = exe(p, keys, jnp.asarray(strain))
     jax.block_until_ready(run)
     wall = time.perf_counter() - t0
