@@ -321,6 +321,14 @@ class EPMResult(RunResult):
     tail: ClassVar[float] = 0.3
 
 
+def batch_size(seeds, per_run_bytes, budget_bytes):
+    """Largest equal batch (at most ``seeds``) whose memory fits the budget, balanced so
+    the batches are of equal size (one compiled function serves them all)."""
+    fit = max(1, int(budget_bytes // per_run_bytes))
+    n_batches = -(-seeds // fit)
+    return -(-seeds // n_batches)
+
+
 def default_epm_strain_max(p: EPMParams):
     """Window: past the first yield wave (l_c + 4 ltilde) and several oscillation periods."""
     return float(3.0 * float(p.lc) + 4.0 * float(p.ltilde) + 2.0)
@@ -328,7 +336,7 @@ def default_epm_strain_max(p: EPMParams):
 
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
             eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512, h_max=0.5, dl_max=0.0025):
+            chunk=512, h_max=0.5, dl_max=0.0025, memory_budget=4e9):
     """Run the EPM at one (gdot, ltilde).
 
     homogeneous=True uses the deterministic master equation unless method="ensemble"
@@ -337,7 +345,10 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     and implicit force balance, steps of at most ``dl_max`` strain and ``h_max`` tau0; its
     homogeneous limit matches the master equation, but banded runs are not yet
     validated against the paper's scheme, see README).  Curves are saved every
-    ``dstrain`` (default 0.005)."""
+    ``dstrain`` (default 0.005).  Seeds run as vmapped batches of at most
+    ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element state: the measured
+    temporaries of a vmapped step), one after another, so a batch larger than memory is
+    split rather than crashing."""
     require_x64()
     p = epm_params(gdot, ltilde, eta=eta, w=w)
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
@@ -371,10 +382,17 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
                                         homogeneous=homogeneous, chunk=chunk, h_max=h_max,
                                         dl_max=dl_max)
         fn = jax.vmap(one, in_axes=(None, 0, None))
+        per_run = 5 * 8 * n * m
+        budget = V.number("memory_budget", memory_budget, lo=per_run)
+        batch = batch_size(seeds, per_run, budget)
+        n_batches = -(-seeds // batch)
+        padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
         exe, comp = compiled("epm-" + core, (n, m, homogeneous, chunk, h_max, dl_max), fn, p,
-                              keys, strain)
-        run = exe(p, keys, strain)
-        stress, banding, n_steps, ok = run.stress, run.banding, run.n_steps, run.ok
+                             padded[:batch], strain)
+        runs = [exe(p, padded[i * batch:(i + 1) * batch], strain) for i in range(n_batches)]
+        cat = lambda f: jnp.concatenate([f(r) for r in runs])[:seeds]
+        stress, banding = cat(lambda r: r.stress), cat(lambda r: r.banding)
+        n_steps, ok = cat(lambda r: r.n_steps), cat(lambda r: r.ok)
         cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
     jax.block_until_ready(stress)
     wall = time.perf_counter() - t0

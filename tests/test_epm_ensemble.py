@@ -144,3 +144,17 @@ def test_epm_bad_input_one_line_exit_2(capsys, args):
     assert main(["run", "epm", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jaxyield: error: ") and err.count("\n") == 1
+
+
+def test_batch_larger_than_memory_budget_is_split():
+    """With a budget of two runs, 5 seeds run as 3 batches of 2 (one padded) and give the
+    same curves as one batch of 5."""
+    assert epm.batch_size(5, 1, 2) == 2 and epm.batch_size(5, 1, 100) == 5
+    assert epm.batch_size(7, 1, 3) == 3 and epm.batch_size(1, 10, 1) == 1
+    kw = dict(streamlines=4, elements=500, seeds=5, strain_max=STRAIN, seed=3)
+    whole = epm.run_epm(1e-2, 0.1, **kw)
+    split = epm.run_epm(1e-2, 0.1, memory_budget=2 * 5 * 8 * 4 * 500, **kw)
+    assert split.stress.shape == whole.stress.shape == (5, whole.strain.shape[0])
+    np.testing.assert_array_equal(np.asarray(split.stress), np.asarray(whole.stress))
+    with pytest.raises(ValueError, match="memory_budget"):
+        epm.run_epm(1e-2, 0.1, memory_budget=10.0, **kw)
