@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench figures clean
+.PHONY: venv demo test test-slow bench bench-epm figures clean
 
 venv: $(STAMP)
 
@@ -28,7 +28,10 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 bench: $(STAMP)
-	$(BIN)/python scripts/bench_fluidity.py
+	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3
+
+bench-epm: $(STAMP)
+	$(BIN)/python scripts/bench_epm.py --estimate-slow
 
 figures: $(STAMP)
 	$(BIN)/python scripts/fig2_fluidity.py --out out
