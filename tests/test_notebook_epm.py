@@ -1,0 +1,42 @@
+"""Execute notebooks/02_epm.ipynb at its small size and check that it runs and plots."""
+
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOK = NOTEBOOKS / "02_epm.ipynb"
+
+
+def _parameter_cells(nb):
+    return [c for c in nb.cells
+            if c.cell_type == "code" and "parameters" in c.get("metadata", {}).get("tags", [])]
+
+
+def test_notebook_is_committed_without_outputs():
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            assert not cell.outputs and cell.execution_count is None
+    params = _parameter_cells(nb)
+    assert len(params) == 1 and "SMALL" in params[0].source
+
+
+def test_notebook_runs_small():
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    (params,) = _parameter_cells(nb)
+    params.source += "\nSMALL = True  # injected by tests/test_notebook_epm.py\n"
+    client = nbclient.NotebookClient(
+        nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}},
+    )
+    client.execute()  # raises CellExecutionError if any cell fails
+
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    images = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert images, "the notebook produced no figure"
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    assert "SMALL=True" in text
