@@ -1,4 +1,4 @@
-"""Execute notebooks/01_fluidity.ipynb at its small size and check that it runs and plots."""
+"""Execute every notebook in notebooks/ at its small size and check that it runs and plots."""
 
 from pathlib import Path
 
@@ -8,7 +8,8 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NOTEBOOK = NOTEBOOKS / "01_fluidity.ipynb"
+ALL = sorted(NOTEBOOKS.glob("*.ipynb"))
+each = pytest.mark.parametrize("notebook", ALL, ids=[p.stem for p in ALL])
 
 
 def _parameter_cells(nb):
@@ -16,8 +17,13 @@ def _parameter_cells(nb):
             if c.cell_type == "code" and "parameters" in c.get("metadata", {}).get("tags", [])]
 
 
-def test_notebook_is_committed_without_outputs():
-    nb = nbformat.read(NOTEBOOK, as_version=4)
+def test_notebooks_exist():
+    assert {p.name for p in ALL} >= {"01_fluidity.ipynb", "02_epm.ipynb"}
+
+
+@each
+def test_notebook_is_committed_without_outputs(notebook):
+    nb = nbformat.read(notebook, as_version=4)
     for cell in nb.cells:
         if cell.cell_type == "code":
             assert not cell.outputs and cell.execution_count is None
@@ -25,8 +31,9 @@ def test_notebook_is_committed_without_outputs():
     assert len(params) == 1 and "SMALL" in params[0].source
 
 
-def test_notebook_runs_small():
-    nb = nbformat.read(NOTEBOOK, as_version=4)
+@each
+def test_notebook_runs_small(notebook):
+    nb = nbformat.read(notebook, as_version=4)
     (params,) = _parameter_cells(nb)
     params.source += "\nSMALL = True  # injected by tests/test_notebook.py\n"
     client = nbclient.NotebookClient(
