@@ -318,18 +318,12 @@ def _solve_paper(p, key, strain, n, dt):
     n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
     h = dt_save / n_inner
     phi = jnp.cos(jnp.pi * _cells(n))
-    kick = p.delta * p.gdot * jnp.sqrt(h) * phi
-    D = p.l0**2 / p.tau0
+    kick = jnp.stack([p.delta * p.gdot * jnp.sqrt(h) * phi, jnp.zeros_like(phi)])
 
     def step(i, carry):
         y, k = carry
-        sigma, tau = y[0], y[1]
-        gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
-        agd = jnp.abs(gd)
         r = jax.random.uniform(jax.random.fold_in(k, i), dtype=jnp.float64) - 0.5
-        sigma = sigma + h * (p.G * gd - sigma / tau) + r * kick
-        tau = tau + h * (1.0 - agd * tau / (1.0 + agd * p.tau0) + D * _laplacian_zero_flux(tau, n))
-        return jnp.stack([sigma, tau]), k
+        return y + h * _banded_vf(None, y, p) + r * kick, k
 
     def save(y, k):
         y, _ = jax.lax.fori_loop(0, n_inner, step, (y, k))
