@@ -103,7 +103,7 @@ def main(argv=None):
             rows.append(row)
     f = lambda x, d=3: "–" if x is None else f"{x:.{d}g}"
     lines = [f"# EPM benchmark: N={N}, M={m}, {k} seeds, Dt={DT} (paper)", "",
-             "| gdot | ltilde | method | setting | wall s | equiv. element-updates/s | steps | S_max | log10 B_max | |ΔS|/std | |ΔlogB|/std | Σ err |",
+             "| gdot | ltilde | method | setting | wall s | equiv. element-updates/s | steps | S_max | log10 B_max | \\|ΔS\\|/std | \\|ΔlogB\\|/std | Σ err |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['gdot']:g} | {r['ltilde']:g} | {r['method']} | {r['setting']} | {r['wall']:.3g} | "
