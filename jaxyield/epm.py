@@ -123,16 +123,20 @@ def _sigma(p, s: EPMState):
     return p.G * (s.lsum / m + s.gamma)
 
 
-def _gdot_profile(p, s: EPMState, homogeneous):
+def _gdot_profile(p, s: EPMState, homogeneous, h=0.0):
+    """Streamline shear rates from force balance.  h > 0: the rates of an implicit step
+    of length h, gdot + (mean(sigma) - sigma_n)/(eta + G h) (h = 0: explicit)."""
     sig = _sigma(p, s)
     if homogeneous:
         return jnp.full_like(sig, p.gdot)
-    return p.gdot + (jnp.mean(sig) - sig) / p.eta
+    return p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
 
 
-def _readout(p, s, homogeneous):
+def _readout(p, s, homogeneous, h=0.0):
+    """Sigma and B = var_n(gdot_n)/gdot^2, with the rates the scheme actually uses
+    (h: the implicit step of the fast method, 0 for the paper's explicit scheme)."""
     sig = _sigma(p, s)
-    gd = _gdot_profile(p, s, homogeneous)
+    gd = _gdot_profile(p, s, homogeneous, h)
     return jnp.mean(sig) + p.eta * p.gdot, obs.banding_variance(gd, p.gdot)
 
 
@@ -221,11 +225,7 @@ def fast_step(p: EPMParams, s: EPMState, h, homogeneous=False, chunk=512, max_ch
     happens at the exact instant the clock runs out (the element then restarts from 0 for
     the rest of the step).  Force balance is implicit over the step (stable for h >> eta).
     The caller keeps gdot_n h small against l_c, so an element crosses at most once."""
-    sig = _sigma(p, s)
-    if homogeneous:
-        gd = jnp.full_like(sig, p.gdot)
-    else:
-        gd = p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
+    gd = _gdot_profile(p, s, homogeneous, h)
     lc = p.lc.astype(jnp.float32)
     dl = (gd * h).astype(jnp.float32)[:, None]
     a = s.l_rel + s.gamma[:, None].astype(jnp.float32)
@@ -285,11 +285,13 @@ def _solve_fast(p, key, strain, n, m, homogeneous, chunk, h_max, dl_max):
     k_clock, k_run = jax.random.split(s0.key)
     s0 = EPMState(s0.l_rel, _exp_clock(k_clock, (n, m)), s0.gamma, s0.lsum, k_run)
 
+    def natural_step(st):
+        gmax = jnp.max(jnp.abs(_gdot_profile(p, st, False)))
+        return jnp.minimum(h_max * p.tau0, dl_max / gmax)
+
     def step(c):
         st, t, ok, count, t_end = c
-        sig = _sigma(p, st)
-        gmax = jnp.max(jnp.abs(p.gdot + (jnp.mean(sig) - sig) / p.eta))
-        h = jnp.minimum(jnp.minimum(h_max * p.tau0, dl_max / gmax), t_end - t)
+        h = jnp.minimum(natural_step(st), t_end - t)
         st, ok_i = fast_step(p, st, h, homogeneous, chunk)
         return st, t + h, ok & ok_i, count + 1, t_end
 
@@ -299,7 +301,9 @@ def _solve_fast(p, key, strain, n, m, homogeneous, chunk, h_max, dl_max):
         st, t, ok, count, _ = jax.lax.while_loop(
             lambda c: c[1] < c[4] * (1 - 1e-12), step, (st, t, ok, count, t_end))
         st = EPMState(st.l_rel, st.clock, st.gamma, jnp.sum(st.l_rel, axis=1, dtype=jnp.float64), st.key)
-        return (st, t, ok, count), _readout(p, st, homogeneous)
+        # B from the implicit rates of the step the scheme takes here: with stress/eta it
+        # would overstate the rate differences by (eta + G h)/eta (measured: 2x in B)
+        return (st, t, ok, count), _readout(p, st, homogeneous, natural_step(st))
 
     init = (s0, jnp.zeros(()), jnp.array(True), jnp.array(0))
     (_, _, ok, count), (stress, banding) = jax.lax.scan(save, init, jnp.arange(strain.shape[0] - 1))
