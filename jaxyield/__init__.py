@@ -1,9 +1,20 @@
 """jaxyield: ductile and brittle yielding of amorphous materials, on JAX.
 
 float64 is switched on at import: the fluidity model's tau spans 1 ... 1e12.
+
+XLA's CPU copy insertion is told to use region analysis (unless XLA_FLAGS already says
+otherwise): without it XLA copies whole element arrays on every iteration of the EPM fast
+method's inner loops (measured 10x slower at 1.6M elements).  The flag is read when JAX
+first starts its CPU backend, so import jaxyield before running anything in JAX.
 """
 
-import jax as _jax
+import os as _os
+
+_FLAG = "--xla_cpu_copy_insertion_use_region_analysis"
+if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + f" {_FLAG}=true").strip()
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 

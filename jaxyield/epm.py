@@ -27,6 +27,7 @@ The deterministic homogeneous limit (master equation) is in :mod:`jaxyield._epm_
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import ClassVar
@@ -37,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as V
+from . import _epm_fast
 from . import observables as obs
 from ._epm_master import master_equation_curve
 from ._runtime import RunResult, compiled, require_x64
@@ -214,46 +216,20 @@ def paper_step(p: EPMParams, s: EPMState, dt, homogeneous=False, chunk=512, max_
     return _yield_chunks(p, s, above & (clock <= 0), new_clock, chunk, max_chunks)
 
 
-def _exp_clock(key, shape):
-    return jax.random.exponential(key, shape, dtype=jnp.float32)
-
-
-def fast_step(p: EPMParams, s: EPMState, h, homogeneous=False, chunk=512, max_chunks=4096):
-    """One step of our scheme, the continuous-time model: each element carries an Exp(1)
-    clock of above-threshold time (units tau0); within the step l moves linearly, the time
-    it spends above threshold is computed exactly and spent from the clock, and a yield
-    happens at the exact instant the clock runs out (the element then restarts from 0 for
-    the rest of the step).  Force balance is implicit over the step (stable for h >> eta).
-    The caller keeps gdot_n h small against l_c, so an element crosses at most once."""
-    gd = _gdot_profile(p, s, homogeneous, h)
-    lc = p.lc.astype(jnp.float32)
-    dl = (gd * h).astype(jnp.float32)[:, None]
-    a = s.l_rel + s.gamma[:, None].astype(jnp.float32)
-    b = a + dl
-    adl = jnp.maximum(jnp.abs(dl), 1e-30)
-    up = jnp.clip((jnp.maximum(a, b) - lc) / adl, 0.0, 1.0)
-    lo = jnp.clip((-lc - jnp.minimum(a, b)) / adl, 0.0, 1.0)
-    t_above = h * (up + lo)
-    clock = s.clock - (t_above / p.tau0).astype(jnp.float32)
-    yields = clock <= 0.0
-    # instant of the yield: entry time into |l| > l_c plus the clock that was left
-    s0 = jnp.where(jnp.abs(a) > lc, 0.0, jnp.clip((lc - jnp.abs(a)) / adl, 0.0, 1.0))
-    t_y = jnp.minimum(s0 * h + s.clock * p.tau0, h)
-    after = jnp.where(yields, (dl / h) * (h - t_y), 0.0).astype(jnp.float32)
-    s = EPMState(s.l_rel, clock, s.gamma + gd * h, s.lsum, s.key)
-    return _yield_chunks(p, s, yields, _exp_clock, chunk, max_chunks, after=after)
-
-
 def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, method="paper",
-              homogeneous=False, dt=0.05, chunk=512, h_max=0.5, dl_max=0.01):
+              homogeneous=False, dt=0.05, chunk=512, **fast):
     """One ensemble run; curves saved at the strains in ``strain`` (uniform grid from 0).
 
-    method="paper": fixed Dt = ``dt``.  method="fast": steps of h = min(h_max, dl_max /
-    max_n |gdot_n|) [tau0], i.e. at most ``dl_max`` strain on any streamline per step.
-    Not jitted itself: wrap in jax.jit / jax.vmap (``run_epm`` does)."""
+    method="paper": fixed Dt = ``dt``.  method="fast": our continuous-time active-set
+    scheme (:mod:`jaxyield._epm_fast`); keyword options there (h_max [tau0], dl_max: most
+    strain of any streamline per step, lag_max, ...).  Not jitted itself: wrap in jax.jit /
+    jax.vmap (``run_epm`` does)."""
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
-        return _solve_fast(p, key, strain, streamlines, elements, homogeneous, chunk, h_max, dl_max)
+        cfg = tuple(sorted(fast.items()))
+        return _fast_solver(streamlines, elements, homogeneous, cfg)(p, key, strain)
+    if fast:
+        raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
     if method != "paper":
         raise ValueError(f"method must be one of paper, fast (got {method!r})")
     dt_save = (strain[1] - strain[0]) / p.gdot
@@ -274,42 +250,43 @@ def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, met
 
     (_, ok), (stress, banding) = jax.lax.scan(save, (s0, jnp.array(True)), None,
                                               length=strain.shape[0] - 1)
-    st0, b0 = _readout(p, s0, homogeneous)
+    st0, _ = _readout(p, s0, homogeneous)
+    # B at the start is not banding (the initial random stress differences relax within
+    # one step): the first saved value is repeated there
     return EPMRun(strain, jnp.concatenate([st0[None], stress]),
-                  jnp.concatenate([b0[None], banding]), n_inner * (strain.shape[0] - 1), ok)
+                  jnp.concatenate([banding[:1], banding]), n_inner * (strain.shape[0] - 1), ok)
 
 
-def _solve_fast(p, key, strain, n, m, homogeneous, chunk, h_max, dl_max):
-    dt_save = (strain[1] - strain[0]) / p.gdot
-    s0 = epm_init(p, key, n, m, 0.05)
-    k_clock, k_run = jax.random.split(s0.key)
-    s0 = EPMState(s0.l_rel, _exp_clock(k_clock, (n, m)), s0.gamma, s0.lsum, k_run)
+@functools.lru_cache(maxsize=None)
+def _fast_solver(n, m, homogeneous, cfg):
+    """The fast method for one run as a function of (params, key, strain), with a batching
+    rule: under jax.vmap the runs go one after another (lax.map) instead of in lockstep.
+    Lockstep would turn every data-dependent loop into masked selects over whole element
+    arrays (measured 30x slower); the active-set step's cost is per run anyway.  One level
+    of vmap: for a grid, vmap once over the flattened (gdot, ltilde, key) points."""
+    kw = dict(cfg)
 
-    def natural_step(st):
-        gmax = jnp.max(jnp.abs(_gdot_profile(p, st, False)))
-        return jnp.minimum(h_max * p.tau0, dl_max / gmax)
+    def run(args):
+        p, key, strain = args
+        stress, banding, count, _, ok = _epm_fast.solve(p, key, strain, n, m, homogeneous, **kw)
+        return EPMRun(strain, stress, banding, count, ok)
 
-    def step(c):
-        st, t, ok, count, t_end = c
-        h = jnp.minimum(natural_step(st), t_end - t)
-        st, ok_i = fast_step(p, st, h, homogeneous, chunk)
-        return st, t + h, ok & ok_i, count + 1, t_end
+    @jax.custom_batching.custom_vmap
+    def one(p, key, strain):
+        # a map of length one, so that a lone run compiles to the same code as a batch
+        # member and gives bit-identical results
+        args = jax.tree_util.tree_map(lambda x: x[None], (p, key, strain))
+        return jax.tree_util.tree_map(lambda x: x[0], jax.lax.map(run, args))
 
-    def save(c, k):
-        st, t, ok, count = c
-        t_end = (k + 1) * dt_save
-        st, t, ok, count, _ = jax.lax.while_loop(
-            lambda c: c[1] < c[4] * (1 - 1e-12), step, (st, t, ok, count, t_end))
-        st = EPMState(st.l_rel, st.clock, st.gamma, jnp.sum(st.l_rel, axis=1, dtype=jnp.float64), st.key)
-        # B from the implicit rates of the step the scheme takes here: with stress/eta it
-        # would overstate the rate differences by (eta + G h)/eta (measured: 2x in B)
-        return (st, t, ok, count), _readout(p, st, homogeneous, natural_step(st))
+    @one.def_vmap
+    def _rule(axis_size, in_batched, p, key, strain):
+        def full(x, batched):
+            return x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
+        args = jax.tree_util.tree_map(full, (p, key, strain), tuple(in_batched))
+        out = jax.lax.map(run, args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    init = (s0, jnp.zeros(()), jnp.array(True), jnp.array(0))
-    (_, _, ok, count), (stress, banding) = jax.lax.scan(save, init, jnp.arange(strain.shape[0] - 1))
-    st0, b0 = _readout(p, s0, homogeneous)
-    return EPMRun(strain, jnp.concatenate([st0[None], stress]),
-                  jnp.concatenate([b0[None], banding]), count, ok)
+    return one
 
 
 # --------------------------------------------------------------------------- high level
@@ -340,19 +317,19 @@ def default_epm_strain_max(p: EPMParams):
 
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
             eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512, h_max=0.5, dl_max=0.0025, memory_budget=4e9):
+            chunk=512, h_max=10.0, dl_max=0.0025, memory_budget=4e9):
     """Run the EPM at one (gdot, ltilde).
 
     homogeneous=True uses the deterministic master equation unless method="ensemble"
-    (then the paper-scheme ensemble with gdot_n = gdot).  Banded runs: method "paper"
-    (default) or "fast" (EXPERIMENTAL: the continuous-time model with exact yield clocks
-    and implicit force balance, steps of at most ``dl_max`` strain and ``h_max`` tau0; its
-    homogeneous limit matches the master equation, but banded runs are not yet
-    validated against the paper's scheme, see README).  Curves are saved every
-    ``dstrain`` (default 0.005).  Seeds run as vmapped batches of at most
-    ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element state: the measured
-    temporaries of a vmapped step), one after another, so a batch larger than memory is
-    split rather than crashing."""
+    (the paper-scheme ensemble with gdot_n = gdot) or "fast" (our scheme, gdot_n = gdot).
+    Banded runs: method "fast" (default; our continuous-time active-set scheme, steps of
+    at most ``h_max`` tau0 and ``dl_max`` strain on any streamline, see
+    :mod:`jaxyield._epm_fast`) or "paper" (Dt = 0.05, the published scheme).  Curves are
+    saved every ``dstrain`` (default 0.005).  Paper-scheme seeds run as vmapped batches of
+    at most ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element state: the
+    measured temporaries of a vmapped step), one after another, so a batch larger than
+    memory is split rather than crashing; fast-method seeds run one after another inside
+    one call (their state is ~36 bytes an element, one run at a time)."""
     require_x64()
     p = epm_params(gdot, ltilde, eta=eta, w=w)
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
@@ -360,7 +337,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     n = V.integer("streamlines", streamlines, lo=1, hi=10_000)
     m = V.integer("elements", elements, lo=1, hi=10_000_000)
     allowed = ("ensemble", "paper", "fast") if homogeneous else ("paper", "fast")
-    method = ("master" if homogeneous else "paper") if method is None else V.choice("method", method, allowed)
+    method = ("master" if homogeneous else "fast") if method is None else V.choice("method", method, allowed)
     if strain_max is None:
         strain_max = default_epm_strain_max(p)
     strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
@@ -370,6 +347,10 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         fn = lambda q: master_equation_curve(q.gdot, q.ltilde, strain_max, eta=q.eta, n_per_lc=n_per_lc)
         exe, comp = compiled("epm-master", (strain_max, n_per_lc), fn, p)
         strain, stress = exe(p)
+        if dstrain is not None:  # the banded runs' grid, for observables on equal terms
+            dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
+            grid = np.arange(0.0, float(strain[-1]) + 1e-12, dstrain)
+            stress, strain = jnp.interp(grid, strain, stress), jnp.asarray(grid)
         stress = stress[None]
         banding = jnp.zeros_like(stress)
         n_steps, ok = jnp.array([strain.shape[0] - 1]), jnp.isfinite(stress).all(axis=-1)
@@ -382,16 +363,16 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         core = "fast" if method == "fast" else "paper"
         h_max = V.number("h_max", h_max, lo=0, lo_open=True)
         dl_max = V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1)
+        opts = dict(h_max=h_max, dl_max=dl_max) if core == "fast" else dict(chunk=chunk)
         one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
-                                        homogeneous=homogeneous, chunk=chunk, h_max=h_max,
-                                        dl_max=dl_max)
+                                        homogeneous=homogeneous, **opts)
         fn = jax.vmap(one, in_axes=(None, 0, None))
-        per_run = 5 * 8 * n * m
-        budget = V.number("memory_budget", memory_budget, lo=per_run)
-        batch = batch_size(seeds, per_run, budget)
+        state = (36 if core == "fast" else 40) * n * m
+        budget = V.number("memory_budget", memory_budget, lo=state)
+        batch = seeds if core == "fast" else batch_size(seeds, state, budget)
         n_batches = -(-seeds // batch)
         padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
-        exe, comp = compiled("epm-" + core, (n, m, homogeneous, chunk, h_max, dl_max), fn, p,
+        exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
                              padded[:batch], strain)
         runs = [exe(p, padded[i * batch:(i + 1) * batch], strain) for i in range(n_batches)]
         cat = lambda f: jnp.concatenate([f(r) for r in runs])[:seeds]

@@ -1,0 +1,403 @@
+"""Our EPM stepping method (``method="fast"``): the continuous-time model on an active set.
+
+The model is the paper's with its time step taken to zero: an element above threshold
+yields at rate 1/tau0.  Each element carries an Exp(1) clock of above-threshold time
+(units tau0), drawn at the start and at every rebirth; it yields when the clock runs out.
+That is the same law as Bernoulli trials of probability Dt/tau0 per step as Dt -> 0, and
+it means random numbers are drawn per yield only.
+
+What makes it fast:
+
+* Active set.  Elements store l relative to their streamline's strain since the last
+  rebuild (``l = l_rel + gamma_n``), so advection touches N numbers.  A watch list W holds
+  every element within ``margin`` of threshold at the last rebuild; W is rebuilt (one
+  pass over all elements) only when some streamline has moved ``margin`` since, and a
+  kicked element that lands within the margin is appended.  So an element outside W is
+  provably below threshold, and a step touches only W and the yields (W is ~1% of the
+  elements at slow shear).
+* Long steps with exact event times.  Streamline rates come from force balance treated
+  implicitly over the step, gdot_n = gdot + (mean(sigma) - sigma_n)/(eta + G h), stable for
+  h >> eta.  Within a step every element moves linearly; the time it spends above threshold
+  and the instant t_y its clock runs out are exact.  A yield at t_y kicks its three
+  neighbours at t_y: a kicked element's clock is re-accounted over [t_y, h] along its new
+  path, and if it runs out it yields inside the same step (a cascade, processed as a
+  queue).  So avalanche timing does not depend on h; h is limited by accuracy only: at most
+  ``dl_max`` strain of advection and of stress-drop strain (sum of yields / G) on any
+  streamline per step, and ``h_max`` tau0.
+* Readout of B uses the continuous-time rates: the implicit rates for the slow part plus
+  each recent stress jump with its exact decay exp(-G (h - t_y)/eta)/eta (the jumps of the
+  last step would otherwise count with the implicit weight 1/(eta + G h)).
+
+All loops are ``lax.while_loop`` (under vmap they run until the slowest member is done,
+the others masked), never ``lax.cond``: vmap turns a cond into both branches.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+BIG = 3.0e38  # clock of an element already queued to yield in this step
+_OFFSETS = jnp.array([-1, 0, 1], jnp.int32)
+_WEIGHTS = jnp.array([-1.0, 2.0, -1.0])
+
+
+class FastState(eqx.Module):
+    """Element arrays (flat, index n*M + j), authoritative for elements outside W:
+    l_rel f32 (l minus the streamline's strain gamma), clock f32 [tau0]; slot int32 (W
+    position, -1 outside); owner int32 (scratch for de-duplicating kick targets).  The
+    watch list, stored contiguously (first wlen entries): wi (element index), wl, wc (its
+    l_rel and clock, authoritative while it is in W).  Per streamline (float64): gamma
+    (strain since the last fold), gref (gamma at the last rebuild), lsum (sum of l_rel).
+    margin of the list; the yield queue qpos (W positions) / qty (instants in the step);
+    h_prev and the last step's stress jumps per streamline, plain and decayed."""
+
+    l_rel: jax.Array
+    clock: jax.Array
+    slot: jax.Array
+    owner: jax.Array
+    wi: jax.Array
+    wl: jax.Array
+    wc: jax.Array
+    wlen: jax.Array
+    margin: jax.Array
+    gamma: jax.Array
+    gref: jax.Array
+    lsum: jax.Array
+    qpos: jax.Array
+    qty: jax.Array
+    h_prev: jax.Array
+    jump: jax.Array
+    jump_w: jax.Array
+    key: jax.Array
+
+
+def _above_time(x0, x1, dur, lc):
+    """Time a linear path from x0 to x1 (taking ``dur``) spends at |x| > lc."""
+    ad = jnp.maximum(jnp.abs(x1 - x0), 1e-30)
+    up = jnp.clip((jnp.maximum(x0, x1) - lc) / ad, 0.0, 1.0)
+    lo = jnp.clip((-lc - jnp.minimum(x0, x1)) / ad, 0.0, 1.0)
+    return dur * (up + lo)
+
+
+def _entry_time(x0, x1, dur, lc):
+    """First time the linear path is at |x| > lc (dur if never)."""
+    d = x1 - x0
+    sd = jnp.where(d == 0, 1.0, d)
+    f = jnp.where(d > 0, (lc - x0) / sd, jnp.where(d < 0, (x0 + lc) / (-sd), 1.0))
+    return dur * jnp.where(jnp.abs(x0) > lc, 0.0, jnp.clip(f, 0.0, 1.0))
+
+
+def _rates(p, st, m, homogeneous, h):
+    """Streamline rates of an implicit step of length h (h = 0: explicit)."""
+    sig = p.G * (st.lsum / m + st.gamma)
+    if homogeneous:
+        return jnp.full_like(sig, p.gdot)
+    return p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
+
+
+def readout(p, st, m, homogeneous):
+    """(Sigma, B): B = var_n(gdot_n)/gdot^2 with the continuous-time rates (see module)."""
+    sig = p.G * (st.lsum / m + st.gamma)
+    total = jnp.mean(sig) + p.eta * p.gdot
+    if homogeneous:
+        return total, jnp.zeros(())
+    h = st.h_prev
+    dev = sig - jnp.mean(sig)
+    jw = st.jump_w - jnp.mean(st.jump_w)
+    j = st.jump - jnp.mean(st.jump)
+    gd = p.gdot - dev / (p.eta + p.G * h) - (jw / p.eta - j / (p.eta + p.G * h))
+    return total, jnp.var(gd) / p.gdot**2
+
+
+def init(p, key, n, m, *, pad):
+    """l ~ N(0, ltilde^2), fresh Exp(1) clocks, an empty watch list (margin 0 forces a
+    rebuild before the first step)."""
+    k_l, k_c, k_run = jax.random.split(key, 3)
+    s = n * m
+    c = s + pad
+    l0 = (p.ltilde * jax.random.normal(k_l, (s,), dtype=jnp.float64)).astype(jnp.float32)
+    clock = jax.random.exponential(k_c, (s,), dtype=jnp.float32)
+    zc = lambda: jnp.zeros((c,), jnp.float32)
+    return FastState(
+        l_rel=l0, clock=clock, slot=jnp.full((s,), -1, jnp.int32),
+        owner=jnp.zeros((s,), jnp.int32), wi=jnp.full((c,), s, jnp.int32), wl=zc(), wc=zc(),
+        wlen=jnp.zeros((), jnp.int32), margin=jnp.zeros(()), gamma=jnp.zeros((n,)),
+        gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
+        qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
+        jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run)
+
+
+def _compact_words(near, count_cap, block):
+    """Indices of the True entries of a flat mask, in order, without a cumsum over all
+    elements (slow here): pack 32 flags a word, prefix-sum the popcounts, then find each
+    output's word by bisection and its bit by a 5-step popcount bisection.  Work ~ one
+    pass + (number found); returns (idx padded with mask.size to count_cap, count)."""
+    s = near.shape[0]
+    nw = -(-s // 32)
+    bits = jnp.zeros((nw * 32,), jnp.uint32).at[:s].set(near.astype(jnp.uint32)).reshape(nw, 32)
+    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32)[None, :], axis=1, dtype=jnp.uint32)
+    incl = jnp.cumsum(jax.lax.population_count(words).astype(jnp.int32))
+    count = incl[-1]
+    out0 = jnp.full((count_cap,), s, jnp.int32)
+
+    def body(c):
+        b, out = c
+        q = b * block + jnp.arange(block, dtype=jnp.int32)
+        w = jnp.minimum(jnp.searchsorted(incl, q, side="right").astype(jnp.int32), nw - 1)
+        word = words[w]
+        r = q - (incl[w] - jax.lax.population_count(word).astype(jnp.int32))
+        lo = jnp.zeros_like(q)
+        for size in (16, 8, 4, 2, 1):
+            mid = lo + size
+            below = jax.lax.population_count(word & ((jnp.uint32(1) << mid.astype(jnp.uint32)) - 1))
+            lo = jnp.where(below.astype(jnp.int32) <= r, mid, lo)
+        idx = jnp.where(q < count, w * 32 + lo, s)
+        return b + 1, jax.lax.dynamic_update_slice(out, idx, (b * block,))
+
+    _, out = jax.lax.while_loop(lambda c: c[0] * block < count, body, (jnp.zeros((), jnp.int32), out0))
+    return out, count
+
+
+def _blocks(count, block, fn, carry):
+    """carry = fn(start, valid, carry) over blocks of ``block`` positions below count."""
+    def body(c):
+        b, carry = c
+        start = b * block
+        return b + 1, fn(start, (start + jnp.arange(block)) < count, carry)
+    return jax.lax.while_loop(lambda c: c[0] * block < count, body, (jnp.zeros((), jnp.int32), carry))[1]
+
+
+def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
+    """Rebuild the watch list: write W back to the element arrays, fold gamma into l_rel
+    when it has grown past ``fold_at`` (float32 resolution), pick the margin so that about
+    w_target elements lie within it (from the count within m_ceil, assuming a locally flat
+    density; never below m_floor), then gather the new list.  One or two passes over all
+    elements plus work ~ the list's length."""
+    n = st.gamma.shape[0]
+    s = n * m
+
+    def write_back(start, valid, c):
+        l_rel, clock, slot = c
+        i = jnp.where(valid, jax.lax.dynamic_slice(st.wi, (start,), (block,)), s)
+        l_rel = l_rel.at[i].set(jax.lax.dynamic_slice(st.wl, (start,), (block,)), mode="drop")
+        clock = clock.at[i].set(jax.lax.dynamic_slice(st.wc, (start,), (block,)), mode="drop")
+        return l_rel, clock, slot.at[i].set(-1, mode="drop")
+
+    l_rel, clock, slot = _blocks(st.wlen, block, write_back, (st.l_rel, st.clock, st.slot))
+
+    def fold(c):
+        l_rel, gamma, gref, lsum, _ = c
+        g32 = gamma.astype(jnp.float32)
+        l2 = l_rel.reshape(n, m) + g32[:, None]
+        d = g32.astype(jnp.float64)
+        return l2.ravel(), gamma - d, gref - d, jnp.sum(l2, axis=1, dtype=jnp.float64), False
+
+    need = jnp.max(jnp.abs(st.gamma)) > fold_at
+    l_rel, gamma, gref, lsum, _ = jax.lax.while_loop(
+        lambda c: c[-1], fold, (l_rel, st.gamma, st.gref, st.lsum, need))
+    g32 = gamma.astype(jnp.float32)
+    dist = (p.lc.astype(jnp.float32) - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
+    c_ceil = jnp.sum(dist < m_ceil, dtype=jnp.int32)
+    margin = jnp.clip(m_ceil * w_target / jnp.maximum(c_ceil, 1), m_floor, m_ceil)
+    near = dist < margin.astype(jnp.float32)
+    wi, wlen = _compact_words(near, st.wi.shape[0], block)
+
+    def gather(start, valid, c):
+        wl, wc, slot = c
+        i = jax.lax.dynamic_slice(wi, (start,), (block,))
+        safe = jnp.minimum(i, s - 1)
+        wl = jax.lax.dynamic_update_slice(wl, l_rel[safe], (start,))
+        wc = jax.lax.dynamic_update_slice(wc, clock[safe], (start,))
+        return wl, wc, slot.at[jnp.where(valid, i, s)].set(start + jnp.arange(block, dtype=jnp.int32), mode="drop")
+
+    wl, wc, slot = _blocks(wlen, block, gather, (st.wl, st.wc, slot))
+    return eqx.tree_at(
+        lambda t: (t.l_rel, t.clock, t.slot, t.wi, t.wl, t.wc, t.wlen, t.margin, t.gamma, t.gref, t.lsum),
+        st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum))
+
+
+def step(p, st, h, m, homogeneous, *, block, chunk):
+    """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok)."""
+    n = st.gamma.shape[0]
+    s = n * m
+    lc = p.lc.astype(jnp.float32)
+    tau0 = p.tau0.astype(jnp.float32)
+    h32 = h.astype(jnp.float32)
+    gd = _rates(p, st, m, homogeneous, h)
+    g_end = st.gamma + gd * h
+    ge32, gd32 = g_end.astype(jnp.float32), gd.astype(jnp.float32)
+    gref32 = st.gref.astype(jnp.float32)
+    decay_rate = (p.G / p.eta).astype(jnp.float32)
+    lanes = jnp.arange(block, dtype=jnp.int32)
+
+    # ---- phase 1: every W element along its unkicked path over [0, h]
+    def phase1(start, valid, c):
+        wc, qpos, qty, qlen = c
+        i = jax.lax.dynamic_slice(st.wi, (start,), (block,))
+        row = jnp.minimum(i, s - 1) // m
+        x1 = jax.lax.dynamic_slice(st.wl, (start,), (block,)) + ge32[row]
+        x0 = x1 - gd32[row] * h32
+        # the barrier materialises the read, so that XLA updates wc in place instead of
+        # copying the whole array to let fused consumers read the old version (measured)
+        ck = jax.lax.optimization_barrier(jax.lax.dynamic_slice(wc, (start,), (block,)))
+        left = ck - _above_time(x0, x1, h32, lc) / tau0
+        y = valid & (left <= 0)
+        t_y = jnp.minimum(_entry_time(x0, x1, h32, lc) + ck * tau0, h32)
+        wc = jax.lax.dynamic_update_slice(wc, jnp.where(y, BIG, jnp.where(valid, left, ck)), (start,))
+        pos = jnp.nonzero(y, size=block, fill_value=block - 1)[0]
+        qpos = jax.lax.dynamic_update_slice(qpos, start + pos.astype(jnp.int32), (qlen,))
+        qty = jax.lax.dynamic_update_slice(qty, t_y[pos], (qlen,))
+        return wc, qpos, qty, qlen + jnp.sum(y, dtype=jnp.int32)
+
+    wc, qpos, qty, qlen = _blocks(st.wlen, block, phase1, (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32)))
+
+    # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
+    max_chunks = 4 * (s // chunk) + 16
+    k3 = 3 * chunk
+    ids = jnp.arange(k3, dtype=jnp.int32)
+
+    def q_cond(c):
+        return (c[0] < c[1]) & (c[-1] < max_chunks)
+
+    def q_body(c):
+        (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
+         dsum, jump, jump_w, key, it) = c
+        key, k_c, k_t = jax.random.split(key, 3)
+        done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
+        wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
+        ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
+        yes = (head + jnp.arange(chunk)) < qlen
+        wp = jnp.where(yes, wp, 0)
+        row = jnp.minimum(wi[wp], s - 1) // m
+        after = gd32[row] * (h32 - ty)            # reborn at t_y, advected to the step end
+        l_y = jnp.where(yes, wl[wp] + ge32[row] - after, 0.0)  # strain released
+        l_y = jax.lax.optimization_barrier(l_y)   # read before wl is written (see phase 1)
+        drop = jnp.where(yes, wp, wl.shape[0])
+        wl = wl.at[drop].set(after - ge32[row], mode="drop")
+        wc = wc.at[drop].set(jax.random.exponential(k_c, (chunk,), jnp.float32), mode="drop")
+        decay = jnp.exp(-decay_rate * (h32 - ty))
+        rows = (row[:, None] + _OFFSETS[None, :]) % n
+        kick = (p.w.astype(jnp.float32) * l_y[:, None] * _WEIGHTS[None, :].astype(jnp.float32)).ravel()
+        cols = jax.random.randint(k_t, (chunk, 3), 0, m, dtype=jnp.int32)
+        tgt = jnp.where(yes[:, None], rows * m + cols, s).astype(jnp.int32).ravel()
+        tsafe = jnp.minimum(tgt, s - 1)
+        tslot = jax.lax.optimization_barrier(jnp.where(tgt < s, slot[tsafe], -1))
+        member = tslot >= 0
+        wl = wl.at[jnp.where(member, tslot, wl.shape[0])].add(kick, mode="drop")
+        l_rel = l_rel.at[jnp.where(member, s, tgt)].add(kick, mode="drop")
+        dl_rows = jnp.concatenate([-l_y[:, None], kick.reshape(chunk, 3)], axis=1).astype(jnp.float64)
+        all_rows = jnp.concatenate([row[:, None], rows], axis=1).ravel()
+        dsum = dsum.at[all_rows].add(dl_rows.ravel())
+        jump = jump.at[all_rows].add(dl_rows.ravel())
+        jump_w = jump_w.at[all_rows].add((dl_rows * decay[:, None].astype(jnp.float64)).ravel())
+
+        # distinct kicked elements (one winner per element in this chunk)
+        owner = owner.at[tgt].set(ids, mode="drop")
+        win = (tgt < s) & (owner[tsafe] == ids)
+        trow = tsafe // m
+        # outsiders kicked to within the margin of threshold join W
+        lt = l_rel[tsafe]
+        new = win & ~member & ((lc - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32) + 1e-6)
+        rank = jnp.cumsum(new, dtype=jnp.int32) - 1
+        npos = jnp.where(new, wlen + rank, wl.shape[0])
+        wi = wi.at[npos].set(tgt, mode="drop")
+        wl = wl.at[npos].set(lt, mode="drop")
+        wc = wc.at[npos].set(clock_full[tsafe], mode="drop")
+        slot = slot.at[jnp.where(new, tgt, s)].set(npos, mode="drop")
+        wlen = wlen + jnp.sum(new, dtype=jnp.int32)
+        tslot = jnp.where(new, npos, tslot)
+
+        # cascade: each kicked W element's clock re-accounted over [t_y, h]
+        ev = win & (tslot >= 0)
+        tp = jnp.where(ev, tslot, 0)
+        tyt = jnp.repeat(ty, 3)
+        rest = h32 - tyt
+        xe = wl[tp] + ge32[trow]
+        xn = xe - gd32[trow] * rest               # just after the kick
+        xo = xn - kick                            # where it would have been unkicked
+        ck = jax.lax.optimization_barrier(wc[tp]) + _above_time(xo, xo + gd32[trow] * rest, rest, lc) / tau0
+        left = ck - _above_time(xn, xe, rest, lc) / tau0
+        cy = ev & (left <= 0)
+        t_new = jnp.minimum(tyt + _entry_time(xn, xe, rest, lc) + ck * tau0, h32)
+        wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
+        pos = jnp.nonzero(cy, size=k3, fill_value=k3 - 1)[0]
+        qpos = jax.lax.dynamic_update_slice(qpos, tp[pos], (qlen,))
+        qty = jax.lax.dynamic_update_slice(qty, t_new[pos], (qlen,))
+        qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
+        return (done, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
+                dsum, jump, jump_w, key, it + 1)
+
+    clock_full = st.clock                        # outsiders' clocks are not changed in a step
+    key, sub = jax.random.split(st.key)
+    zn = jnp.zeros((n,))
+    c = jax.lax.while_loop(q_cond, q_body, (
+        jnp.zeros((), jnp.int32), qlen, st.l_rel, st.slot, st.owner, st.wi, st.wl, wc,
+        st.wlen, qpos, qty, zn, zn, zn, sub, jnp.zeros((), jnp.int32)))
+    (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, _) = c
+    scale = p.G / m
+    st = FastState(l_rel, st.clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
+                   st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key)
+    return st, head >= qlen
+
+
+def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
+          block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000):
+    """One run of the fast method; (Sigma, B) saved at the uniform strain grid ``strain``.
+    Returns (stress, banding, n_steps, n_rebuilds, ok)."""
+    s = n * m
+    pad = max(block, 3 * chunk)
+    w_target = min(s, max(2 * block, s // 64)) if w_target is None else w_target
+    lag_max = dl_max if lag_max is None else lag_max
+    m_floor = margin_steps * dl_max   # a rebuild lasts at least this many steps
+    dt_save = (strain[1] - strain[0]) / p.gdot
+    st0 = init(p, key, n, m, pad=pad)
+
+    def natural(st):
+        # largest h whose implicit rates move no streamline more than dl_max:
+        # |h (gdot + d_n/(eta + G h))| <= dl_max, d_n = mean(sigma) - sigma_n, solved
+        # exactly per streamline (quadratics in h), plus the stress-jump (lag) limit
+        sig = p.G * (st.lsum / m + st.gamma)
+        d = jnp.zeros_like(sig) if homogeneous else jnp.mean(sig) - sig
+        a = p.G * p.gdot
+        c = dl_max * p.eta
+        b = p.gdot * p.eta + d - p.G * dl_max
+        h_fwd = 2.0 * c / (b + jnp.sqrt(b * b + 4.0 * a * c))
+        bb = p.gdot * p.eta + d + p.G * dl_max
+        disc = bb * bb - 4.0 * a * c
+        h_bwd = jnp.where((bb < 0) & (disc > 0), 2.0 * c / (-bb + jnp.sqrt(jnp.maximum(disc, 0.0))), jnp.inf)
+        h = jnp.minimum(h_max * p.tau0, jnp.min(jnp.minimum(h_fwd, h_bwd)))
+        lag = jnp.max(jnp.abs(st.jump - jnp.mean(st.jump))) / p.G
+        h_act = jnp.where(lag > 0, st.h_prev * lag_max / jnp.maximum(lag, 1e-300), jnp.inf)
+        return jnp.minimum(h, jnp.where(st.h_prev > 0, jnp.minimum(2.0 * st.h_prev, h_act), h))
+
+    def one_step(c):
+        st, t, ok, count, nreb, t_end = c
+        h_nat = natural(st)
+        k = jnp.ceil((t_end - t) / h_nat * (1 - 1e-9))
+        h = (t_end - t) / jnp.maximum(k, 1.0)     # equal steps that land on the save time
+        gd = _rates(p, st, m, homogeneous, h)
+        moved = jnp.max(jnp.abs(st.gamma + gd * h - st.gref))
+        need = moved >= st.margin
+        st, _ = jax.lax.while_loop(lambda q: q[1], lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block), False),
+                                   (st, need))
+        st, ok_i = step(p, st, h, m, homogeneous, block=block, chunk=chunk)
+        return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
+
+    def save(c, k):
+        st, t, ok, count, nreb = c
+        t_end = (k + 1) * dt_save
+        st, t, ok, count, nreb, _ = jax.lax.while_loop(
+            lambda c: (c[1] < c[5] * (1 - 1e-12)) & (c[3] < max_steps), one_step,
+            (st, t, ok, count, nreb, t_end))
+        return (st, t, ok & (count < max_steps), count, nreb), readout(p, st, m, homogeneous)
+
+    z = jnp.zeros((), jnp.int32)
+    init_c = (st0, jnp.zeros(()), jnp.array(True), z, z)
+    (st, _, ok, count, nreb), (stress, banding) = jax.lax.scan(save, init_c, jnp.arange(strain.shape[0] - 1))
+    s0, _ = readout(p, st0, m, homogeneous)
+    # B at the start is not banding: the random stress differences of the initial state
+    # relax within eta/G; the first saved value is repeated there
+    return (jnp.concatenate([s0[None], stress]), jnp.concatenate([banding[:1], banding]),
+            count, nreb, ok)
