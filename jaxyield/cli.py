@@ -62,7 +62,7 @@ def _parser():
     ep.add_argument("--seeds", default="1", help="realisations (>= 1)")
     ep.add_argument("--seed", default="0", help="base random seed (>= 0)")
     ep.add_argument("--strain-max", default=None, help="strain window (default 3 l_c + 4 ltilde + 2)")
-    ep.add_argument("--method", default=None, help="paper (default), fast, or ensemble (with --homogeneous)")
+    ep.add_argument("--method", default=None, help="fast (default, ours), paper (Dt = 0.05), or ensemble (with --homogeneous)")
     ep.add_argument("--json", action="store_true", help="print one JSON object")
     ep.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
     return p

@@ -38,6 +38,7 @@ import glob
 import hashlib
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -92,6 +93,33 @@ def add_run_arguments(ap):
     ap.add_argument("--dstrain", type=float, default=DSTRAIN,
                     help=f"save interval of the banded curves (default {DSTRAIN})")
     ap.add_argument("--quick", action="store_true", help="small M, few points (smoke test)")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="processes sharing the points (default 2: the two cores here)")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # "i/K", set by spawn
+
+
+def spawn_workers(args, argv):
+    """With --workers K > 1, start K - 1 copies of this script, each computing every K-th
+    point into the shared store (points are saved atomically, one file each); this process
+    takes share 0.  Returns (share, K, children)."""
+    if args.worker is not None:
+        i, k = (int(v) for v in args.worker.split("/"))
+        return i, k, []
+    k = max(1, args.workers)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                                      " --xla_cpu_multi_thread_eigen=false").strip())
+    kids = [subprocess.Popen([sys.executable, os.path.abspath(sys.argv[0]), *argv,
+                              "--worker", f"{i}/{k}"], env=env) for i in range(1, k)]
+    return 0, k, kids
+
+
+def join_workers(kids):
+    """Wait for the spawned workers; exit 1 if one failed."""
+    bad = [p.wait() for p in kids]
+    if any(bad):
+        print(f"a worker failed (exit {bad}); its points are missing", file=sys.stderr, flush=True)
+        sys.exit(1)
 
 
 def resolve_settings(ap, args):
@@ -183,10 +211,13 @@ def progress(tag, i, n, info, cached):
           f"B_max={info['B_max']:.3g}+-{info['B_max_std']:.2g} ({when}){flag}", flush=True)
 
 
-def run_series(tag, points, store, settings, tally):
-    """Run (or reload) a list of (gdot, ltilde); tally counts computed / reused points."""
+def run_series(tag, points, store, settings, tally, share=(0, 1)):
+    """Run (or reload) a list of (gdot, ltilde); tally counts computed / reused points.
+    share = (i, K): compute only every K-th point from the i-th (a worker's part)."""
     infos, curves = [], []
     for i, (g, l) in enumerate(points):
+        if i % share[1] != share[0]:
+            continue
         with deferred_interrupt():  # Ctrl-C: finish and save this point, then stop
             info, arrays, cached = run_point(store, settings, g, l, tally["code"])
             tally["cached" if cached else "computed"] += 1
@@ -306,8 +337,16 @@ def main(argv=None):
         if tag in panels:
             series[tag] = [(g, LTILDE_CD[tag]) for g in gdots]
     tally = dict(computed=0, cached=0, code=code_version())
-    print(f"fig4: {settings_text(settings)}; points in {folder}", flush=True)
+    share, k, kids = spawn_workers(args, argv)
+    if share == 0:
+        print(f"fig4: {settings_text(settings)}; points in {folder}; {k} worker(s)", flush=True)
     try:
+        # de-duplicated across panels, so that workers never compute the same point
+        todo = list(dict.fromkeys(pt for pts in series.values() for pt in pts))
+        run_series("run", todo, store, settings, tally, (share, k))
+        if share != 0:
+            return
+        join_workers(kids)
         results = {tag: run_series(tag, pts, store, settings, tally) for tag, pts in series.items()}
     except KeyboardInterrupt:
         interrupted(folder)

@@ -8,7 +8,9 @@ equation) at 0.05, 0.10, ..., 0.55.
 
 Default resolution: a 9 x 9 grid of banded runs (81 runs): ltilde log-spaced from 0.0562
 to 0.562 (the nine ltilde of Fig. 4a up to their printed rounding) and gdot = 10^-n,
-n = 2, 2.25, ..., 4; N = 20, M = 80000, eta = w = 0.05, method="fast", 1 seed.  The
+n = 2, 2.25, ..., 4; N = 20, M = 80000, eta = w = 0.05, method="fast", 1 seed, banded
+strain window 3 (S_max and B_max come with the first yield wave, before strain 2 at
+every point; --strain-max overrides), two worker processes (--workers).  The
 overshoot contours come from the cheap master equation on a finer 25 x 25 grid over the
 same ranges (--n-contour), each point in the library's default strain window
 (3 l_c + 4 ltilde + 2; the steady stress is the mean over its last 30%), whatever
@@ -42,12 +44,15 @@ from jaxyield import observables as obs
 from jaxyield.checkpoint import PointStore, deferred_interrupt
 from jaxyield.epm import EPMResult, default_epm_strain_max
 
-from fig4_epm import (ETA, add_run_arguments, code_version, interrupted, resolve_settings,
-                      run_point, settings_text)
+from fig4_epm import (ETA, add_run_arguments, code_version, interrupted, join_workers,
+                      resolve_settings, run_point, settings_text, spawn_workers)
 
 LTILDE_RANGE = (0.0562, 0.562)
 N_RANGE = (2.0, 4.0)  # gdot = 10^-n
 LEVELS = np.round(np.arange(0.05, 0.551, 0.05), 2)
+# banded window: S_max and B_max come with the first yield wave (strain < 2 at every grid
+# point); the overshoot contours use the master equation over the full default window
+FIG5_STRAIN = 3.0
 N_PER_LC = 1000  # the master-equation grid of run_epm(homogeneous=True)
 KEPT = ("gdot", "ltilde", "strain_max", "S_max", "S_max_std", "B_max", "B_max_std", "S_max_seeds",
         "B_max_seeds", "B_max_excl0", "B_max_at_start", "S_max_hom", "overshoot_hom", "peak_hom",
@@ -159,22 +164,24 @@ def draw(path, gdots, ltildes, smax, bmax, contour, settings):
     plt.close(fig)
 
 
-def sweep(store, settings, gdots, ltildes, code):
-    """Run (or reload) every grid point, gdot-major; returns (kept fields per point, counts)."""
+def sweep(store, settings, gdots, ltildes, code, share=(0, 1)):
+    """Run (or reload) every grid point, gdot-major; returns (kept fields per point, counts).
+    share = (i, K): only every K-th point from the i-th (a worker's part)."""
     points, counts = [], dict(computed=0, reused=0)
     total = len(gdots) * len(ltildes)
-    for g in gdots:
-        for l in ltildes:
-            with deferred_interrupt():  # Ctrl-C: finish and save this point, then stop
-                info, _, cached = run_point(store, settings, g, l, code)
-                counts["reused" if cached else "computed"] += 1
-                when = "saved earlier" if cached else f"{info['wall_s']:.1f} s"
-                flag = "" if info["ok"] else "  [SOLVER FAILED]"
-                print(f"[fig5 {len(points) + 1}/{total}] gdot={g:.3g} ltilde={l:.4g} "
-                      f"S_max={info['S_max']:.3g}+-{info['S_max_std']:.2g} "
-                      f"B_max={info['B_max']:.3g}+-{info['B_max_std']:.2g} "
-                      f"overshoot hom={info['overshoot_hom']:.3f} ({when}){flag}", flush=True)
-            points.append({name: info[name] for name in KEPT})
+    for j, (g, l) in enumerate((g, l) for g in gdots for l in ltildes):
+        if j % share[1] != share[0]:
+            continue
+        with deferred_interrupt():  # Ctrl-C: finish and save this point, then stop
+            info, _, cached = run_point(store, settings, g, l, code)
+            counts["reused" if cached else "computed"] += 1
+            when = "saved earlier" if cached else f"{info['wall_s']:.1f} s"
+            flag = "" if info["ok"] else "  [SOLVER FAILED]"
+            print(f"[fig5 {len(points) + 1}/{total}] gdot={g:.3g} ltilde={l:.4g} "
+                  f"S_max={info['S_max']:.3g}+-{info['S_max_std']:.2g} "
+                  f"B_max={info['B_max']:.3g}+-{info['B_max_std']:.2g} "
+                  f"overshoot hom={info['overshoot_hom']:.3f} ({when}){flag}", flush=True)
+        points.append({name: info[name] for name in KEPT})
     return points, counts
 
 
@@ -191,6 +198,8 @@ def main(argv=None):
             setattr(args, name, quick if args.quick else full)
         if not 2 <= getattr(args, name) <= 200:
             ap.error(f"--{name.replace('_', '-')} must be in 2..200 (got {getattr(args, name)})")
+    if args.strain_max is None and not args.quick:
+        args.strain_max = FIG5_STRAIN
     settings = resolve_settings(ap, args)
     os.makedirs(args.out, exist_ok=True)
     folder = os.path.join(args.out, "fig5_points")
@@ -210,6 +219,12 @@ def main(argv=None):
             contour = contour_field(store, args.n_contour)
             print(f"[fig5 contours] {args.n_contour} x {args.n_contour} homogeneous overshoot "
                   f"{'(saved earlier)' if contour[3] else 'computed'}", flush=True)
+        share, k, kids = spawn_workers(args, argv)
+        if share != 0:
+            sweep(store, settings, gdots, ltildes, code, (share, k))
+            return
+        sweep(store, settings, gdots, ltildes, code, (0, k))
+        join_workers(kids)
         points, counts = sweep(store, settings, gdots, ltildes, code)
     except KeyboardInterrupt:
         interrupted(folder)

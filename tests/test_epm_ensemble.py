@@ -113,6 +113,8 @@ def test_no_recompilation_for_new_parameter_values():
     (1e-2, 0.1, 1, 500, "paper"),    # a single streamline: force balance is trivial
     (1e-2, 0.1, 4, 100, "paper"),    # few elements
     (1e-2, 0.1, 4, 100, "fast"),
+    (1e-2, 0.1, 1, 500, "fast"),
+    (1e-5, 0.1, 4, 500, "fast"),     # slowest shear: 1e5 tau0 per unit strain
 ])
 def test_hard_cases_run_clean(gdot, lt, n, m, method):
     res = epm.run_epm(gdot, lt, streamlines=n, elements=m, seeds=2, strain_max=STRAIN,
@@ -151,7 +153,7 @@ def test_batch_larger_than_memory_budget_is_split():
     same curves as one batch of 5."""
     assert epm.batch_size(5, 1, 2) == 2 and epm.batch_size(5, 1, 100) == 5
     assert epm.batch_size(7, 1, 3) == 3 and epm.batch_size(1, 10, 1) == 1
-    kw = dict(streamlines=4, elements=500, seeds=5, strain_max=STRAIN, seed=3)
+    kw = dict(streamlines=4, elements=500, seeds=5, strain_max=STRAIN, seed=3, method="paper")
     whole = epm.run_epm(1e-2, 0.1, **kw)
     split = epm.run_epm(1e-2, 0.1, memory_budget=2 * 5 * 8 * 4 * 500, **kw)
     assert split.stress.shape == whole.stress.shape == (5, whole.strain.shape[0])

@@ -1,0 +1,36 @@
+"""Long accuracy runs (make test-slow): our EPM scheme against the paper's in distribution."""
+
+import numpy as np
+import pytest
+
+import jaxyield as jy
+
+pytestmark = pytest.mark.slow
+
+
+def _z(a, b):
+    """|difference of means| / combined standard error, per column."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    se = np.sqrt(a.var(0, ddof=1) / a.shape[0] + b.var(0, ddof=1) / b.shape[0])
+    return np.abs(a.mean(0) - b.mean(0)) / np.maximum(se, 1e-12)
+
+
+@pytest.mark.parametrize("gdot,lt,k,sm", [
+    (1e-2, 0.0562, 10, 3.0),   # brittle
+    (1e-2, 0.421, 10, 4.0),    # ductile
+    (1e-3, 0.0562, 6, 3.0),    # brittle, paper scheme 60000 steps a run
+])
+def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
+    """Independent seeds, M = 2000: means of S_max, log10 B_max and of Sigma at every saved
+    strain agree within sampling error (z < 3.5 for the scalars; < 4.5 over the ~600
+    strains of the curve, a max over many correlated comparisons).  The paper's Dt = 0.05
+    is itself slightly biased (its B falls as Dt does); the tolerance covers it here."""
+    kw = dict(elements=2000, seeds=k, strain_max=sm)
+    fast = jy.run_epm(gdot, lt, seed=1, method="fast", **kw)
+    paper = jy.run_epm(gdot, lt, seed=2, method="paper", **kw)
+    of, op = fast.observables(), paper.observables()
+    assert _z(np.asarray(of["S_max"])[:, None], np.asarray(op["S_max"])[:, None])[0] < 3.5
+    lb = lambda o: np.log10(np.asarray(o["B_max"]))[:, None]
+    assert _z(lb(of), lb(op))[0] < 3.5
+    assert np.max(_z(np.asarray(fast.stress), np.asarray(paper.stress))[1:]) < 4.5
+    assert np.all(fast.ok) and np.all(paper.ok)
