@@ -60,16 +60,17 @@ class RunResult(eqx.Module):
 _COMPILED: dict = {}
 
 
-def compiled(kind, static, fn, *args):
+def compiled(kind, static, fn, *args, compiler_options=None):
     """Compile ``fn`` once per static configuration and argument shapes; later calls
-    with new parameter values reuse it.  Returns (executable, seconds spent compiling)."""
+    with new parameter values reuse it.  Returns (executable, seconds spent compiling).
+    compiler_options: XLA options for this executable only (see jaxyield.epm)."""
     shapes = tuple(jax.tree_util.tree_map(lambda a: (jnp.shape(a), jnp.result_type(a)),
                                           jax.tree_util.tree_leaves(args)))
     key = (kind, static, shapes)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t = time.perf_counter()
-    exe = jax.jit(fn).lower(*args).compile()
+    exe = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t
 

@@ -257,6 +257,20 @@ def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, met
                   jnp.concatenate([banding[:1], banding]), n_inner * (strain.shape[0] - 1), ok)
 
 
+# XLA's CPU copy insertion, left to itself, copies whole element arrays on every iteration
+# of the fast method's inner loops (it cannot order a read of a loop-carried array before
+# the in-place update of it); with region analysis it does not (measured 10x faster at
+# 1.6M elements, results bit-identical).  Set per executable, not through XLA_FLAGS: as a
+# process-wide flag it changed the results of a diffrax solve (the fluidity Euler test).
+FAST_COMPILER_OPTIONS = {"xla_cpu_copy_insertion_use_region_analysis": True}
+
+
+def epm_jit(fn, **kw):
+    """jax.jit with the compiler options the fast method needs to be fast (use it instead of
+    jax.jit around your own calls of ``solve_epm(..., method="fast")``)."""
+    return jax.jit(fn, compiler_options=FAST_COMPILER_OPTIONS, **kw)
+
+
 @functools.lru_cache(maxsize=None)
 def _fast_solver(n, m, homogeneous, cfg):
     """The fast method for one run as a function of (params, key, strain), with a batching
@@ -373,7 +387,8 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         n_batches = -(-seeds // batch)
         padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
         exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
-                             padded[:batch], strain)
+                             padded[:batch], strain,
+                             compiler_options=FAST_COMPILER_OPTIONS if core == "fast" else None)
         runs = [exe(p, padded[i * batch:(i + 1) * batch], strain) for i in range(n_batches)]
         cat = lambda f: jnp.concatenate([f(r) for r in runs])[:seeds]
         stress, banding = cat(lambda r: r.stress), cat(lambda r: r.banding)

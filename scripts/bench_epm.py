@@ -1,14 +1,41 @@
-"""EPM speed against error: the paper's ensemble scheme and ours (experimental fast) side by side.
+"""EPM speed against error: the paper's ensemble scheme and ours (method="fast") side by side.
 
-For each case (gdot, ltilde) both methods run the same number of seeds on the same saved
-strain grid; the table gives wall time (warm: compilation excluded), element-updates per
-second *equivalent* (N M x the paper's step count for that strain window, divided by the
-wall time), and the errors against the paper scheme's seed scatter: |Δ mean S_max|/std,
-|Δ mean log10 B_max|/std and max |Δ mean Σ(γ)| / peak.  At slow shear the paper scheme is
-hours per run at M = 80000; --estimate-slow times it over a short window and scales by its
-step count (labelled "estimated"), and its errors are then not available.
+Cases (gdot, ltilde) = (1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421); the
+paper scheme (Dt = 0.05, the reference) and ours at three accuracy settings (dl_max, h_max)
+= (1e-2, 10) coarse, (2.5e-3, 10) default, (5e-4, 1) fine.  Strain windows (saved every
+0.005): 3.0 at gdot = 1e-2 (the brittle drop is at strain ~1.3, the steady state after),
+2.0 at gdot = 1e-4 (drop at ~1.27 / peak at ~1.0, then part of the steady state).
 
-    python scripts/bench_epm.py [--elements M] [--seeds K] [--quick] [--out FILE]
+Per row: wall time per run (warm: compilation excluded, done ahead of time; ours: median
+of warm repeats of the whole K-seed batch, divided by K, since vmap runs our seeds one
+after another; the paper: its K seeds in lockstep, divided by K, median of the reference
+and the independent-seed run), equivalent element-updates per second (N M x the paper's
+step count for that strain window, divided by the wall time), mean step count, and the
+errors against the paper scheme, in units of the paper's seed scatter:
+
+    dS   = |Δ mean S_max| / std_paper(S_max)
+    dB   = |Δ mean log10 B_max| / std_paper(log10 B_max)
+    dSig = max over strain of |Δ mean Σ(γ)| / std_paper(Σ(γ))  (the peak where that std is 0)
+
+std_paper(Σ(γ)) is the RMS of the pointwise seed std over +-0.05 in strain: with K seeds
+the pointwise std is itself noisy and near 0 wherever the seeds' curves happen to cross,
+so a max over strain of the pointwise ratio is dominated by those points (column "dSig
+pointwise", given too).
+
+Each method's means are over the same number K of seeds, drawn from unrelated keys.  Pure
+sampling noise gives dS, dB ~ sqrt(2/K) (0.7 at K = 4) and dSig a few times that (it is a
+max over the window): the row "paper, independent seeds" (a second paper ensemble, unless
+--no-floor) measures that floor.
+
+At gdot = 1e-4 the paper scheme at M = 80000 is 4e5 steps a run (~30 min a seed here):
+with --estimate-slow its time is measured over a short window (200 steps after a warm
+call) and scaled by its step count ("estimated": from the initial state, where few or no
+elements yield, so a lower bound); ours runs in full there (no errors: no reference).  The
+errors at gdot = 1e-4 come from both methods at a reduced size the paper can afford
+(--small-elements, default M = 2000), rows labelled with their M.
+
+    python scripts/bench_epm.py [--elements M] [--seeds K] [--strain-max S] [--quick]
+                                [--estimate-slow] [--out FILE]
 """
 
 from __future__ import annotations
@@ -16,106 +43,258 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import sys
 import time
+
+import jaxyield as jy  # first: sets an XLA flag before JAX starts its backend
+from jaxyield import epm
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxyield as jy
-from jaxyield import epm
-
 CASES = [(1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421)]
-FAST = [dict(dl_max=0.01, h_max=2.0), dict(dl_max=0.0025, h_max=0.5), dict(dl_max=0.0005, h_max=0.1)]
+FAST = [("coarse", 1e-2, 10.0), ("default", 2.5e-3, 10.0), ("fine", 5e-4, 1.0)]
 N = 20
 DT = 0.05
+DSTRAIN = 0.005
+SHORT_STEPS = 200
+SMOOTH = 0.05  # strain half-width over which the paper's seed std of Σ is smoothed (RMS)
+LONG_BATCH_S = 40.0  # a batch longer than this is repeated only twice
 
 
 def log(msg):
     print(f"[bench_epm {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def run(p, keys, strain, m, method, **kw):
+def grid(window):
+    n = max(2, int(round(window / DSTRAIN)))
+    return jnp.asarray(np.linspace(0.0, n * DSTRAIN, n + 1))
+
+
+def paper_steps(gdot, strain):
+    return int(round(float(strain[-1]) / (gdot * DT)))
+
+
+def compiled(p, strain, m, method, keys, **kw):
+    """The K-seed batch of one method, compiled ahead of time (so no timing includes it)."""
     f = jax.jit(jax.vmap(lambda k: epm.solve_epm(p, k, strain, streamlines=N, elements=m,
                                                  method=method, **kw)))
-    jax.block_until_ready(f(keys[:1].repeat(keys.shape[0], 0)))  # compile + warm
     t = time.perf_counter()
-    r = jax.block_until_ready(f(keys))
-    return r, time.perf_counter() - t
+    exe = f.lower(keys).compile()
+    return exe, time.perf_counter() - t
+
+
+def timed(exe, keys, repeats):
+    """(result of the first run, median wall of the runs, all walls)."""
+    walls, first = [], None
+    for i in range(repeats):
+        t = time.perf_counter()
+        r = jax.block_until_ready(exe(keys))
+        walls.append(time.perf_counter() - t)
+        first = r if first is None else first
+        if i == 1 and walls[0] > LONG_BATCH_S:
+            break
+    return first, float(np.median(walls)), walls
 
 
 def stats(strain, r):
     o = jy.observables.summarize(strain, r.stress, r.banding, 0.3)
-    s, b = np.asarray(o["S_max"]), np.log10(np.maximum(np.asarray(o["B_max"]), 1e-300))
-    return dict(S=s.mean(), S_std=s.std(ddof=1) if s.size > 1 else 0.0, logB=b.mean(),
-                logB_std=b.std(ddof=1) if b.size > 1 else 0.0, curve=np.asarray(r.stress).mean(0),
-                ok=bool(np.all(r.ok)), steps=int(np.max(r.n_steps)))
+    s = np.asarray(o["S_max"])
+    b = np.log10(np.maximum(np.asarray(o["B_max"]), 1e-300))
+    curves = np.asarray(r.stress)
+    sd = lambda x, **k: x.std(ddof=1, **k) if x.shape[0] > 1 else np.zeros_like(x.mean(**k))
+    return dict(S=float(s.mean()), S_std=float(sd(s)), logB=float(b.mean()), logB_std=float(sd(b)),
+                curve=curves.mean(0), curve_std=sd(curves, axis=0),
+                ok=bool(np.all(np.asarray(r.ok))), steps=float(np.mean(np.asarray(r.n_steps))))
+
+
+def smoothed_std(std, half):
+    """RMS of the seed std over +-half saved points (fewer at the ends)."""
+    c = np.concatenate([[0.0], np.cumsum(std**2)])
+    i = np.arange(std.size)
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, std.size)
+    return np.sqrt((c[hi] - c[lo]) / (hi - lo))
+
+
+def errors(st, ref, strain):
+    """dS, dB; dSig against the paper's seed std of Σ smoothed over +-SMOOTH in strain
+    (with K seeds the pointwise std is itself noisy and comes near 0 wherever the seeds'
+    curves cross, which would make a max over strain meaningless); dSig_raw: pointwise."""
+    rel = lambda d, s: float(d / s) if s > 0 else float("nan")
+    diff = np.abs(st["curve"] - ref["curve"])
+    peak = np.max(ref["curve"])
+    out = dict(dS=rel(abs(st["S"] - ref["S"]), ref["S_std"]),
+               dB=rel(abs(st["logB"] - ref["logB"]), ref["logB_std"]))
+    half = int(round(SMOOTH / DSTRAIN))
+    for name, sd in (("dSig", smoothed_std(ref["curve_std"], half)), ("dSig_raw", ref["curve_std"])):
+        e = diff / np.where(sd > 0, sd, peak)
+        i = int(np.argmax(e))
+        out[name], out[name + "_at"] = float(e[i]), float(strain[i])
+    return out
+
+
+def row(case, m, strain, method, setting, wall, st=None, ref=None, kind="measured", **extra):
+    gdot, lt = case
+    ps = paper_steps(gdot, strain)
+    r = dict(gdot=gdot, ltilde=lt, M=m, window=float(strain[-1]), method=method, setting=setting,
+             wall=wall, timing=kind, upd=N * m * ps / wall, paper_steps=ps, **extra)
+    if st is not None:
+        r.update({k: st[k] for k in ("S", "S_std", "logB", "logB_std", "ok", "steps")})
+        if ref is not None:
+            r.update(errors(st, ref, np.asarray(strain)))
+    return r
+
+
+def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, estimate=False):
+    """Rows for one case at one size: the paper scheme (in full, or estimated), then ours."""
+    gdot, lt = case
+    p = epm.epm_params(gdot, lt)
+    keys_paper = jax.random.split(jax.random.PRNGKey(0), k)
+    keys_floor = jax.random.split(jax.random.PRNGKey(2), k)
+    keys_fast = jax.random.split(jax.random.PRNGKey(1), k)
+    tag = f"gdot={gdot:g} ltilde={lt:g} M={m} window={float(strain[-1]):g}"
+    rows, ref, paper_wall = [], None, None
+    if not estimate_only:
+        log(f"{tag}: paper scheme, {k} seeds, {paper_steps(gdot, strain)} steps a run")
+        exe, tc = compiled(p, strain, m, "paper", keys_paper)
+        r, w, _ = timed(exe, keys_paper, 1)
+        ref = stats(strain, r)
+        walls = [w]
+        if floor:
+            log(f"{tag}: paper scheme, independent seeds")
+            r2, w2, _ = timed(exe, keys_floor, 1)
+            walls.append(w2)
+        paper_wall = float(np.median(walls)) / k
+        rows.append(row(case, m, strain, "paper", f"Dt {DT:g}", paper_wall, ref, compile_s=tc,
+                        walls=[x / k for x in walls]))
+        if floor:
+            rows.append(row(case, m, strain, "paper, independent seeds", f"Dt {DT:g}", w2 / k,
+                            stats(strain, r2), ref))
+    elif estimate:
+        short = jnp.asarray([0.0, SHORT_STEPS * DT * gdot])
+        log(f"{tag}: paper scheme over {SHORT_STEPS} steps (estimate)")
+        exe, tc = compiled(p, short, m, "paper", keys_paper)
+        jax.block_until_ready(exe(keys_paper))  # warm call
+        _, w, walls = timed(exe, keys_paper, repeats)
+        per_step = w / (k * SHORT_STEPS)
+        paper_wall = per_step * paper_steps(gdot, strain)
+        rows.append(row(case, m, strain, "paper (estimated)", f"Dt {DT:g}", paper_wall,
+                        kind=f"estimated: {1e3 * per_step:.3g} ms/step x steps",
+                        ms_per_step=1e3 * per_step, steps=float(paper_steps(gdot, strain))))
+    for name, dl, hm in FAST:
+        log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}), {k} seeds")
+        exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm)
+        r, w, walls = timed(exe, keys_fast, repeats)
+        st = stats(strain, r)
+        rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
+                        compile_s=tc, walls=[x / k for x in walls],
+                        ratio=None if paper_wall is None else paper_wall / (w / k)))
+        if not st["ok"]:
+            log(f"WARNING {tag} ours {name}: ok=False in some seed")
+    return rows
+
+
+def fmt(x, d=3):
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    return f"{x:.{d}g}"
+
+
+def table(rows):
+    head = ("| gdot | ltilde | M | window | method | setting | steps | wall s/run | timing | "
+            "equiv. element-updates/s | paper/ours wall | S_max | log10 B_max | dS | dB | dSig (at γ) | "
+            "dSig pointwise | ok |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        ps = f"{fmt(r.get('S'))} ± {fmt(r.get('S_std'), 2)}" if "S" in r else "–"
+        pb = f"{fmt(r.get('logB'))} ± {fmt(r.get('logB_std'), 2)}" if "logB" in r else "–"
+        dsig = f"{fmt(r['dSig'], 2)} ({r['dSig_at']:.3g})" if "dSig" in r else "–"
+        draw = f"{fmt(r['dSig_raw'], 2)} ({r['dSig_raw_at']:.3g})" if "dSig_raw" in r else "–"
+        steps = f"{r['steps']:.0f}" if "steps" in r else "–"
+        ok = "–" if "ok" not in r else ("yes" if r["ok"] else "**NO**")
+        lines.append(
+            f"| {r['gdot']:g} | {r['ltilde']:g} | {r['M']} | {r['window']:g} | {r['method']} | "
+            f"{r['setting']} | {steps} | {r['wall']:.3g} | {r['timing']} | {r['upd']:.2e} | "
+            f"{fmt(r.get('ratio'), 3)} | {ps} | {pb} | {fmt(r.get('dS'), 2)} | {fmt(r.get('dB'), 2)} | "
+            f"{dsig} | {draw} | {ok} |")
+    return lines
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--elements", type=int, default=80_000)
-    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--elements", type=int, default=80_000, help="M per streamline (N = 20)")
+    ap.add_argument("--seeds", type=int, default=4, help="K seeds per method and row")
     ap.add_argument("--strain-max", type=float, default=None,
-                    help="window (default 3.0 at gdot 1e-2; 2.0 at 1e-4)")
+                    help="window for every case (default 3.0 at gdot 1e-2, 2.0 at 1e-4)")
+    ap.add_argument("--small-elements", type=int, default=2000,
+                    help="M of the gdot=1e-4 error rows (both methods, paper in full)")
+    ap.add_argument("--repeats", type=int, default=3, help="warm repeats of our runs (median)")
     ap.add_argument("--estimate-slow", action="store_true",
-                    help="estimate the paper scheme at gdot=1e-4 from a short window")
-    ap.add_argument("--quick", action="store_true", help="M=2000, 2 seeds, gdot 1e-2 only")
+                    help="estimate the paper scheme's time at gdot=1e-4, full M, from a short window")
+    ap.add_argument("--no-floor", action="store_true",
+                    help="skip the second paper ensemble (noise floor of the errors)")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke test: M=2000 (1e-4 errors at M=500), 2 seeds, 2 repeats, short windows")
     ap.add_argument("--out", default="out/bench_epm.md")
     a = ap.parse_args(argv)
-    cases = CASES[:2] if a.quick else CASES
-    m = 2000 if a.quick else a.elements
-    k = 2 if a.quick else a.seeds
+    t_start = time.perf_counter()
+    if a.quick:
+        m, m_small, k, repeats = 2000, 500, 2, 2
+        windows = {1e-2: 1.6, 1e-4: 1.0}
+        small_window = 0.4
+    else:
+        m, m_small, k, repeats = a.elements, a.small_elements, a.seeds, a.repeats
+        windows = {1e-2: 3.0, 1e-4: 2.0}
+        small_window = 2.0
+    if a.strain_max is not None:
+        windows = {g: a.strain_max for g in windows}
+        small_window = a.strain_max
+    floor = not a.no_floor
     rows = []
-    for gdot, lt in cases:
-        p = epm.epm_params(gdot, lt)
-        sm = a.strain_max or (3.0 if gdot >= 1e-3 else 2.0)
-        strain = jnp.asarray(np.linspace(0.0, sm, int(round(sm / 0.005)) + 1))
-        keys = jax.random.split(jax.random.PRNGKey(0), k)
-        paper_steps = sm / (gdot * DT)
-        ref = None
-        if gdot < 1e-3 and a.estimate_slow:
-            short = strain[: max(3, len(strain) // 40)]
-            log(f"gdot={gdot:g} ltilde={lt:g}: paper scheme over a short window (estimate)")
-            r, wall = run(p, keys, short, m, "paper")
-            wall *= (len(strain) - 1) / (len(short) - 1)
-            rows.append(dict(gdot=gdot, ltilde=lt, method="paper (estimated)", setting="Dt 0.05",
-                             wall=wall, upd=N * m * k * paper_steps / wall))
-        else:
-            log(f"gdot={gdot:g} ltilde={lt:g}: paper scheme, M={m}, {k} seeds")
-            r, wall = run(p, keys, strain, m, "paper")
-            ref = stats(strain, r)
-            rows.append(dict(gdot=gdot, ltilde=lt, method="paper", setting="Dt 0.05", wall=wall,
-                             upd=N * m * k * paper_steps / wall, **{x: ref[x] for x in ("S", "S_std", "logB", "logB_std", "ok", "steps")}))
-        for kw in FAST:
-            log(f"gdot={gdot:g} ltilde={lt:g}: fast {kw}")
-            r, wall = run(p, jax.random.split(jax.random.PRNGKey(1), k), strain, m, "fast", **kw)
-            st = stats(strain, r)
-            row = dict(gdot=gdot, ltilde=lt, method="fast (experimental)",
-                       setting=f"dl {kw['dl_max']:g}, h {kw['h_max']:g}", wall=wall,
-                       upd=N * m * k * paper_steps / wall,
-                       **{x: st[x] for x in ("S", "S_std", "logB", "logB_std", "ok", "steps")})
-            if ref is not None:
-                row["dS"] = abs(st["S"] - ref["S"]) / max(ref["S_std"], 1e-300)
-                row["dB"] = abs(st["logB"] - ref["logB"]) / max(ref["logB_std"], 1e-300)
-                row["curve"] = float(np.max(np.abs(st["curve"] - ref["curve"])) / np.max(ref["curve"]))
-            rows.append(row)
-    f = lambda x, d=3: "–" if x is None else f"{x:.{d}g}"
-    lines = [f"# EPM benchmark: N={N}, M={m}, {k} seeds, Dt={DT} (paper)", "",
-             "| gdot | ltilde | method | setting | wall s | equiv. element-updates/s | steps | S_max | log10 B_max | \\|ΔS\\|/std | \\|ΔlogB\\|/std | Σ err |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['gdot']:g} | {r['ltilde']:g} | {r['method']} | {r['setting']} | {r['wall']:.3g} | "
-                     f"{r['upd']:.2e} | {r.get('steps', '–')} | {f(r.get('S'))} ± {f(r.get('S_std'), 2)} | "
-                     f"{f(r.get('logB'))} ± {f(r.get('logB_std'), 2)} | {f(r.get('dS'), 2)} | {f(r.get('dB'), 2)} | {f(r.get('curve'), 2)} |")
-    text = "\n".join(lines)
+    for case in CASES:
+        gdot, _ = case
+        slow = gdot < 1e-3
+        strain = grid(windows[gdot])
+        rows += ensemble_block(case, m, strain, k, repeats, floor, estimate_only=slow,
+                               estimate=a.estimate_slow)
+        if slow:
+            rows += ensemble_block(case, m_small, grid(small_window), k, repeats, floor)
+    total = time.perf_counter() - t_start
+
+    cmd = "python scripts/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    notes = [
+        f"# EPM benchmark: paper scheme (Dt = {DT}) against ours (method=\"fast\")", "",
+        f"`{cmd.strip()}` — N = {N}, M = {m} (gdot = 1e-4 error rows: M = {m_small}), K = {k} seeds "
+        f"per method and row, strain saved every {DSTRAIN}; {platform.node() or 'host'}: "
+        f"{os.cpu_count()} CPUs, jax {jax.__version__}, {time.strftime('%Y-%m-%d %H:%M')}; "
+        f"total wall {total / 60:.1f} min.", "",
+        "wall s/run: warm (compilation excluded, ahead of time); ours: median of up to "
+        f"{repeats} repeats of the K-seed batch / K (seeds run one after another); paper: K seeds "
+        "in lockstep / K (median of the reference and the independent-seed ensemble); "
+        f"estimated: {SHORT_STEPS} steps from the initial state (after a warm call) scaled to the "
+        "window's step count (few yields there: a lower bound).  equiv. element-updates/s = "
+        "N M x paper steps for the window / wall.  dS = |Δ mean S_max|/std_paper, dB = "
+        "|Δ mean log10 B_max|/std_paper, dSig = max_γ |Δ mean Σ(γ)| / std_paper(Σ(γ)) (γ of "
+        f"the max in brackets; std_paper(Σ) smoothed: RMS over ±{SMOOTH} in strain; 'dSig pointwise': "
+        "unsmoothed, noisy where the seeds' curves cross); seed std with ddof 1.  Sampling noise alone: dS, dB ~ "
+        f"sqrt(2/K) = {np.sqrt(2 / k):.2f}; the 'paper, independent seeds' rows measure the floor.",
+        "",
+    ]
+    text = "\n".join(notes + table(rows))
     print(text)
+    print(f"\ntotal wall {total:.0f} s")
+    bad = [r for r in rows if r.get("ok") is False]
+    if bad:
+        print("WARNING: ok=False in: " + "; ".join(f"{r['gdot']:g}/{r['ltilde']:g} M={r['M']} {r['method']}"
+                                                   for r in bad))
     os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
     with open(a.out, "w") as fh:
         fh.write(text + "\n")
     with open(os.path.splitext(a.out)[0] + ".json", "w") as fh:
-        json.dump([{x: v for x, v in r.items()} for r in rows], fh, indent=1, default=float)
+        json.dump(dict(command=cmd, total_s=total, rows=rows), fh, indent=1, default=float)
+    log(f"wrote {a.out} ({total:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -112,8 +112,8 @@ def test_vmap_equals_loop_and_keys_are_deterministic(strain):
     keys = jax.random.split(jax.random.PRNGKey(11), 3)
     g = jnp.array([1e-2, 3e-3, 1e-2])
     lt = jnp.array([0.0562, 0.1, 0.2])
-    batch = jax.jit(jax.vmap(one))(g, lt, keys)
-    single = jax.jit(one)
+    batch = jy.epm_jit(jax.vmap(one))(g, lt, keys)
+    single = jy.epm_jit(one)
     for i in range(3):
         r = single(g[i], lt[i], keys[i])
         assert np.array_equal(np.asarray(r.stress), np.asarray(batch.stress[i]))
