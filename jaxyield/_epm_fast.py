@@ -9,12 +9,14 @@ it means random numbers are drawn per yield only.
 What makes it fast:
 
 * Active set.  Elements store l relative to their streamline's strain since the last
-  rebuild (``l = l_rel + gamma_n``), so advection touches N numbers.  A watch list W holds
-  every element within ``margin`` of threshold at the last rebuild; W is rebuilt (one
-  pass over all elements) only when some streamline has moved ``margin`` since, and a
-  kicked element that lands within the margin is appended.  So an element outside W is
-  provably below threshold, and a step touches only W and the yields (W is ~1% of the
-  elements at slow shear).
+  fold (``l = l_rel + gamma_n``), so advection touches N numbers.  A watch list W holds
+  every element within its streamline's margin of threshold at the last rebuild; W is
+  rebuilt (one pass over all elements) only when some streamline has moved its margin
+  since, and a kicked element that lands within the margin is appended.  So an element
+  outside W is provably below threshold, and a step touches only W and the yields (W is
+  ~0.5% of the elements).  Margins are a few steps of each streamline's own advection,
+  so the fast streamlines of a band get wide ones and the rest narrow ones.  W lives in
+  contiguous arrays (element index, l_rel, clock); a rebuild writes it back.
 * Long steps with exact event times.  Streamline rates come from force balance treated
   implicitly over the step, gdot_n = gdot + (mean(sigma) - sigma_n)/(eta + G h), stable for
   h >> eta.  Within a step every element moves linearly; the time it spends above threshold
@@ -22,14 +24,17 @@ What makes it fast:
   neighbours at t_y: a kicked element's clock is re-accounted over [t_y, h] along its new
   path, and if it runs out it yields inside the same step (a cascade, processed as a
   queue).  So avalanche timing does not depend on h; h is limited by accuracy only: at most
-  ``dl_max`` strain of advection and of stress-drop strain (sum of yields / G) on any
-  streamline per step, and ``h_max`` tau0.
+  ``dl_max`` strain of advection on any streamline, and ``lag_max`` of stress-drop strain
+  (the yields' stress jumps / G, which reach the rates only at the next step) on any
+  streamline relative to the mean, per step, and ``h_max`` tau0.
 * Readout of B uses the continuous-time rates: the implicit rates for the slow part plus
   each recent stress jump with its exact decay exp(-G (h - t_y)/eta)/eta (the jumps of the
   last step would otherwise count with the implicit weight 1/(eta + G h)).
 
-All loops are ``lax.while_loop`` (under vmap they run until the slowest member is done,
-the others masked), never ``lax.cond``: vmap turns a cond into both branches.
+All loops are ``lax.while_loop``, never ``lax.cond``.  Batches do not run in lockstep:
+:func:`jaxyield.epm.solve_epm` gives this solver a vmap rule that maps over the members
+(lockstep would mask every data-dependent loop with selects over whole arrays).  Compile
+with ``jaxyield.epm_jit`` (an XLA copy-insertion option, see jaxyield.epm).
 """
 
 from __future__ import annotations
@@ -123,7 +128,7 @@ def init(p, key, n, m, *, pad):
     return FastState(
         l_rel=l0, clock=clock, slot=jnp.full((s,), -1, jnp.int32),
         owner=jnp.zeros((s,), jnp.int32), wi=jnp.full((c,), s, jnp.int32), wl=zc(), wc=zc(),
-        wlen=jnp.zeros((), jnp.int32), margin=jnp.zeros(()), gamma=jnp.zeros((n,)),
+        wlen=jnp.zeros((), jnp.int32), margin=jnp.zeros((n,)), gamma=jnp.zeros((n,)),
         gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
         qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
         jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run)
@@ -171,10 +176,12 @@ def _blocks(count, block, fn, carry):
 
 def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
     """Rebuild the watch list: write W back to the element arrays, fold gamma into l_rel
-    when it has grown past ``fold_at`` (float32 resolution), pick the margin so that about
-    w_target elements lie within it (from the count within m_ceil, assuming a locally flat
-    density; never below m_floor), then gather the new list.  One or two passes over all
-    elements plus work ~ the list's length."""
+    when it has grown past ``fold_at`` (float32 resolution), pick each streamline's margin,
+    then gather the new list.  m_floor (N,): the least margin of each streamline (a few
+    steps of its own advection, so that a band's fast streamlines get a wide margin and
+    the others a narrow one); margins are widened towards m_ceil, in proportion, while the
+    list stays below about w_target elements (densities from the counts within m_ceil,
+    taken locally flat).  One or two passes over all elements plus work ~ the list."""
     n = st.gamma.shape[0]
     s = n * m
 
@@ -199,9 +206,11 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
         lambda c: c[-1], fold, (l_rel, st.gamma, st.gref, st.lsum, need))
     g32 = gamma.astype(jnp.float32)
     dist = (p.lc.astype(jnp.float32) - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
-    c_ceil = jnp.sum(dist < m_ceil, dtype=jnp.int32)
-    margin = jnp.clip(m_ceil * w_target / jnp.maximum(c_ceil, 1), m_floor, m_ceil)
-    near = dist < margin.astype(jnp.float32)
+    rho = jnp.sum((dist < m_ceil).reshape(n, m), axis=1, dtype=jnp.int32) / m_ceil
+    m_floor = jnp.broadcast_to(jnp.minimum(m_floor, m_ceil), (n,))
+    grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
+    margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
+    near = dist < jnp.repeat(margin.astype(jnp.float32), m)
     wi, wlen = _compact_words(near, st.wi.shape[0], block)
 
     def gather(start, valid, c):
@@ -299,7 +308,8 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         trow = tsafe // m
         # outsiders kicked to within the margin of threshold join W
         lt = l_rel[tsafe]
-        new = win & ~member & ((lc - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32) + 1e-6)
+        near = (lc - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
+        new = win & ~member & near
         rank = jnp.cumsum(new, dtype=jnp.int32) - 1
         npos = jnp.where(new, wlen + rank, wl.shape[0])
         wi = wi.at[npos].set(tgt, mode="drop")
@@ -348,9 +358,10 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
     Returns (stress, banding, n_steps, n_rebuilds, ok)."""
     s = n * m
     pad = max(block, 3 * chunk)
-    w_target = min(s, max(2 * block, s // 64)) if w_target is None else w_target
+    w_target = min(s, max(2 * block, s // 256)) if w_target is None else w_target
     lag_max = dl_max if lag_max is None else lag_max
-    m_floor = margin_steps * dl_max   # a rebuild lasts at least this many steps
+    # margins: margin_steps steps of each streamline's own advection (a rebuild lasts at
+    # least that long), and never below a tenth of the fastest one's
     dt_save = (strain[1] - strain[0]) / p.gdot
     st0 = init(p, key, n, m, pad=pad)
 
@@ -378,10 +389,12 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
         k = jnp.ceil((t_end - t) / h_nat * (1 - 1e-9))
         h = (t_end - t) / jnp.maximum(k, 1.0)     # equal steps that land on the save time
         gd = _rates(p, st, m, homogeneous, h)
-        moved = jnp.max(jnp.abs(st.gamma + gd * h - st.gref))
-        need = moved >= st.margin
-        st, _ = jax.lax.while_loop(lambda q: q[1], lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block), False),
-                                   (st, need))
+        need = jnp.any(jnp.abs(st.gamma + gd * h - st.gref) >= st.margin)
+        adv = jnp.abs(gd) * h
+        m_floor = margin_steps * jnp.maximum(adv, 0.1 * jnp.max(adv))
+        st, _ = jax.lax.while_loop(
+            lambda q: q[1], lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block), False),
+            (st, need))
         st, ok_i = step(p, st, h, m, homogeneous, block=block, chunk=chunk)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 

@@ -47,8 +47,8 @@ def test_active_set_invariants_through_the_yield_wave(kernels):
         d = np.max(np.abs(sig - sig.mean()))
         h = min(2.0, dl_max / (float(p.gdot) + d / float(p.eta)))  # conservative explicit bound
         gd = np.asarray(F._rates(p, st, M, False, h))
-        if np.max(np.abs(np.asarray(st.gamma) + gd * h - np.asarray(st.gref))) >= float(st.margin):
-            st = reb(p, st, 200, 4 * dl_max)
+        if np.any(np.abs(np.asarray(st.gamma) + gd * h - np.asarray(st.gref)) >= np.asarray(st.margin)):
+            st = reb(p, st, 200, 8 * np.maximum(np.abs(gd) * h, 1e-4))
         st, ok = stp(p, st, jnp.asarray(h), False)
         t += h
         assert bool(ok)
