@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm figures clean
+.PHONY: venv demo test test-slow bench bench-epm figures figures-epm clean
 
 venv: $(STAMP)
 
@@ -35,6 +35,12 @@ bench-epm: $(STAMP)
 figures: $(STAMP)
 	$(BIN)/python scripts/fig2_fluidity.py --out out
 	$(BIN)/python scripts/fig_si4_noise.py --out out
+
+# EPM Fig. 4 (25 runs) and Fig. 5 (81 runs) at the paper's N = 20, M = 80000, on two worker
+# processes; every point is checkpointed under out/fig*_points (a rerun resumes)
+figures-epm: $(STAMP)
+	$(BIN)/python scripts/fig4_epm.py --out out
+	$(BIN)/python scripts/fig5_epm.py --out out
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -79,8 +79,10 @@ def paper_steps(gdot, strain):
 
 def compiled(p, strain, m, method, keys, **kw):
     """The K-seed batch of one method, compiled ahead of time (so no timing includes it)."""
-    f = jax.jit(jax.vmap(lambda k: epm.solve_epm(p, k, strain, streamlines=N, elements=m,
-                                                 method=method, **kw)))
+    # the fast method needs its XLA option (jy.epm_jit), as run_epm compiles it
+    jit = jy.epm_jit if method == "fast" else jax.jit
+    f = jit(jax.vmap(lambda k: epm.solve_epm(p, k, strain, streamlines=N, elements=m,
+                                             method=method, **kw)))
     t = time.perf_counter()
     exe = f.lower(keys).compile()
     return exe, time.perf_counter() - t

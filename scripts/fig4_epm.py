@@ -98,6 +98,17 @@ def add_run_arguments(ap):
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # "i/K", set by spawn
 
 
+def open_store(args, settings, name):
+    """The checkpoint store DIR/<name>_points (exit 2 with one line if its settings differ)."""
+    os.makedirs(args.out, exist_ok=True)
+    folder = os.path.join(args.out, f"{name}_points")
+    try:
+        return PointStore(folder, settings), folder
+    except ValueError as e:
+        print(f"{name}_epm.py: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
 def spawn_workers(args, argv):
     """With --workers K > 1, start K - 1 copies of this script, each computing every K-th
     point into the shared store (points are saved atomically, one file each); this process
@@ -319,13 +330,7 @@ def main(argv=None):
         ap.error(f"--panels must be distinct letters from a,b,c,d (got {args.panels!r})")
     panels = sorted(panels)
     settings = resolve_settings(ap, args)
-    os.makedirs(args.out, exist_ok=True)
-    folder = os.path.join(args.out, "fig4_points")
-    try:
-        store = PointStore(folder, settings)
-    except ValueError as e:
-        print(f"fig4_epm.py: {e}", file=sys.stderr)
-        sys.exit(2)
+    store, folder = open_store(args, settings, "fig4")
 
     t0 = time.perf_counter()
     ltildes = QUICK_LTILDE if args.quick else LTILDE_AB

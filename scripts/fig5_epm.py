@@ -41,11 +41,11 @@ import numpy as np
 
 import jaxyield as jy
 from jaxyield import observables as obs
-from jaxyield.checkpoint import PointStore, deferred_interrupt
+from jaxyield.checkpoint import deferred_interrupt
 from jaxyield.epm import EPMResult, default_epm_strain_max
 
 from fig4_epm import (ETA, add_run_arguments, code_version, interrupted, join_workers,
-                      resolve_settings, run_point, settings_text, spawn_workers)
+                      open_store, resolve_settings, run_point, settings_text, spawn_workers)
 
 LTILDE_RANGE = (0.0562, 0.562)
 N_RANGE = (2.0, 4.0)  # gdot = 10^-n
@@ -201,13 +201,7 @@ def main(argv=None):
     if args.strain_max is None and not args.quick:
         args.strain_max = FIG5_STRAIN
     settings = resolve_settings(ap, args)
-    os.makedirs(args.out, exist_ok=True)
-    folder = os.path.join(args.out, "fig5_points")
-    try:
-        store = PointStore(folder, settings)
-    except ValueError as e:
-        print(f"fig5_epm.py: {e}", file=sys.stderr)
-        sys.exit(2)
+    store, folder = open_store(args, settings, "fig5")
 
     t0 = time.perf_counter()
     gdots, ltildes = grid(args.n_gdot, args.n_ltilde)
