@@ -47,7 +47,7 @@ import platform
 import sys
 import time
 
-import jaxyield as jy  # first: sets an XLA flag before JAX starts its backend
+import jaxyield as jy
 from jaxyield import epm
 
 import jax
@@ -193,6 +193,8 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
         rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
                         compile_s=tc, walls=[x / k for x in walls],
                         ratio=None if paper_wall is None else paper_wall / (w / k)))
+        log(f"{tag}: ours, {name}: {w / k:.3g} s/run (repeats {[round(x / k, 3) for x in walls]}), "
+            f"ok={st['ok']}")
         if not st["ok"]:
             log(f"WARNING {tag} ours {name}: ok=False in some seed")
     return rows
@@ -254,6 +256,7 @@ def main(argv=None):
         windows = {g: a.strain_max for g in windows}
         small_window = a.strain_max
     floor = not a.no_floor
+    cmd = "python scripts/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     for case in CASES:
         gdot, _ = case
@@ -263,11 +266,24 @@ def main(argv=None):
                                estimate=a.estimate_slow)
         if slow:
             rows += ensemble_block(case, m_small, grid(small_window), k, repeats, floor)
+        if case != CASES[-1]:  # partial results survive an interrupted run
+            write(a.out, cmd, rows, time.perf_counter() - t_start, m, m_small, k, repeats, final=False)
     total = time.perf_counter() - t_start
+    text = write(a.out, cmd, rows, total, m, m_small, k, repeats, final=True)
+    print(text)
+    print(f"\ntotal wall {total:.0f} s")
+    bad = [r for r in rows if r.get("ok") is False]
+    if bad:
+        print("WARNING: ok=False in: " + "; ".join(f"{r['gdot']:g}/{r['ltilde']:g} M={r['M']} {r['method']}"
+                                                   for r in bad))
+    log(f"wrote {a.out} ({total:.0f} s)")
 
-    cmd = "python scripts/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
+
+def write(out, cmd, rows, total, m, m_small, k, repeats, final):
+    """The markdown table (returned) and the JSON next to it."""
     notes = [
-        f"# EPM benchmark: paper scheme (Dt = {DT}) against ours (method=\"fast\")", "",
+        f"# EPM benchmark: paper scheme (Dt = {DT}) against ours (method=\"fast\")"
+        + ("" if final else " (PARTIAL: run still going or interrupted)"), "",
         f"`{cmd.strip()}` — N = {N}, M = {m} (gdot = 1e-4 error rows: M = {m_small}), K = {k} seeds "
         f"per method and row, strain saved every {DSTRAIN}; {platform.node() or 'host'}: "
         f"{os.cpu_count()} CPUs, jax {jax.__version__}, {time.strftime('%Y-%m-%d %H:%M')}; "
@@ -285,18 +301,12 @@ def main(argv=None):
         "",
     ]
     text = "\n".join(notes + table(rows))
-    print(text)
-    print(f"\ntotal wall {total:.0f} s")
-    bad = [r for r in rows if r.get("ok") is False]
-    if bad:
-        print("WARNING: ok=False in: " + "; ".join(f"{r['gdot']:g}/{r['ltilde']:g} M={r['M']} {r['method']}"
-                                                   for r in bad))
-    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-    with open(a.out, "w") as fh:
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as fh:
         fh.write(text + "\n")
-    with open(os.path.splitext(a.out)[0] + ".json", "w") as fh:
-        json.dump(dict(command=cmd, total_s=total, rows=rows), fh, indent=1, default=float)
-    log(f"wrote {a.out} ({total:.0f} s)")
+    with open(os.path.splitext(out)[0] + ".json", "w") as fh:
+        json.dump(dict(command=cmd, total_s=total, final=final, rows=rows), fh, indent=1, default=float)
+    return text
 
 
 if __name__ == "__main__":

@@ -107,6 +107,15 @@ def _interrupt_self():
 
 
 def test_deferred_interrupt_finishes_the_point(tmp_path):
+    # a known handler to start from: a CI job run in the background inherits SIGINT ignored
+    original = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _deferred_interrupt_checks(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, original)
+
+
+def _deferred_interrupt_checks(tmp_path):
     store = PointStore(tmp_path, META)
     k = store.key(gdot=1e-2)
     with pytest.raises(KeyboardInterrupt):
@@ -114,7 +123,7 @@ def test_deferred_interrupt_finishes_the_point(tmp_path):
             _interrupt_self()
             store.save(k, dict(x=np.ones(2)), dict(done=True))  # still runs
     assert store.has(k) and store.load(k)[1] == dict(done=True)
-    # the previous handler is back (pytest's default: KeyboardInterrupt at once)
+    # the previous handler is back (KeyboardInterrupt at once)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     with pytest.raises(KeyboardInterrupt):
         with deferred_interrupt(message=None):
