@@ -6,7 +6,8 @@ paper scheme (Dt = 0.05, the reference) and ours at three accuracy settings (dl_
 0.005): 3.0 at gdot = 1e-2 (the brittle drop is at strain ~1.3, the steady state after),
 2.0 at gdot = 1e-4 (drop at ~1.27 / peak at ~1.0, then part of the steady state).
 
-Per row: wall time per run (warm: compilation excluded, done ahead of time; ours: median
+Per row: wall time per run (warm: compilation excluded, done ahead of time; ours compiled
+with jaxyield.epm_jit, the paper with jax.jit (that option does not change its speed); ours: median
 of warm repeats of the whole K-seed batch, divided by K, since vmap runs our seeds one
 after another; the paper: its K seeds in lockstep, divided by K, median of the reference
 and the independent-seed run), equivalent element-updates per second (N M x the paper's
@@ -27,7 +28,7 @@ sampling noise gives dS, dB ~ sqrt(2/K) (0.7 at K = 4) and dSig a few times that
 max over the window): the row "paper, independent seeds" (a second paper ensemble, unless
 --no-floor) measures that floor.
 
-At gdot = 1e-4 the paper scheme at M = 80000 is 4e5 steps a run (~30 min a seed here):
+At gdot = 1e-4 the paper scheme at M = 80000 is 4e5 steps a run (~10-20 min a seed here):
 with --estimate-slow its time is measured over a short window (200 steps after a warm
 call) and scaled by its step count ("estimated": from the initial state, where few or no
 elements yield, so a lower bound); ours runs in full there (no errors: no reference).  The
@@ -288,7 +289,7 @@ def write(out, cmd, rows, total, m, m_small, k, repeats, final):
         f"per method and row, strain saved every {DSTRAIN}; {platform.node() or 'host'}: "
         f"{os.cpu_count()} CPUs, jax {jax.__version__}, {time.strftime('%Y-%m-%d %H:%M')}; "
         f"total wall {total / 60:.1f} min.", "",
-        "wall s/run: warm (compilation excluded, ahead of time); ours: median of up to "
+        "wall s/run: warm (compilation excluded, ahead of time; ours with jaxyield.epm_jit); ours: median of up to "
         f"{repeats} repeats of the K-seed batch / K (seeds run one after another); paper: K seeds "
         "in lockstep / K (median of the reference and the independent-seed ensemble); "
         f"estimated: {SHORT_STEPS} steps from the initial state (after a warm call) scaled to the "
