@@ -8,10 +8,15 @@ import jaxyield as jy
 pytestmark = pytest.mark.slow
 
 
-def _z(a, b):
-    """|difference of means| / combined standard error, per column."""
+# the paper's Dt = 0.05 itself moves Sigma by ~1e-3 near the peak (measured: peak 1.2544 at
+# Dt = 0.05, 1.2531 at 0.0125, gdot = 1e-3), where the seed scatter is ~1e-4: a bias floor
+DT_BIAS = 1.5e-3
+
+
+def _z(a, b, floor=0.0):
+    """|difference of means| / (combined standard error, with a floor), per column."""
     a, b = np.atleast_2d(a), np.atleast_2d(b)
-    se = np.sqrt(a.var(0, ddof=1) / a.shape[0] + b.var(0, ddof=1) / b.shape[0])
+    se = np.sqrt(a.var(0, ddof=1) / a.shape[0] + b.var(0, ddof=1) / b.shape[0] + floor**2)
     return np.abs(a.mean(0) - b.mean(0)) / np.maximum(se, 1e-12)
 
 
@@ -23,8 +28,9 @@ def _z(a, b):
 def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
     """Independent seeds, M = 2000: means of S_max, log10 B_max and of Sigma at every saved
     strain agree within sampling error (z < 3.5 for the scalars; < 4.5 over the ~600
-    strains of the curve, a max over many correlated comparisons).  The paper's Dt = 0.05
-    is itself slightly biased (its B falls as Dt does); the tolerance covers it here."""
+    strains of the curve, a max over many correlated comparisons, with the paper scheme's
+    own Dt bias as a floor on the error).  Its B is Dt-biased too (it falls as Dt does);
+    the B_max tolerance covers that here."""
     kw = dict(elements=2000, seeds=k, strain_max=sm)
     fast = jy.run_epm(gdot, lt, seed=1, method="fast", **kw)
     paper = jy.run_epm(gdot, lt, seed=2, method="paper", **kw)
@@ -32,5 +38,6 @@ def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
     assert _z(np.asarray(of["S_max"])[:, None], np.asarray(op["S_max"])[:, None])[0] < 3.5
     lb = lambda o: np.log10(np.asarray(o["B_max"]))[:, None]
     assert _z(lb(of), lb(op))[0] < 3.5
-    assert np.max(_z(np.asarray(fast.stress), np.asarray(paper.stress))[1:]) < 4.5
+    z = _z(np.asarray(fast.stress), np.asarray(paper.stress), DT_BIAS)[1:]
+    assert np.max(z) < 4.5, (np.max(z), float(fast.strain[1 + np.argmax(z)]))
     assert np.all(fast.ok) and np.all(paper.ok)
