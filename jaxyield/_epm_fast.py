@@ -239,7 +239,6 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
     ge32, gd32 = g_end.astype(jnp.float32), gd.astype(jnp.float32)
     gref32 = st.gref.astype(jnp.float32)
     decay_rate = (p.G / p.eta).astype(jnp.float32)
-    lanes = jnp.arange(block, dtype=jnp.int32)
 
     # ---- phase 1: every W element along its unkicked path over [0, h]
     def phase1(start, valid, c):
@@ -314,7 +313,7 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         npos = jnp.where(new, wlen + rank, wl.shape[0])
         wi = wi.at[npos].set(tgt, mode="drop")
         wl = wl.at[npos].set(lt, mode="drop")
-        wc = wc.at[npos].set(clock_full[tsafe], mode="drop")
+        wc = wc.at[npos].set(st.clock[tsafe], mode="drop")  # outsiders' clocks: untouched in a step
         slot = slot.at[jnp.where(new, tgt, s)].set(npos, mode="drop")
         wlen = wlen + jnp.sum(new, dtype=jnp.int32)
         tslot = jnp.where(new, npos, tslot)
@@ -339,7 +338,6 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         return (done, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
                 dsum, jump, jump_w, key, it + 1)
 
-    clock_full = st.clock                        # outsiders' clocks are not changed in a step
     key, sub = jax.random.split(st.key)
     zn = jnp.zeros((n,))
     c = jax.lax.while_loop(q_cond, q_body, (

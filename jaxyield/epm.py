@@ -125,20 +125,18 @@ def _sigma(p, s: EPMState):
     return p.G * (s.lsum / m + s.gamma)
 
 
-def _gdot_profile(p, s: EPMState, homogeneous, h=0.0):
-    """Streamline shear rates from force balance.  h > 0: the rates of an implicit step
-    of length h, gdot + (mean(sigma) - sigma_n)/(eta + G h) (h = 0: explicit)."""
+def _gdot_profile(p, s: EPMState, homogeneous):
+    """Streamline shear rates from explicit force balance, gdot + (mean(sigma) - sigma_n)/eta."""
     sig = _sigma(p, s)
     if homogeneous:
         return jnp.full_like(sig, p.gdot)
-    return p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
+    return p.gdot + (jnp.mean(sig) - sig) / p.eta
 
 
-def _readout(p, s, homogeneous, h=0.0):
-    """Sigma and B = var_n(gdot_n)/gdot^2, with the rates the scheme actually uses
-    (h: the implicit step of the fast method, 0 for the paper's explicit scheme)."""
+def _readout(p, s, homogeneous):
+    """Sigma and B = var_n(gdot_n)/gdot^2 with the explicit rates the paper's scheme uses."""
     sig = _sigma(p, s)
-    gd = _gdot_profile(p, s, homogeneous, h)
+    gd = _gdot_profile(p, s, homogeneous)
     return jnp.mean(sig) + p.eta * p.gdot, obs.banding_variance(gd, p.gdot)
 
 
@@ -158,15 +156,14 @@ def _compact(mask, chunk, block=256, max_blocks=256):
     return jnp.where(loc < max_blocks * block, idx, size)
 
 
-def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks, after=None):
-    """Apply every yield in the boolean mask: the element restarts from l = 0 (it sits at
-    ``after`` at the end of the step, 0 unless given), draws a new clock, and kicks one
-    random element on each of n-1, n, n+1 by w*l*(-1, +2, -1), l the yield size."""
+def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks):
+    """Apply every yield in the boolean mask: the element restarts from l = 0, draws a new
+    clock, and kicks one random element on each of n-1, n, n+1 by w*l*(-1, +2, -1), l the
+    yield size."""
     n, m = s.l_rel.shape
     size = n * m
     offsets = jnp.array([-1, 0, 1])
     weights = jnp.array([-1.0, 2.0, -1.0])
-    after = jnp.zeros((), jnp.float32) if after is None else after
 
     def cond(c):
         _, remaining, _, i = c
@@ -180,10 +177,9 @@ def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks, after=No
         safe = jnp.minimum(idx, size - 1)
         row = safe // m
         flat = st.l_rel.ravel()
-        post = jnp.broadcast_to(after, (n, m)).ravel()[safe].astype(jnp.float64)
         l_end = flat[safe].astype(jnp.float64) + st.gamma[row]
-        l_y = jnp.where(yes, l_end - post, 0.0)  # strain released by the yield
-        flat = flat.at[idx].set((post - st.gamma[row]).astype(jnp.float32), mode="drop")
+        l_y = jnp.where(yes, l_end, 0.0)  # strain released by the yield
+        flat = flat.at[idx].set((-st.gamma[row]).astype(jnp.float32), mode="drop")
         clock = st.clock.ravel().at[idx].set(new_clock(k_c, (chunk,)), mode="drop")
         dsum = jnp.zeros((n,)).at[row].add(-l_y)
         # coupling kicks, one random element on each of n-1, n, n+1
