@@ -1,21 +1,38 @@
 """jaxyield: ductile and brittle yielding of amorphous materials, on JAX.
 
-float64 is switched on at import: the fluidity model's tau spans 1 ... 1e12.
+Importing jaxyield changes no JAX setting.  The high-level functions (``run``,
+``run_fluidity``, ``run_epm``) and the CLI compute in float64 inside their own
+``jax.enable_x64(True)`` scope; the kernels (``solve_*``) need float64 and refuse with a
+ValueError when it is off (call them inside ``with jax.enable_x64(True):``).
 """
 
-import jax as _jax
+from importlib.metadata import PackageNotFoundError as _NotFound
+from importlib.metadata import version as _version
 
-_jax.config.update("jax_enable_x64", True)
+try:
+    __version__ = _version("jaxyield")
+except _NotFound:  # running from a source tree that is not installed
+    __version__ = "0+unknown"
 
 from . import observables  # noqa: E402
-from ._epm_master import master_equation_curve  # noqa: E402
-from .epm import EPMParams, EPMResult, EPMRun, epm_jit, epm_params, run_epm, solve_epm  # noqa: E402
+from ._epm_master import master_equation_curve, steady_stress_renewal  # noqa: E402
+from ._runtime import count_compilations, default_cache_dir, enable_compilation_cache  # noqa: E402
+from .epm import (  # noqa: E402
+    EPMParams,
+    EPMResult,
+    EPMState,
+    epm_jit,
+    epm_params,
+    master_curves,
+    run_epm,
+    solve_epm,
+)
 from .fluidity import (  # noqa: E402
     FluidityParams,
     FluidityResult,
-    FluidityRun,
     default_strain_max,
     fluidity_params,
+    homogeneous_curves,
     homogeneous_exact,
     homogeneous_tau_exact,
     run_fluidity,
@@ -24,10 +41,18 @@ from .fluidity import (  # noqa: E402
     steady_stress_exact,
     strain_grid,
 )
+from .models import Model, get_model, model_names, register, run  # noqa: E402
+from .models import _register_builtin as _reg  # noqa: E402
+from .results import Curves, Run, Status  # noqa: E402
+
+_reg()
 
 __all__ = [
-    "EPMParams", "EPMResult", "EPMRun", "epm_jit", "epm_params", "master_equation_curve", "run_epm", "solve_epm",
-    "FluidityParams", "FluidityResult", "FluidityRun", "default_strain_max", "fluidity_params",
-    "homogeneous_exact", "homogeneous_tau_exact", "observables", "run_fluidity", "solve_banded",
-    "solve_homogeneous", "steady_stress_exact", "strain_grid",
+    "Curves", "Model", "Run", "Status", "__version__", "count_compilations", "default_cache_dir",
+    "enable_compilation_cache", "get_model", "model_names", "register", "run",
+    "EPMParams", "EPMResult", "EPMState", "epm_jit", "epm_params", "master_curves",
+    "master_equation_curve", "run_epm", "solve_epm", "steady_stress_renewal",
+    "FluidityParams", "FluidityResult", "default_strain_max", "fluidity_params",
+    "homogeneous_curves", "homogeneous_exact", "homogeneous_tau_exact", "observables",
+    "run_fluidity", "solve_banded", "solve_homogeneous", "steady_stress_exact", "strain_grid",
 ]

@@ -43,9 +43,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from . import observables as obs
+from ._flow import force_balance, kick_rows, kick_sizes, total_stress
+from .results import Status
+
 BIG = 3.0e38  # clock of an element already queued to yield in this step
-_OFFSETS = jnp.array([-1, 0, 1], jnp.int32)
-_WEIGHTS = jnp.array([-1.0, 2.0, -1.0])
 
 
 class FastState(eqx.Module):
@@ -99,21 +101,22 @@ def _rates(p, st, m, homogeneous, h):
     sig = p.G * (st.lsum / m + st.gamma)
     if homogeneous:
         return jnp.full_like(sig, p.gdot)
-    return p.gdot + (jnp.mean(sig) - sig) / (p.eta + p.G * h)
+    return force_balance(sig, p.gdot, p.eta, p.G * h)
 
 
 def readout(p, st, m, homogeneous):
-    """(Sigma, B): B = var_n(gdot_n)/gdot^2 with the continuous-time rates (see module)."""
+    """(Sigma, B): B = var_n(gdot_n)/gdot^2 with the continuous-time rates (see module):
+    the implicit rates of the last step, with each of its stress jumps counted at its
+    exact decay instead of the implicit weight."""
     sig = p.G * (st.lsum / m + st.gamma)
-    total = jnp.mean(sig) + p.eta * p.gdot
+    total = total_stress(sig, p.gdot, p.eta)
     if homogeneous:
         return total, jnp.zeros(())
     h = st.h_prev
-    dev = sig - jnp.mean(sig)
     jw = st.jump_w - jnp.mean(st.jump_w)
     j = st.jump - jnp.mean(st.jump)
-    gd = p.gdot - dev / (p.eta + p.G * h) - (jw / p.eta - j / (p.eta + p.G * h))
-    return total, jnp.var(gd) / p.gdot**2
+    gd = force_balance(sig, p.gdot, p.eta, p.G * h) - (jw / p.eta - j / (p.eta + p.G * h))
+    return total, obs.banding_variance(gd, p.gdot)
 
 
 def init(p, key, n, m, *, pad):
@@ -286,8 +289,8 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         wl = wl.at[drop].set(after - ge32[row], mode="drop")
         wc = wc.at[drop].set(jax.random.exponential(k_c, (chunk,), jnp.float32), mode="drop")
         decay = jnp.exp(-decay_rate * (h32 - ty))
-        rows = (row[:, None] + _OFFSETS[None, :]) % n
-        kick = (p.w.astype(jnp.float32) * l_y[:, None] * _WEIGHTS[None, :].astype(jnp.float32)).ravel()
+        rows = kick_rows(row, n)
+        kick = kick_sizes(p.w.astype(jnp.float32), l_y).ravel()
         cols = jax.random.randint(k_t, (chunk, 3), 0, m, dtype=jnp.int32)
         tgt = jnp.where(yes[:, None], rows * m + cols, s).astype(jnp.int32).ravel()
         tsafe = jnp.minimum(tgt, s - 1)
@@ -352,8 +355,9 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
 
 def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
           block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000):
-    """One run of the fast method; (Sigma, B) saved at the uniform strain grid ``strain``.
-    Returns (stress, banding, n_steps, n_rebuilds, ok)."""
+    """One run of the fast method; (Sigma, B) saved at the strains ``strain`` (uniform
+    from 0; repeats of the last value are padding and take no steps).
+    Returns (stress, banding, n_steps, n_rebuilds, status code)."""
     s = n * m
     pad = max(block, 3 * chunk)
     w_target = min(s, max(2 * block, s // 256)) if w_target is None else w_target
@@ -398,11 +402,11 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
 
     def save(c, k):
         st, t, ok, count, nreb = c
-        t_end = (k + 1) * dt_save
+        t_end = jnp.where(strain[k + 1] > strain[k], (k + 1) * dt_save, t)
         st, t, ok, count, nreb, _ = jax.lax.while_loop(
             lambda c: (c[1] < c[5] * (1 - 1e-12)) & (c[3] < max_steps), one_step,
             (st, t, ok, count, nreb, t_end))
-        return (st, t, ok & (count < max_steps), count, nreb), readout(p, st, m, homogeneous)
+        return (st, t, ok, count, nreb), readout(p, st, m, homogeneous)
 
     z = jnp.zeros((), jnp.int32)
     init_c = (st0, jnp.zeros(()), jnp.array(True), z, z)
@@ -410,5 +414,7 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
     s0, _ = readout(p, st0, m, homogeneous)
     # B at the start is not banding: the random stress differences of the initial state
     # relax within eta/G; the first saved value is repeated there
+    status = jnp.where(count >= max_steps, jnp.int32(Status.MAX_STEPS),
+                       jnp.where(ok, jnp.int32(Status.OK), jnp.int32(Status.QUEUE_OVERFLOW)))
     return (jnp.concatenate([s0[None], stress]), jnp.concatenate([banding[:1], banding]),
-            count, nreb, ok)
+            count, nreb, status)

@@ -52,6 +52,8 @@ import numpy as np
 from jax import lax
 from jax.scipy.special import gammaln, log_ndtr, ndtr
 
+from .observables import hann_mean, peak_stress_refined  # noqa: F401  (their home is observables)
+
 __all__ = ["master_equation_curve", "master_equation_yield", "master_equation_solve",
            "steady_stress_renewal", "hann_mean", "peak_stress_refined"]
 
@@ -244,6 +246,9 @@ def master_equation_solve(gdot, ltilde, strain_max, *, tau0=1.0, G=1.0, n_per_lc
     so the sharp-cohort pulses of width ~1/k are not resolved when k h > 1); ``above``, the
     fraction of elements above threshold (= y/k); ``mass``, the total probability (1 up to the
     O(h^2) error: a diagnostic)."""
+    from ._runtime import require_x64
+
+    require_x64("master_equation_solve")
     strain_max, G = _check_static(strain_max, n_per_lc, G)
     for name, v in (("gdot", gdot), ("ltilde", ltilde), ("tau0", tau0)):
         _check_value(name, v)
@@ -349,25 +354,3 @@ def steady_stress_renewal(gdot, *, eta=0.05, tau0=1.0, G=1.0):
     L = math.sqrt(2.0 / G)
     gg = gdot * tau0
     return G * (0.5 * L * L + L * gg + gg * gg) / (L + gg) + eta * gdot
-
-
-def hann_mean(strain, stress, start):
-    """Hann-weighted mean of a curve over strain >= start.  This is how a steady state is
-    read off the persistently oscillating homogeneous curve: the raised-cosine window
-    suppresses an oscillation of N periods in the window as ~ 1/N^3 (a plain mean: 1/N)."""
-    strain = jnp.asarray(strain)
-    x = (strain - start) / (strain[-1] - start)
-    w = jnp.where(x >= 0.0, jnp.sin(jnp.pi * jnp.clip(x, 0.0, 1.0)) ** 2, 0.0)
-    return jnp.sum(w * stress, axis=-1) / jnp.sum(w)
-
-
-def peak_stress_refined(stress):
-    """Maximum of a sampled curve refined by a parabola through the three points around it
-    (smooth in the parameters while the argmax stays put, hence differentiable).  Global
-    maximum: for weak annealing (ltilde >~ 0.2) at slow shear the later maxima of the
-    persistent oscillation exceed the first one, so pass a truncated curve for the first."""
-    i = jnp.clip(jnp.argmax(stress), 1, stress.shape[-1] - 2)
-    s0, s1, s2 = stress[i - 1], stress[i], stress[i + 1]
-    den = s0 - 2.0 * s1 + s2
-    safe = jnp.where(den < 0.0, den, -1.0)
-    return jnp.where(den < 0.0, s1 - (s2 - s0) ** 2 / (8.0 * safe), s1)

@@ -1,72 +1,53 @@
-"""Shared run plumbing: the result container, the compile cache and the float64 check."""
+"""Shared run plumbing: float64 scoping, the compile caches, save grids.
+
+float64.  Importing jaxyield changes no JAX setting.  The high-level entry points
+(``run_fluidity``, ``run_epm``, ``jaxyield.run``, the CLI) compute inside
+``jax.enable_x64(True)`` whatever the user's global setting; the kernels (``solve_*``),
+which a user traces inside their own ``jit``/``vmap``/``grad``, refuse with a ValueError
+when float64 is off, because tau spans 1 ... 1e12 and float32 loses the ageing term.
+
+Compilation.  :func:`compiled` keeps one executable per static configuration and
+argument shapes in memory, so a second call with new parameter values does not
+recompile.  :func:`enable_compilation_cache` turns on JAX's persistent cache on disk
+(the CLI and scripts do), so a new process reuses the executables of an earlier one.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import math
+import os
 import time
-from typing import ClassVar
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import observables as obs
-
-
-class RunResult(eqx.Module):
-    """Curves of one state point over K seeds plus bookkeeping.
-
-    params: the model's parameter Module; strain (T,); stress, banding: (K, T);
-    n_steps (K,); ok (K,); wall_s: computation time including compilation; compile_s:
-    the compilation part; config: static settings.  Subclasses name the model, the
-    parameters reported by :meth:`summary` and the steady-state window ``tail``.
-    """
-
-    params: eqx.Module
-    strain: jax.Array
-    stress: jax.Array
-    banding: jax.Array
-    n_steps: jax.Array
-    ok: jax.Array
-    wall_s: float = eqx.field(static=True)
-    compile_s: float = eqx.field(static=True)
-    config: dict = eqx.field(static=True)
-
-    model: ClassVar[str] = ""
-    reported: ClassVar[tuple] = ()
-    tail: ClassVar[float] = 0.1
-
-    def observables(self, tail=None):
-        """Per-seed scalar observables, each an array of shape (K,)."""
-        return obs.summarize(self.strain, self.stress, self.banding,
-                             self.tail if tail is None else tail)
-
-    def summary(self):
-        """JSON-ready dict: means over seeds (and std of S_max, B_max when K > 1)."""
-        o = {k: np.asarray(v) for k, v in self.observables().items()}
-        k = int(self.stress.shape[0])
-        out = dict(model=self.model, **{n: float(getattr(self.params, n)) for n in self.reported},
-                   **self.config)
-        for name, v in o.items():
-            out[name] = float(np.mean(v))
-        if k > 1:
-            out["S_max_std"] = float(np.std(o["S_max"], ddof=1))
-            out["B_max_std"] = float(np.std(o["B_max"], ddof=1))
-        out.update(n_seeds=k, n_steps=int(np.max(self.n_steps)), ok=bool(np.all(self.ok)),
-                   wall_s=self.wall_s, compile_s=self.compile_s)
-        return out
-
-
 _COMPILED: dict = {}
+
+
+def x64():
+    """Context in which JAX computes in float64 (whatever the global setting)."""
+    return jax.enable_x64(True)
+
+
+def require_x64(what="jaxyield kernels"):
+    """ValueError unless float64 is on (globally or in a ``jax.enable_x64(True)`` block)."""
+    if not jax.config.jax_enable_x64:
+        raise ValueError(
+            f"{what} compute in float64 (tau spans 1..1e12; float32 loses the ageing term): "
+            "call inside `with jax.enable_x64(True):` or set jax_enable_x64 "
+            "(run_fluidity, run_epm, jaxyield.run and the CLI do this themselves)")
 
 
 def compiled(kind, static, fn, *args, compiler_options=None):
     """Compile ``fn`` once per static configuration and argument shapes; later calls
-    with new parameter values reuse it.  Returns (executable, seconds spent compiling).
+    with new parameter values reuse it.  Returns (executable, seconds spent tracing,
+    lowering and compiling; 0.0 when it came from memory).
     compiler_options: XLA options for this executable only (see jaxyield.epm)."""
-    shapes = tuple(jax.tree_util.tree_map(lambda a: (jnp.shape(a), jnp.result_type(a)),
-                                          jax.tree_util.tree_leaves(args)))
-    key = (kind, static, shapes)
+    leaves, treedef = jax.tree_util.tree_flatten(args)  # the treedef holds static fields
+    shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
+    key = (kind, static, treedef, shapes, bool(jax.config.jax_enable_x64))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t = time.perf_counter()
@@ -75,7 +56,98 @@ def compiled(kind, static, fn, *args, compiler_options=None):
     return exe, time.perf_counter() - t
 
 
-def require_x64():
-    if not jax.config.jax_enable_x64:
-        raise ValueError("dtype must be float64 for banded runs (tau spans 1..1e12 and "
-                         "float32 loses the ageing term); enable jax_enable_x64")
+def default_cache_dir():
+    """$JAXYIELD_CACHE_DIR, else $XDG_CACHE_HOME/jaxyield/xla, else ~/.cache/jaxyield/xla."""
+    env = os.environ.get("JAXYIELD_CACHE_DIR")
+    if env:
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxyield", "xla")
+
+
+def enable_compilation_cache(path=None):
+    """Turn on JAX's persistent compilation cache in folder ``path`` (default:
+    :func:`default_cache_dir`); executables compiled in one process are then loaded, not
+    recompiled, by the next.  A process-wide JAX setting, so the library never calls it on
+    import: the CLI and the scripts do.  Delete the folder to clear it.  Returns the path."""
+    path = os.path.abspath(os.path.expanduser(path or default_cache_dir()))
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+@contextlib.contextmanager
+def count_compilations():
+    """Count XLA backend compilations (persistent-cache hits excluded) inside the block:
+    ``with count_compilations() as n: ...; n[0]``."""
+    import jax.monitoring as mon
+
+    box = [0]
+
+    def listen(name, duration, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            box[0] += 1
+        elif name == "/jax/compilation_cache/cache_retrieval_time_sec":
+            box[0] -= 1  # a cache hit reports a backend "compile" of the loaded executable too
+
+    mon.register_event_duration_secs_listener(listen)
+    try:
+        yield box
+    finally:
+        mon.unregister_event_duration_listener(listen)
+
+
+# ------------------------------------------------------------------------ save grids
+
+def save_grid(strain_max, dstrain, capacity):
+    """Saved strains 0, dstrain, ..., n*dstrain >= strain_max, padded to a fixed length by
+    repeating the last value, so runs with other windows reuse one compiled kernel.
+    The length is ``capacity`` (or capacity*2^j, the least that holds the window).
+    Returns (strain (L,) numpy float64, number of real points T)."""
+    n = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
+    t = n + 1
+    cap = int(capacity)
+    while cap < t:
+        cap = 2 * cap - 1
+    strain = np.full(cap, n * dstrain)
+    strain[:t] = np.linspace(0.0, n * dstrain, t)
+    return strain, t
+
+
+def check_strain(strain, name="strain"):
+    """Check a concrete save grid: 1-D, finite, starting at 0, uniformly spaced, then
+    possibly padded by repeats of its last value (what :func:`save_grid` makes).
+    Returns the number of real points, or None for a traced array (not checkable)."""
+    try:
+        s = np.asarray(strain, dtype=np.float64)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return None
+    if s.ndim != 1 or s.shape[0] < 2:
+        raise ValueError(f"{name} must be a 1-D array of at least 2 saved strains (got shape {s.shape})")
+    if not np.all(np.isfinite(s)):
+        raise ValueError(f"{name} must be finite")
+    if s[0] != 0.0:
+        raise ValueError(f"{name} must start at 0 (got {s[0]!r})")
+    if np.any(np.diff(s) < 0):
+        raise ValueError(f"{name} must be non-decreasing")
+    t = int(np.searchsorted(s, s[-1], side="left")) + 1  # real points: up to the first maximum
+    d = np.diff(s[:t])
+    if t < 2:
+        raise ValueError(f"{name} must increase from 0")
+    if np.any(s[t:] != s[-1]) or np.max(np.abs(d - d[0])) > 1e-9 * max(s[-1], d[0]):
+        raise ValueError(f"{name} must be uniformly spaced from 0 (spacing varies from {d.min():.6g} "
+                         f"to {d.max():.6g}); only repeats of the last value may follow")
+    return t
+
+
+def as_f64(x):
+    """Converter for parameter fields: float64 arrays that keep their full value whatever
+    the x64 setting (numpy when JAX's float64 is off, so nothing is rounded to float32
+    before a run enters its float64 scope); tracers pass through unchanged."""
+    if isinstance(x, jax.core.Tracer):
+        return x
+    if jax.config.jax_enable_x64:
+        return jnp.asarray(x, dtype=jnp.float64)
+    return np.asarray(x, dtype=np.float64)

@@ -1,13 +1,22 @@
-"""Command line: a thin layer over the public API.
+"""Command line: a thin layer over the model registry (one code path for every model).
 
-    jaxyield run fluidity --gdot G --tw T [--homogeneous] [--eta E] [--l0 L] [--delta D]
-        [--grid N] [--seeds K] [--seed S] [--strain-max X] [--method fast|paper]
-        [--rtol R] [--scheme kvaerno5|euler] [--max-steps M] [--json] [--out FILE]
+    jaxyield run fluidity --gdot G --tw T [--homogeneous] [--streamlines N | --grid N]
+        [--seeds K] [--seed S] [--strain-max X] [--method fast|paper] [--eta E] [--l0 L]
+        [--delta D] [--rtol R] [--scheme kvaerno5|euler] [--max-steps M] [--dt DT]
+        [--json] [--out FILE] [--cache-dir DIR | --no-cache]
     jaxyield run epm --gdot G --ltilde L [--homogeneous] [--streamlines N] [--elements M]
-        [--w W] [--eta E] [--seeds K] [--seed S] [--strain-max X]
-        [--method fast|paper|ensemble] [--json] [--out FILE]
+        [--seeds K] [--seed S] [--strain-max X] [--method fast|paper|master|ensemble]
+        [--w W] [--eta E] [--dstrain D] [--dt DT] [--h-max H] [--dl-max D] [--chunk C]
+        [--json] [--out FILE] [--cache-dir DIR | --no-cache]
+    jaxyield --version
 
-Bad input: one line on stderr, exit status 2.  A run whose solver failed: exit 1.
+Compiled kernels are kept in JAX's persistent compilation cache (default
+~/.cache/jaxyield/xla, or $JAXYIELD_CACHE_DIR; delete the folder to clear it), so a
+repeat invocation loads them instead of compiling.
+
+Bad input: one line on stderr, exit status 2.  A run in which any seed failed: the JSON
+(or table) is still printed, with null for values that are not numbers, then one line
+on stderr naming the cause, exit status 1.
 """
 
 from __future__ import annotations
@@ -28,54 +37,57 @@ class _UsageError(Exception):
     """A command-line usage error (reported in one line, exit status 2)."""
 
 
+def _flag(name):
+    return "--" + name.replace("_", "-")
+
+
 def _parser():
+    from . import __version__
+    from .models import _REGISTRY
+
     p = _Parser(prog="jaxyield", description="Ductile and brittle yielding simulator.")
+    p.add_argument("--version", action="version", version=f"jaxyield {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run one model at one state point")
     models = run.add_subparsers(dest="model", required=True, parser_class=_Parser)
-    fl = models.add_parser("fluidity", help="thermal fluidity model (paper Eqs. 1-2)")
-    fl.add_argument("--gdot", required=True, help="imposed mean shear rate (> 0)")
-    fl.add_argument("--tw", required=True, help="sample age before shear (>= 0)")
-    fl.add_argument("--homogeneous", action="store_true", help="forbid banding (0-D problem)")
-    fl.add_argument("--eta", default="0.05", help="solvent viscosity (> 0), default 0.05")
-    fl.add_argument("--l0", default="1e-3", help="mesoscopic length (>= 0), default 1e-3")
-    fl.add_argument("--delta", default="0.01", help="noise amplitude / gdot (>= 0), default 0.01")
-    fl.add_argument("--grid", default=None, help="cells across the gap (default 300 fast, 3000 paper)")
-    fl.add_argument("--seeds", default="1", help="noise realisations (>= 1)")
-    fl.add_argument("--seed", default="0", help="base random seed (>= 0)")
-    fl.add_argument("--strain-max", default=None, help="strain window (default 1.5 x peak strain + 10)")
-    fl.add_argument("--method", default="fast", help="fast (ours) or paper (explicit Euler, Dt=0.01)")
-    fl.add_argument("--rtol", default=None, help="step tolerance of the fast / homogeneous solver")
-    fl.add_argument("--scheme", default="kvaerno5", help="fast method's integrator: kvaerno5 (default) or euler")
-    fl.add_argument("--max-steps", default=None, help="cap on adaptive solver steps (default 200000)")
-    fl.add_argument("--json", action="store_true", help="print one JSON object")
-    fl.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
-    ep = models.add_parser("epm", help="athermal elastoplastic ensemble")
-    ep.add_argument("--gdot", required=True, help="imposed mean shear rate (> 0)")
-    ep.add_argument("--ltilde", required=True, help="width of the initial strain distribution (> 0)")
-    ep.add_argument("--homogeneous", action="store_true",
-                    help="forbid banding (master equation, or the ensemble with --method ensemble)")
-    ep.add_argument("--streamlines", default="20", help="streamlines N (>= 1), default 20")
-    ep.add_argument("--elements", default="80000", help="elements per streamline M (>= 1), default 80000")
-    ep.add_argument("--w", default="0.05", help="coupling strength (0 .. 0.5), default 0.05")
-    ep.add_argument("--eta", default="0.05", help="solvent viscosity (> 0), default 0.05")
-    ep.add_argument("--seeds", default="1", help="realisations (>= 1)")
-    ep.add_argument("--seed", default="0", help="base random seed (>= 0)")
-    ep.add_argument("--strain-max", default=None, help="strain window (default 3 l_c + 4 ltilde + 2)")
-    ep.add_argument("--method", default=None, help="fast (default, ours), paper (Dt = 0.05), or ensemble (with --homogeneous)")
-    ep.add_argument("--json", action="store_true", help="print one JSON object")
-    ep.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
+    for model in _REGISTRY.values():
+        mp = models.add_parser(model.name, help=model.description)
+        mp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+        mp.add_argument(_flag(model.annealing), required=True, dest="annealing", help=model.annealing_help)
+        mp.add_argument("--homogeneous", action="store_true",
+                        help="forbid banding (methods: " + ", ".join(model.homogeneous_methods) + ")")
+        defaults = ", ".join(f"{k} {v}" for k, v in model.streamlines.items())
+        mp.add_argument("--streamlines", default=None, help=f"y-resolution: streamlines/cells (default {defaults})")
+        if model.name == "fluidity":
+            mp.add_argument("--grid", default=None, help="alias of --streamlines")
+        mp.add_argument("--seeds", default="1", help="realisations (>= 1)")
+        mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
+        mp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
+        mp.add_argument("--method", default=None,
+                        help="banded: " + ", ".join(model.methods) + f" (default {model.methods[0]})")
+        for opt in model.options:
+            if opt.kind == "flag":
+                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
+            else:
+                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+        mp.add_argument("--json", action="store_true", help="print one JSON object")
+        mp.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
+        mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+        mp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     return p
 
 
 def write_curves(path, result, meta):
     """Write strain, Sigma and B per seed.  .csv: '#'-commented JSON header, then columns
     strain, stress_seed0.., banding_seed0..; otherwise .npz with arrays strain (T,),
-    stress (K,T), banding (K,T) and 'meta' (a JSON string naming units and parameters)."""
+    stress (K,T), banding (K,T), status (K,) and 'meta' (a JSON string naming units and
+    parameters).  Read back with ``jaxyield.cli.read_curves``."""
+    from .results import dumps
+
     strain = np.asarray(result.strain)
     stress, banding = np.asarray(result.stress), np.asarray(result.banding)
-    bdef = ("B = var_n(gdot_n)/gdot^2" if meta.get("model") == "epm"
-            else "B = (gdot_max - gdot_min)/gdot")
+    bdef = {"banding_variance": "B = var_n(gdot_n)/gdot^2", "banding_range": "B = (gdot_max - gdot_min)/gdot",
+            "banding_std": "B = std_n(gdot_n)/gdot"}[result.banding_measure]
     meta = dict(meta, columns="strain: mean strain gdot*t; stress: total shear stress Sigma [G]; "
                               f"banding: {bdef} per seed",
                 shape="stress, banding: (seeds, strain points)")
@@ -83,30 +95,50 @@ def write_curves(path, result, meta):
         k = stress.shape[0]
         cols = ["strain"] + [f"stress_seed{i}" for i in range(k)] + [f"banding_seed{i}" for i in range(k)]
         data = np.column_stack([strain, stress.T, banding.T])
-        header = "jaxyield curves\n" + json.dumps(meta) + "\n" + ",".join(cols)
+        header = "jaxyield curves\n" + dumps(meta) + "\n" + ",".join(cols)
         np.savetxt(path, data, delimiter=",", header=header, comments="# ")
     else:
         with open(path, "wb") as fh:
-            np.savez(fh, strain=strain, stress=stress, banding=banding, meta=json.dumps(meta))
+            np.savez(fh, strain=strain, stress=stress, banding=banding, status=np.asarray(result.status),
+                     meta=dumps(meta))
 
 
-def _run_fluidity(a):
-    from . import run_fluidity
+def read_curves(path):
+    """Read a file written by ``--out``: returns (dict of arrays strain (T,), stress (K,T),
+    banding (K,T), meta dict).  Plain numpy/JSON: no code is run."""
+    if str(path).endswith(".csv"):
+        with open(path) as fh:
+            fh.readline()
+            meta = json.loads(fh.readline()[2:])
+        data = np.loadtxt(path, delimiter=",", ndmin=2)
+        k = (data.shape[1] - 1) // 2
+        return dict(strain=data[:, 0], stress=data[:, 1:1 + k].T, banding=data[:, 1 + k:].T), meta
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {n: z[n] for n in z.files if n != "meta"}
+        meta = json.loads(str(z["meta"]))
+    return arrays, meta
 
-    kw = dict(homogeneous=a.homogeneous, eta=a.eta, l0=a.l0, delta=a.delta, seeds=a.seeds,
-              seed=a.seed, method=a.method, scheme=a.scheme)
-    for name in ("grid", "strain_max", "rtol", "max_steps"):
-        v = getattr(a, name)
-        if v is not None:
-            kw[name] = v
-    if a.method not in ("fast", "paper"):
-        raise ValueError(f"--method must be one of fast, paper (got {a.method!r})")
-    _as_int(kw, ("grid", "seeds", "seed", "max_steps"))
-    res = run_fluidity(a.gdot, a.tw, **kw)
-    s = res.summary()
-    kind = "homogeneous" if a.homogeneous else f"banded ({s['method']}, grid {s['grid']})"
-    label = f"fluidity gdot={s['gdot']:g} tw={s['tw']:g} {kind}"
-    return _report(a, res, s, label, "see n_steps; try a smaller --rtol or --strain-max")
+
+def _kwargs(a, model):
+    kw = dict(homogeneous=a.homogeneous, seeds=a.seeds, seed=a.seed)
+    ints = ["seeds", "seed", "streamlines"]
+    for name in ("streamlines", "strain_max", "method"):
+        if getattr(a, name) is not None:
+            kw[name] = getattr(a, name)
+    if getattr(a, "grid", None) is not None:
+        kw["grid"] = a.grid
+        ints.append("grid")
+    for opt in model.options:
+        v = getattr(a, opt.name)
+        if opt.kind == "flag":
+            if v:
+                kw[opt.name] = True
+        elif v is not None:
+            kw[opt.name] = v
+            if opt.kind == "int":
+                ints.append(opt.name)
+    _as_int(kw, ints)
+    return kw
 
 
 def _as_int(kw, names):
@@ -115,57 +147,63 @@ def _as_int(kw, names):
             try:
                 f = float(kw[name])
             except ValueError:
-                raise ValueError(f"--{name} must be an integer (got {kw[name]!r})") from None
+                raise ValueError(f"--{name.replace('_', '-')} must be an integer (got {kw[name]!r})") from None
             if not np.isfinite(f) or not f.is_integer():
-                raise ValueError(f"--{name} must be an integer (got {kw[name]!r})")
+                raise ValueError(f"--{name.replace('_', '-')} must be an integer (got {kw[name]!r})")
             kw[name] = int(f)
 
 
-def _report(a, res, summary, label, hint):
+def _fmt(v):
+    return "n/a" if v is None else f"{v:.6g}"
+
+
+def _report(a, res, summary, label):
+    from .results import dumps
+
     if a.out:
         write_curves(a.out, res, summary)
     if a.json:
-        print(json.dumps(summary))
+        print(dumps(summary))
     else:
         print(f"{label}, {summary['n_seeds']} seed(s)")
         for k in ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max"):
-            extra = f" +- {summary[k + '_std']:.4g}" if k + "_std" in summary else ""
-            print(f"  {k:15s} {summary[k]:.6g}{extra}")
+            std = summary.get(k + "_std")
+            extra = f" +- {std:.4g}" if std is not None else ""
+            print(f"  {k:15s} {_fmt(summary[k])}{extra}")
         print(f"  steps {summary['n_steps']}, wall {summary['wall_s']:.2f} s (compile {summary['compile_s']:.2f} s)")
-    if not summary["ok"]:
-        print(f"jaxyield: error: the solver failed on at least one run; {hint}", file=sys.stderr)
+    msg = res.failure_message()
+    if msg:
+        print(f"jaxyield: error: {msg}", file=sys.stderr)
         return 1
     return 0
 
 
-def _run_epm(a):
-    from .epm import run_epm
+def _run(a):
+    from .models import get_model
+    from ._runtime import enable_compilation_cache
 
-    kw = dict(homogeneous=a.homogeneous, streamlines=a.streamlines, elements=a.elements, w=a.w,
-              eta=a.eta, seeds=a.seeds, seed=a.seed, method=a.method)
-    if a.strain_max is not None:
-        kw["strain_max"] = a.strain_max
-    if a.method is not None and a.method not in ("fast", "paper", "ensemble"):
-        raise ValueError(f"--method must be one of fast, paper, ensemble (got {a.method!r})")
-    _as_int(kw, ("streamlines", "elements", "seeds", "seed"))
-    res = run_epm(a.gdot, a.ltilde, **kw)
+    model = get_model(a.model)
+    kw = _kwargs(a, model)
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
+    res = model.run(a.gdot, a.annealing, **kw)
     s = res.summary()
     kind = "homogeneous" if a.homogeneous else "banded"
-    label = f"epm gdot={s['gdot']:g} ltilde={s['ltilde']:g} {kind} ({s['method']})"
-    return _report(a, res, s, label, "a chunked yield loop overflowed")
+    label = f"{model.name} gdot={s['gdot']:g} {model.annealing}={s[model.annealing]:g} {kind} ({s['method']})"
+    return _report(a, res, s, label)
 
 
 def main(argv=None):
     try:
         a = _parser().parse_args(argv)
-        if a.command == "run" and a.model == "fluidity":
-            return _run_fluidity(a)
-        if a.command == "run" and a.model == "epm":
-            return _run_epm(a)
+        if a.command == "run":
+            return _run(a)
     except (_UsageError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxyield: error: {msg}", file=sys.stderr)
         return 2
+    except SystemExit as e:  # --version and --help exit through argparse
+        return e.code if isinstance(e.code, int) else 0
     except KeyboardInterrupt:
         print("jaxyield: interrupted", file=sys.stderr)
         return 130

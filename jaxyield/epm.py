@@ -23,14 +23,17 @@ pass over the elements plus work proportional to the number of yields.
 
 ``homogeneous=True`` in the ensemble: gdot_n = gdot on every streamline (coupling kept).
 The deterministic homogeneous limit (master equation) is in :mod:`jaxyield._epm_master`.
+
+Stability of the paper scheme: its explicit force balance multiplies the streamline
+stress differences by (1 - G Dt/eta) each step.  At the paper's Dt = eta = 0.05 the factor
+is exactly 0 (every step erases all stress differences); for G Dt/eta >= 2 (eta <= 0.025 at
+Dt = 0.05) it is unstable, and such runs are refused with a ValueError naming the limit.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import time
-from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -41,11 +44,15 @@ from . import _validate as V
 from . import _epm_fast
 from . import observables as obs
 from ._epm_master import master_equation_curve
-from ._runtime import RunResult, compiled, require_x64
+from ._flow import force_balance, kick_rows, kick_sizes, total_stress
+from ._runtime import as_f64 as _f64
+from ._runtime import check_strain, compiled, require_x64, save_grid, x64
+from .results import Curves, Run, Status, make_curves, trim
 
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
+DSTRAIN = 0.005     # default save spacing in strain
+CAPACITY = 2049     # default save-grid length: holds every default window (ltilde <= 1)
+PAPER_DT = 0.05     # the paper's time step [tau0]
+MASTER_CAP = 12.0   # master equation: solved to a multiple of this strain (one compile)
 
 
 class EPMParams(eqx.Module):
@@ -53,7 +60,8 @@ class EPMParams(eqx.Module):
 
     gdot: mean shear rate [1/tau0]; ltilde: width of the initial strain distribution
     (annealing is 1/ltilde); eta: solvent viscosity [G tau0]; w: coupling strength;
-    tau0: yield time; G: modulus; E: yield energy (l_c = sqrt(2E/G)).
+    tau0: yield time; G: modulus and E: yield energy, static Python floats (l_c = sqrt(2E/G)
+    sets the master equation's strain grid).
     """
 
     gdot: jax.Array = eqx.field(converter=_f64)
@@ -61,8 +69,9 @@ class EPMParams(eqx.Module):
     eta: jax.Array = eqx.field(converter=_f64, default=0.05)
     w: jax.Array = eqx.field(converter=_f64, default=0.05)
     tau0: jax.Array = eqx.field(converter=_f64, default=1.0)
-    G: jax.Array = eqx.field(converter=_f64, default=1.0)
-    E: jax.Array = eqx.field(converter=_f64, default=1.0)
+    # static: they set l_c = sqrt(2E/G), and with it the master equation's strain grid
+    G: float = eqx.field(static=True, converter=float, default=1.0)
+    E: float = eqx.field(static=True, converter=float, default=1.0)
 
     @property
     def lc(self):
@@ -94,17 +103,6 @@ class EPMState(eqx.Module):
     key: jax.Array
 
 
-class EPMRun(eqx.Module):
-    """Saved curves: strain (T,), stress Sigma (T,), banding B = var_n(gdot_n)/gdot^2 (T,),
-    n_steps, ok (False if a chunked yield loop overflowed its budget)."""
-
-    strain: jax.Array
-    stress: jax.Array
-    banding: jax.Array
-    n_steps: jax.Array
-    ok: jax.Array
-
-
 def _geometric(key, shape, prob):
     """K ~ Geometric(prob) on {1, 2, ...}: the trial of the first success."""
     u = jax.random.uniform(key, shape, dtype=jnp.float64, minval=1e-300)
@@ -130,14 +128,20 @@ def _gdot_profile(p, s: EPMState, homogeneous):
     sig = _sigma(p, s)
     if homogeneous:
         return jnp.full_like(sig, p.gdot)
-    return p.gdot + (jnp.mean(sig) - sig) / p.eta
+    return force_balance(sig, p.gdot, p.eta)
 
 
-def _readout(p, s, homogeneous):
-    """Sigma and B = var_n(gdot_n)/gdot^2 with the explicit rates the paper's scheme uses."""
-    sig = _sigma(p, s)
+def readout(p, s: EPMState, homogeneous=False):
+    """(Sigma [G], B = var_n(gdot_n)/gdot^2) of a paper-scheme state, with the explicit
+    rates the paper's scheme uses."""
     gd = _gdot_profile(p, s, homogeneous)
-    return jnp.mean(sig) + p.eta * p.gdot, obs.banding_variance(gd, p.gdot)
+    return total_stress(_sigma(p, s), p.gdot, p.eta), obs.banding_variance(gd, p.gdot)
+
+
+def resync(s: EPMState) -> EPMState:
+    """The state with its float64 streamline sums recomputed from the float32 elements
+    (removes the rounding drift of the running sums; the paper stepper does it per save)."""
+    return EPMState(s.l_rel, s.clock, s.gamma, jnp.sum(s.l_rel, axis=1, dtype=jnp.float64), s.key)
 
 
 def _compact(mask, chunk, block=256, max_blocks=256):
@@ -162,8 +166,6 @@ def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks):
     yield size."""
     n, m = s.l_rel.shape
     size = n * m
-    offsets = jnp.array([-1, 0, 1])
-    weights = jnp.array([-1.0, 2.0, -1.0])
 
     def cond(c):
         _, remaining, _, i = c
@@ -183,9 +185,9 @@ def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks):
         clock = st.clock.ravel().at[idx].set(new_clock(k_c, (chunk,)), mode="drop")
         dsum = jnp.zeros((n,)).at[row].add(-l_y)
         # coupling kicks, one random element on each of n-1, n, n+1
-        rows = (row[:, None] + offsets[None, :]) % n
+        rows = kick_rows(row, n)
         cols = jax.random.randint(k_t, (chunk, 3), 0, m)
-        kick = (p.w * l_y[:, None] * weights[None, :]).astype(jnp.float32)
+        kick = kick_sizes(p.w, l_y).astype(jnp.float32)
         tgt = jnp.where(yes[:, None], rows * m + cols, size)
         flat = flat.at[tgt.ravel()].add(kick.ravel(), mode="drop")
         dsum = dsum.at[rows.ravel()].add(kick.astype(jnp.float64).ravel())
@@ -212,45 +214,88 @@ def paper_step(p: EPMParams, s: EPMState, dt, homogeneous=False, chunk=512, max_
     return _yield_chunks(p, s, above & (clock <= 0), new_clock, chunk, max_chunks)
 
 
-def solve_epm(p: EPMParams, key, strain, *, streamlines=20, elements=80_000, method="paper",
-              homogeneous=False, dt=0.05, chunk=512, **fast):
-    """One ensemble run; curves saved at the strains in ``strain`` (uniform grid from 0).
+def check_paper_stability(p, dt):
+    """ValueError if the paper scheme's explicit force balance is unstable at step ``dt``:
+    it multiplies stress differences by 1 - G dt/eta a step, so it needs G dt/eta < 2
+    (checked when the parameters are concrete)."""
+    try:
+        G, eta, dt = float(p.G), float(p.eta), float(dt)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return
+    if G * dt / eta >= 2.0:
+        raise ValueError(f"dt must be < 2 eta/G = {2 * eta / G:g} for the paper scheme's explicit force "
+                         f"balance (got dt={dt:g}, eta={eta:g}: stress differences would grow by "
+                         f"|1 - G dt/eta| = {abs(1 - G * dt / eta):g} a step); use method='fast' or a smaller dt")
 
-    method="paper": fixed Dt = ``dt``.  method="fast": our continuous-time active-set
-    scheme (:mod:`jaxyield._epm_fast`); keyword options there (h_max [tau0], dl_max: most
-    strain of any streamline per step, lag_max, ...).  Not jitted itself: wrap in jax.jit /
-    jax.vmap (``run_epm`` does)."""
+
+def _check_sizes(n, m, chunk=None):
+    n = V.integer("streamlines", n, lo=1, hi=10_000)
+    m = V.integer("elements", m, lo=1, hi=10_000_000)
+    if n * m > 2**31 - 2**20:
+        raise ValueError(f"streamlines*elements must be < 2^31 - 2^20 (got {n * m})")
+    if chunk is not None:
+        chunk = V.integer("chunk", chunk, lo=1, hi=1 << 20)
+    return n, m, chunk
+
+
+def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
+              homogeneous=False, dt=PAPER_DT, chunk=512, observe=None, **fast):
+    """One ensemble run; :class:`jaxyield.Curves` saved at the strains in ``strain``
+    (uniform grid from 0, possibly padded by repeats of its last value).
+
+    method="fast" (default, as in :func:`run_epm`): our continuous-time active-set scheme
+    (:mod:`jaxyield._epm_fast`); keyword options there (h_max [tau0], dl_max: most strain
+    of any streamline per step, lag_max, max_steps, ...).  method="paper": fixed Dt = ``dt``
+    (refused where unstable, see :func:`check_paper_stability`); ``chunk``: yields
+    processed per inner iteration.  observe (paper method only): a function
+    ``observe(p, state) -> pytree`` evaluated on the :class:`EPMState` at every save after
+    the first; then the return value is ``(curves, stacked observations)``.
+    Not jitted itself: wrap in jax.jit / jax.vmap (``run_epm`` does; use
+    :func:`epm_jit` for the fast method)."""
+    require_x64("solve_epm")
+    n, m, chunk = _check_sizes(streamlines, elements, chunk)
+    check_strain(strain)
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
+        if observe is not None:
+            raise ValueError("observe applies to method='paper' only")
         cfg = tuple(sorted(fast.items()))
-        return _fast_solver(streamlines, elements, homogeneous, cfg)(p, key, strain)
+        return _fast_solver(n, m, homogeneous, cfg)(p, key, strain)
     if fast:
         raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
-    if method != "paper":
-        raise ValueError(f"method must be one of paper, fast (got {method!r})")
+    V.choice("method", method, ("fast", "paper"))
+    check_paper_stability(p, dt)
+    curves, extra = _solve_paper(p, key, strain, n, m, homogeneous, dt, chunk, observe)
+    return curves if observe is None else (curves, extra)
+
+
+def _solve_paper(p, key, strain, n, m, homogeneous, dt, chunk, observe):
     dt_save = (strain[1] - strain[0]) / p.gdot
     n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
     h = dt_save / n_inner
-    s0 = epm_init(p, key, streamlines, elements, h)
+    s0 = epm_init(p, key, n, m, h)
 
     def inner(i, c):
         st, ok = c
         st, ok_i = paper_step(p, st, h, homogeneous, chunk)
         return st, ok & ok_i
 
-    def save(c, _):
-        st, ok = jax.lax.fori_loop(0, n_inner, inner, c)
-        # resynchronise the float64 sums with the float32 elements (rounding drift)
-        st = EPMState(st.l_rel, st.clock, st.gamma, jnp.sum(st.l_rel, axis=1, dtype=jnp.float64), st.key)
-        return (st, ok), _readout(p, st, homogeneous)
+    def save(c, real):
+        st, ok = jax.lax.fori_loop(0, jnp.where(real, n_inner, 0), inner, c)
+        st = resync(st)  # the float64 sums against the float32 elements (rounding drift)
+        extra = None if observe is None else observe(p, st)
+        return (st, ok), (readout(p, st, homogeneous), extra)
 
-    (_, ok), (stress, banding) = jax.lax.scan(save, (s0, jnp.array(True)), None,
-                                              length=strain.shape[0] - 1)
-    st0, _ = _readout(p, s0, homogeneous)
+    real = jnp.diff(strain) > 0
+    (_, ok), ((stress, banding), extra) = jax.lax.scan(save, (s0, jnp.array(True)), real)
+    st0, _ = readout(p, s0, homogeneous)
     # B at the start is not banding (the initial random stress differences relax within
     # one step): the first saved value is repeated there
-    return EPMRun(strain, jnp.concatenate([st0[None], stress]),
-                  jnp.concatenate([banding[:1], banding]), n_inner * (strain.shape[0] - 1), ok)
+    n_steps = n_inner.astype(jnp.int64) * jnp.sum(real, dtype=jnp.int64)
+    status = jnp.where(ok, jnp.int32(Status.OK), jnp.int32(Status.QUEUE_OVERFLOW))
+    curves = make_curves(strain, jnp.concatenate([st0[None], stress]),
+                         jnp.concatenate([banding[:1], banding]), n_steps, status)
+    return curves, extra
 
 
 # XLA's CPU copy insertion, left to itself, copies whole element arrays on every iteration
@@ -278,8 +323,8 @@ def _fast_solver(n, m, homogeneous, cfg):
 
     def run(args):
         p, key, strain = args
-        stress, banding, count, _, ok = _epm_fast.solve(p, key, strain, n, m, homogeneous, **kw)
-        return EPMRun(strain, stress, banding, count, ok)
+        stress, banding, count, _, status = _epm_fast.solve(p, key, strain, n, m, homogeneous, **kw)
+        return make_curves(strain, stress, banding, count, status)
 
     @jax.custom_batching.custom_vmap
     def one(p, key, strain):
@@ -301,17 +346,6 @@ def _fast_solver(n, m, homogeneous, cfg):
 
 # --------------------------------------------------------------------------- high level
 
-class EPMResult(RunResult):
-    """What :func:`run_epm` returns (see :class:`RunResult`); K = 1 for the master
-    equation.  The steady state is the mean over the last 30% of the window, which spans
-    several periods of the homogeneous curve's persistent oscillation (period ~ l_c in
-    strain), so the oscillation averages out."""
-
-    model: ClassVar[str] = "epm"
-    reported: ClassVar[tuple] = ("gdot", "ltilde", "eta", "w")
-    tail: ClassVar[float] = 0.3
-
-
 def batch_size(seeds, per_run_bytes, budget_bytes):
     """Largest equal batch (at most ``seeds``) whose memory fits the budget, balanced so
     the batches are of equal size (one compiled function serves them all)."""
@@ -325,72 +359,99 @@ def default_epm_strain_max(p: EPMParams):
     return float(3.0 * float(p.lc) + 4.0 * float(p.ltilde) + 2.0)
 
 
+def master_curves(p: EPMParams, strain, *, strain_cap=MASTER_CAP, n_per_lc=1000):
+    """The registry's deterministic homogeneous kernel: the master equation (no coupling)
+    solved to the static strain ``strain_cap`` and interpolated onto ``strain``
+    (differentiable in gdot, ltilde, eta, tau0)."""
+    if p.E != 1.0:
+        raise ValueError(f"the master equation is written for E = 1 (got E={p.E:g}); rescale strain instead")
+    g, sig = master_equation_curve(p.gdot, p.ltilde, strain_cap, eta=p.eta, tau0=p.tau0,
+                                   G=p.G, n_per_lc=n_per_lc)
+    stress = jnp.interp(strain, g, sig)
+    return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(g.shape[0] - 1))
+
+
+REPORTED = ("gdot", "ltilde", "eta", "w")
+HOMOGENEOUS_METHODS = ("master", "fast", "ensemble", "paper")
+
+
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
             eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512, h_max=10.0, dl_max=0.0025, memory_budget=4e9):
-    """Run the EPM at one (gdot, ltilde).
+            chunk=512, h_max=10.0, dl_max=0.0025, max_steps=2_000_000, dt=PAPER_DT,
+            memory_budget=4e9):
+    """Run the EPM at one (gdot, ltilde); returns a :class:`jaxyield.Run` (float64 inside,
+    whatever the global JAX setting).
 
-    homogeneous=True uses the deterministic master equation unless method="ensemble"
-    (the paper-scheme ensemble with gdot_n = gdot) or "fast" (our scheme, gdot_n = gdot).
     Banded runs: method "fast" (default; our continuous-time active-set scheme, steps of
-    at most ``h_max`` tau0 and ``dl_max`` strain on any streamline, see
-    :mod:`jaxyield._epm_fast`) or "paper" (Dt = 0.05, the published scheme).  Curves are
-    saved every ``dstrain`` (default 0.005).  Paper-scheme seeds run as vmapped batches of
-    at most ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element state: the
-    measured temporaries of a vmapped step), one after another, so a batch larger than
-    memory is split rather than crashing; fast-method seeds run one after another inside
-    one call (their state is ~36 bytes an element, one run at a time)."""
-    require_x64()
-    p = epm_params(gdot, ltilde, eta=eta, w=w)
-    seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
-    seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
-    n = V.integer("streamlines", streamlines, lo=1, hi=10_000)
-    m = V.integer("elements", elements, lo=1, hi=10_000_000)
-    allowed = ("ensemble", "paper", "fast") if homogeneous else ("paper", "fast")
-    method = ("master" if homogeneous else "fast") if method is None else V.choice("method", method, allowed)
-    if strain_max is None:
-        strain_max = default_epm_strain_max(p)
-    strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
-    t0 = time.perf_counter()
-    if method == "master":
-        n_per_lc = 1000
-        fn = lambda q: master_equation_curve(q.gdot, q.ltilde, strain_max, eta=q.eta, n_per_lc=n_per_lc)
-        exe, comp = compiled("epm-master", (strain_max, n_per_lc), fn, p)
-        strain, stress = exe(p)
-        if dstrain is not None:  # the banded runs' grid, for observables on equal terms
+    at most ``h_max`` tau0 and ``dl_max`` strain on any streamline, at most ``max_steps``
+    steps, see :mod:`jaxyield._epm_fast`) or "paper" (the published scheme, Dt = ``dt`` = 0.05).
+    homogeneous=True has two variants:
+      method "master" (default): the deterministic master equation -- homogeneous flow and
+        no coupling between elements (one curve, on its own grid of l_c/1000 in strain
+        unless ``dstrain`` is given, then interpolated to that grid);
+      method "fast", or "ensemble"/"paper" (the paper's scheme): the N x M ensemble with
+        gdot_n = gdot on every streamline and the coupling kicks kept.
+    Curves are saved every ``dstrain`` (default 0.005).  Paper-scheme seeds run as vmapped
+    batches of at most ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element
+    state: the measured temporaries of a vmapped step), one after another, so a batch
+    larger than memory is split rather than crashing; fast-method seeds run one after
+    another inside one call (their state is ~36 bytes an element, one run at a time)."""
+    with x64():
+        p = epm_params(gdot, ltilde, eta=eta, w=w)
+        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
+        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+        n, m, chunk = _check_sizes(streamlines, elements, chunk)
+        allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
+        method = ("master" if homogeneous else "fast") if method is None else V.choice("method", method, allowed)
+        strain_max = default_epm_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
+        if dstrain is not None:
             dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
-            grid = np.arange(0.0, float(strain[-1]) + 1e-12, dstrain)
-            stress, strain = jnp.interp(grid, strain, stress), jnp.asarray(grid)
-        stress = stress[None]
-        banding = jnp.zeros_like(stress)
-        n_steps, ok = jnp.array([strain.shape[0] - 1]), jnp.isfinite(stress).all(axis=-1)
-        cfg = dict(homogeneous=True, method="master", streamlines=1, elements=0)
-    else:
-        dstrain = 0.005 if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
-        nsave = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
-        strain = jnp.asarray(np.linspace(0.0, nsave * dstrain, nsave + 1))
-        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        core = "fast" if method == "fast" else "paper"
-        h_max = V.number("h_max", h_max, lo=0, lo_open=True)
-        dl_max = V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1)
-        opts = dict(h_max=h_max, dl_max=dl_max) if core == "fast" else dict(chunk=chunk)
-        one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
-                                        homogeneous=homogeneous, **opts)
-        fn = jax.vmap(one, in_axes=(None, 0, None))
-        state = (36 if core == "fast" else 40) * n * m
-        budget = V.number("memory_budget", memory_budget, lo=state)
-        batch = seeds if core == "fast" else batch_size(seeds, state, budget)
-        n_batches = -(-seeds // batch)
-        padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
-        exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
-                             padded[:batch], strain,
-                             compiler_options=FAST_COMPILER_OPTIONS if core == "fast" else None)
-        runs = [exe(p, padded[i * batch:(i + 1) * batch], strain) for i in range(n_batches)]
-        cat = lambda f: jnp.concatenate([f(r) for r in runs])[:seeds]
-        stress, banding = cat(lambda r: r.stress), cat(lambda r: r.banding)
-        n_steps, ok = cat(lambda r: r.n_steps), cat(lambda r: r.ok)
-        cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
-    jax.block_until_ready(stress)
-    wall = time.perf_counter() - t0
-    return EPMResult(p, jnp.asarray(strain), stress, banding, n_steps, ok, wall_s=wall,
-                     compile_s=comp, config=cfg)
+        t0 = time.perf_counter()
+        if method == "master":
+            n_per_lc = 1000
+            cap = MASTER_CAP * max(1, int(-(-strain_max // MASTER_CAP)))
+            fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)
+            exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p)
+            strain, stress = (np.asarray(a) for a in exe(p))
+            t_real = int(np.searchsorted(strain, strain_max - 1e-12)) + 1  # first point >= strain_max
+            strain, stress = strain[:t_real], stress[:t_real]
+            if dstrain is not None:  # the banded runs' grid, for observables on equal terms
+                grid = np.arange(0.0, float(strain[-1]) + 1e-12, dstrain)
+                stress, strain = np.interp(grid, strain, stress), grid
+            status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
+            curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
+                            np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
+            cfg = dict(homogeneous=True, method="master", streamlines=1, elements=0)
+        else:
+            strain, t_real = save_grid(strain_max, DSTRAIN if dstrain is None else dstrain, CAPACITY)
+            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+            core = "fast" if method == "fast" else "paper"
+            if core == "fast":
+                opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
+                            dl_max=V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1),
+                            max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+            else:
+                opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
+                check_paper_stability(p, opts["dt"])
+            one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
+                                            homogeneous=homogeneous, **opts)
+            fn = jax.vmap(one, in_axes=(None, 0, None))
+            state = (36 if core == "fast" else 40) * n * m
+            budget = V.number("memory_budget", memory_budget, lo=state)
+            batch = seeds if core == "fast" else batch_size(seeds, state, budget)
+            n_batches = -(-seeds // batch)
+            padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
+            exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
+                                 padded[:batch], strain,
+                                 compiler_options=FAST_COMPILER_OPTIONS if core == "fast" else None)
+            runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
+                    for i in range(n_batches)]
+            curves = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs)
+            curves = trim(curves, t_real)
+            cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+        wall = time.perf_counter() - t0
+        return Run("epm", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
+                   reported=REPORTED, banding_measure="banding_variance")
+
+
+EPMResult = Run  # the result class of earlier versions (one class for every model now)

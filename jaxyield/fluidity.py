@@ -7,7 +7,8 @@
 
 Units G = tau0 = Ly = 1 by default.  Start: sigma = 0, tau = tw.
 
-Three integrators, all returning a :class:`FluidityRun` on a common saved strain grid:
+Three integrators, each a kernel returning :class:`jaxyield.Curves` on the saved strain
+grid (uniform from 0, possibly padded by repeats of its last value):
 
 * :func:`solve_homogeneous` -- banding forbidden, a 0-D ODE in (sigma, log tau) with
   diffrax (adaptive Kvaerno5, L-stable); :func:`homogeneous_exact` is its closed form.
@@ -20,6 +21,7 @@ Three integrators, all returning a :class:`FluidityRun` on a common saved strain
   Dt = 0.01, after every step sigma += r delta sqrt(Dt) cos(pi y), r ~ U(-1/2, 1/2).
 
 Each integrates one run; batches over seeds or parameters come from ``jax.vmap``.
+The kernels need float64 (they refuse otherwise); :func:`run_fluidity` scopes it itself.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from typing import ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -38,12 +39,16 @@ import optimistix as optx
 
 from . import _validate as V
 from . import observables as obs
-from ._runtime import RunResult, compiled, require_x64
+from ._flow import force_balance, total_stress
+from ._runtime import as_f64 as _f64
+from ._runtime import check_strain, compiled, require_x64, save_grid, x64
 from ._structured import StructuredSolver
+from .results import Run, Status, make_curves, solver_status, trim
 
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
+TAU_FLOOR = 1e-3  # [tau0]: the least tw accepted (tau = 0 is singular: sigma/tau)
+STREAMLINES = {"fast": 300, "paper": 3000}  # default cells across the gap, per method
+DSTRAIN = 0.01     # default save spacing in strain
+CAPACITY = 8193    # default save-grid length: holds every default window of Fig. 3's range
 
 
 class FluidityParams(eqx.Module):
@@ -68,32 +73,13 @@ def fluidity_params(gdot, tw, eta=0.05, l0=1e-3, delta=0.01, G=1.0, tau0=1.0):
     """Validated :class:`FluidityParams` (ValueError naming any bad argument)."""
     return FluidityParams(
         gdot=V.number("gdot", gdot, lo=0, lo_open=True),
-        tw=V.number("tw", tw, lo=0),
+        tw=V.number("tw", tw, lo=TAU_FLOOR * V.number("tau0", tau0, lo=0, lo_open=True)),
         eta=V.number("eta", eta, lo=0, lo_open=True),
         l0=V.number("l0", l0, lo=0),
         delta=V.number("delta", delta, lo=0),
         G=V.number("G", G, lo=0, lo_open=True),
         tau0=V.number("tau0", tau0, lo=0, lo_open=True),
     )
-
-
-class FluidityRun(eqx.Module):
-    """Saved curves of a run: Sigma(gamma) and B(gamma) on the strain grid.
-
-    strain: (T,) mean strain gamma = gdot t; stress: (..., T) total stress Sigma [G];
-    banding: (..., T) B = (gdot_max - gdot_min)/gdot (0 for homogeneous runs);
-    n_steps: solver steps taken; ok: False if the solver failed.
-    """
-
-    strain: jax.Array
-    stress: jax.Array
-    banding: jax.Array
-    n_steps: jax.Array
-    ok: jax.Array
-
-    def observables(self, tail=0.1):
-        """Scalar observables (peak, overshoot, S_max, B_max, ...) as a dict."""
-        return obs.summarize(self.strain, self.stress, self.banding, tail)
 
 
 # --------------------------------------------------------------------------- strain grid
@@ -121,10 +107,11 @@ def homogeneous_exact(p: FluidityParams, strain):
     With a = gdot/(1 + gdot tau0), A = 1/a, B = tw - A:  tau = A + B exp(-a t) and
     sigma = G gdot [A^2 (1 - e^{-at}) + B t e^{-at}] / (A + B e^{-at}).
     """
+    require_x64("homogeneous_exact")
     t = strain / p.gdot
     a = p.gdot / (1.0 + p.gdot * p.tau0)
     A = 1.0 / a
-    B = _tau_start(p) - A
+    B = p.tw - A
     e = jnp.exp(-a * t)
     sigma = p.G * p.gdot * (-(A**2) * jnp.expm1(-a * t) + B * t * e) / (A + B * e)
     return sigma + p.eta * p.gdot
@@ -132,8 +119,9 @@ def homogeneous_exact(p: FluidityParams, strain):
 
 def homogeneous_tau_exact(p: FluidityParams, strain):
     """Closed-form homogeneous tau(gamma) = A + (tw - A) exp(-a t) [tau0]."""
+    require_x64("homogeneous_tau_exact")
     a = p.gdot / (1.0 + p.gdot * p.tau0)
-    return 1.0 / a + (_tau_start(p) - 1.0 / a) * jnp.exp(-a * strain / p.gdot)
+    return 1.0 / a + (p.tw - 1.0 / a) * jnp.exp(-a * strain / p.gdot)
 
 
 def steady_stress_exact(p: FluidityParams):
@@ -151,13 +139,17 @@ def _homog_vf(t, y, p):
 def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtype=jnp.float64,
                       max_steps=100_000):
     """Homogeneous ("banding forbidden") run: adaptive Kvaerno5 on (sigma, log tau).
+    Returns :class:`jaxyield.Curves` (banding 0) on the saved strains ``strain``.
 
     float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
     agrees with float64 to ~1e-5 relative with rtol >= 1e-6.
     """
+    if dtype == jnp.float64:
+        require_x64("solve_homogeneous(dtype=float64)")
+    check_strain(strain)
     strain = jnp.asarray(strain, dtype)
     pc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
-    y0 = (jnp.zeros((), dtype), jnp.log(_tau_start(pc)).astype(dtype))
+    y0 = (jnp.zeros((), dtype), jnp.log(pc.tw).astype(dtype))
     ts = strain / pc.gdot
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_homog_vf), dfx.Kvaerno5(), ts[0], ts[-1], None, y0, args=pc,
@@ -165,8 +157,8 @@ def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtyp
         max_steps=max_steps, throw=False,
     )
     stress = sol.ys[0] + pc.eta * pc.gdot
-    return FluidityRun(strain, stress, jnp.zeros_like(stress), sol.stats["num_steps"],
-                       sol.result == dfx.RESULTS.successful)
+    return make_curves(strain, stress, jnp.zeros_like(stress), sol.stats["num_steps"],
+                       solver_status(sol.result))
 
 
 # --------------------------------------------------------------------------- banded
@@ -183,7 +175,7 @@ def _laplacian_zero_flux(f, n):
 def _banded_vf(t, y, p):
     sigma, tau = y[0], y[1]
     n = sigma.shape[0]
-    gd = p.gdot + (jnp.mean(sigma) - sigma) / p.eta
+    gd = force_balance(sigma, p.gdot, p.eta)
     agd = jnp.abs(gd)
     dsigma = p.G * gd - sigma / tau
     dtau = 1.0 - agd * tau / (1.0 + agd * p.tau0) + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)
@@ -215,7 +207,7 @@ def _slow_vf(t, y, args):
     n = s.shape[0]
     rate = jnp.exp(-u)
     tau = jnp.exp(u)
-    gd = p.gdot + (jnp.mean(s) - s) / p.eta
+    gd = force_balance(s, p.gdot, p.eta)
     x = gd[:, None] + _fast_mode_std(p, phi, tau)[:, None] * _GH_X
     rejuv = (jnp.abs(x) / (1.0 + jnp.abs(x) * p.tau0)) @ _GH_W
     ds = p.G * gd - s * rate
@@ -225,26 +217,24 @@ def _slow_vf(t, y, args):
 
 def _slow_diffusion(t, y, args):
     """Seed noise on log tau: the strain the fast mode leaves behind, int dgdot dt =
-    -(c/G) phi W, acts on u through d(rejuvenation)/d(gdot) ~ 1 (gdot tau0 << 1)."""
+    -(c/G) phi W, acts on u through the slope of the rejuvenation term,
+    d/dgdot [gdot/(1 + gdot tau0)] = 1/(1 + gdot tau0)^2 at the imposed rate (0.83 at
+    gdot = 0.1: without it B_max came out 10-30% high there; scripts/bias_high_rate.py).
+    Taken at the mean rate, which is what every cell shears at before banding sets in,
+    so the noise stays additive."""
     p, phi = args[0], args[1]
-    return jnp.stack([jnp.zeros_like(phi), phi * _noise_amplitude(p) / p.G])
+    slope = 1.0 / (1.0 + p.gdot * p.tau0) ** 2
+    return jnp.stack([jnp.zeros_like(phi), phi * _noise_amplitude(p) * slope / p.G])
 
 
-def _readout(y, p):
-    """Sigma and B from a (2, N) state."""
+def readout(y, p):
+    """(Sigma, B) of a (2, N) state (sigma, tau): B = (gdot_max - gdot_min)/gdot."""
     sigma = y[0]
-    return jnp.mean(sigma) + p.eta * p.gdot, (jnp.max(sigma) - jnp.min(sigma)) / (p.eta * p.gdot)
-
-
-TAU_FLOOR = 1e-3  # [tau0]: tau = 0 is singular (sigma/tau); younger samples start here
-
-
-def _tau_start(p):
-    return jnp.maximum(p.tw, TAU_FLOOR * p.tau0)
+    return total_stress(sigma, p.gdot, p.eta), obs.banding_range(force_balance(sigma, p.gdot, p.eta), p.gdot)
 
 
 def _initial_state(p, n, log_tau=False):
-    tau = jnp.log(_tau_start(p)) if log_tau else _tau_start(p)
+    tau = jnp.log(p.tw) if log_tau else p.tw
     return jnp.stack([jnp.zeros((n,)), jnp.full((n,), 1.0) * tau])
 
 
@@ -287,8 +277,6 @@ def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps, scheme="kvaerno
     # The Brownian path is resolved to a strain of 1e-6, far below any accepted step.
     bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=k_slow)
     terms = dfx.MultiTerm(dfx.ODETerm(_slow_vf), dfx.ControlTerm(_slow_diffusion, bm))
-    # Additive noise: Ito and Stratonovich coincide, so diffrax's warning does not apply.
-    warnings.filterwarnings("ignore", message=".*(ImplicitEuler|Kvaerno5). is not marked as converging")
     root = dfx.with_stepsize_controller_tols(optx.Chord)(linear_solver=StructuredSolver())
     solver_cls, order = _SCHEMES[scheme]
     ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=order)
@@ -296,24 +284,25 @@ def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps, scheme="kvaerno
 
     def save(t, y, args):
         q, ph = args[0], args[1]
-        s = y[0]
         k = jnp.clip(jnp.round((t - ts[0]) / dt_save).astype(jnp.int32), 0, ts.shape[0] - 1)
-        gd = q.gdot + (jnp.mean(s) - s) / q.eta - zs[k] * ph / q.eta
-        return jnp.mean(s) + q.eta * q.gdot, (jnp.max(gd) - jnp.min(gd)) / q.gdot
+        return readout(jnp.stack([y[0] + zs[k] * ph, y[1]]), q)
 
-    sol = dfx.diffeqsolve(
-        terms, solver_cls(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
-        _initial_state(p, n, log_tau=True), args=(p, phi), saveat=dfx.SaveAt(ts=ts, fn=save),
-        stepsize_controller=ctrl, max_steps=max_steps, throw=False,
-    )
+    with warnings.catch_warnings():
+        # Additive noise: Ito and Stratonovich coincide, so diffrax's warning does not apply.
+        warnings.filterwarnings("ignore", message=".*(ImplicitEuler|Kvaerno5). is not marked as converging")
+        sol = dfx.diffeqsolve(
+            terms, solver_cls(root_finder=root), ts[0], ts[-1], 1e-3 / p.gdot,
+            _initial_state(p, n, log_tau=True), args=(p, phi), saveat=dfx.SaveAt(ts=ts, fn=save),
+            stepsize_controller=ctrl, max_steps=max_steps, throw=False,
+        )
     stress, banding = sol.ys
-    return FluidityRun(strain, stress, banding, sol.stats["num_steps"],
-                       sol.result == dfx.RESULTS.successful)
+    return make_curves(strain, stress, banding, sol.stats["num_steps"], solver_status(sol.result))
 
 
 def _solve_paper(p, key, strain, n, dt):
     """Explicit Euler at step ~dt (adjusted so a whole number of steps lands on each
-    saved strain), with the paper's per-step uniform kick."""
+    saved strain), with the paper's per-step uniform kick.  Padding intervals of the
+    save grid (repeated strains) take no steps."""
     dt_save = (strain[1] - strain[0]) / p.gdot
     n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
     h = dt_save / n_inner
@@ -325,98 +314,135 @@ def _solve_paper(p, key, strain, n, dt):
         r = jax.random.uniform(jax.random.fold_in(k, i), dtype=jnp.float64) - 0.5
         return y + h * _banded_vf(None, y, p) + r * kick, k
 
-    def save(y, k):
-        y, _ = jax.lax.fori_loop(0, n_inner, step, (y, k))
-        return y, _readout(y, p)
+    def save(y, inp):
+        k, real = inp
+        y, _ = jax.lax.fori_loop(0, jnp.where(real, n_inner, 0), step, (y, k))
+        return y, readout(y, p)
 
     y0 = _initial_state(p, n)
     keys = jax.random.split(key, strain.shape[0] - 1)
-    _, (stress, banding) = jax.lax.scan(save, y0, keys)
-    s0, b0 = _readout(y0, p)
+    real = jnp.diff(strain) > 0
+    _, (stress, banding) = jax.lax.scan(save, y0, (keys, real))
+    s0, b0 = readout(y0, p)
     stress = jnp.concatenate([s0[None], stress])
     banding = jnp.concatenate([b0[None], banding])
-    ok = jnp.all(jnp.isfinite(stress)) & jnp.all(jnp.isfinite(banding))
-    return FluidityRun(strain, stress, banding, n_inner * (strain.shape[0] - 1), ok)
+    n_steps = n_inner.astype(jnp.int64) * jnp.sum(real, dtype=jnp.int64)
+    return make_curves(strain, stress, banding, n_steps)
 
 
-def solve_banded(p: FluidityParams, key, strain, *, grid=100, method="fast", rtol=1e-5,
-                 dstrain_max=0.25, max_steps=200_000, dt=0.01, scheme="kvaerno5"):
-    """Banding-allowed run for one key on ``grid`` cells (cell centres, zero-flux walls).
+def check_paper_stability(p, n, dt):
+    """ValueError if the explicit scheme is unstable at this step (checked when the
+    parameters are concrete): the force-balance mode is multiplied by 1 - G dt/eta a step
+    (|.| < 1 needs dt < 2 eta/G) and the explicit tau diffusion needs dt l0^2 4 N^2/tau0 < 2."""
+    try:
+        G, eta, l0, tau0, dt = (float(v) for v in (p.G, p.eta, p.l0, p.tau0, dt))
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return
+    if G * dt / eta >= 2.0:
+        raise ValueError(f"dt must be < 2 eta/G = {2 * eta / G:g} for the paper scheme's explicit force "
+                         f"balance (got dt={dt:g}, eta={eta:g}); use method='fast' or a smaller dt")
+    if 4.0 * dt * l0**2 * n**2 / tau0 >= 2.0:
+        raise ValueError(f"dt must be < tau0/(2 l0^2 N^2) = {tau0 / (2 * l0**2 * n**2):g} for the paper "
+                         f"scheme's explicit tau diffusion on N={n} cells (got dt={dt:g}); use fewer "
+                         "streamlines, a smaller dt or method='fast'")
+
+
+def solve_banded(p: FluidityParams, key, strain, *, method="fast", streamlines=None, grid=None,
+                 rtol=1e-5, dstrain_max=0.25, max_steps=200_000, dt=0.01, scheme="kvaerno5"):
+    """Banding-allowed run for one key on ``streamlines`` cells across the gap (cell
+    centres, zero-flux walls; default 300 for method="fast", 3000 for "paper", as in
+    :func:`run_fluidity`; ``grid`` is an alias).  Returns :class:`jaxyield.Curves`.
 
     method="fast": the fast force-balance mode eliminated adiabatically (exact OU
     statistics), the slow (sigma, log tau) SDE by ``scheme`` ("kvaerno5" or "euler")
     with adaptive steps (PID control at tolerance ``rtol``, at most ``dstrain_max``
     strain a step), an O(N) structured linear solver for the Newton (chord) iterations.
-    method="paper": explicit Euler with time step ``dt`` (0.01 in the paper).
+    method="paper": explicit Euler with time step ``dt`` (0.01 in the paper; refused
+    where it is unstable, see :func:`check_paper_stability`).
     Not jitted itself: wrap in ``jax.jit``/``jax.vmap`` (``run_fluidity`` does).
     """
-    require_x64()
+    require_x64("solve_banded")
+    n = _streamlines(method, streamlines, grid)
+    check_strain(strain)
     strain = jnp.asarray(strain, jnp.float64)
     if method == "fast":
         V.choice("scheme", scheme, tuple(_SCHEMES))
-        return _solve_fast(p, key, strain, grid, rtol, dstrain_max, max_steps, scheme)
-    if method == "paper":
-        return _solve_paper(p, key, strain, grid, dt)
-    raise ValueError(f"method must be one of fast, paper (got {method!r})")
+        return _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps, scheme)
+    check_paper_stability(p, n, dt)
+    return _solve_paper(p, key, strain, n, dt)
+
+
+def _streamlines(method, streamlines, grid):
+    V.choice("method", method, tuple(STREAMLINES))
+    if streamlines is not None and grid is not None and streamlines != grid:
+        raise ValueError(f"streamlines and its alias grid disagree ({streamlines} vs {grid})")
+    n = streamlines if streamlines is not None else grid
+    return V.integer("streamlines", STREAMLINES[method] if n is None else n, lo=2, hi=100_000)
+
+
+def homogeneous_curves(p: FluidityParams, strain, *, rtol=1e-10, max_steps=100_000):
+    """The registry's deterministic homogeneous kernel: :func:`solve_homogeneous`."""
+    return solve_homogeneous(p, strain, rtol=rtol, atol=rtol, max_steps=max_steps)
 
 
 # --------------------------------------------------------------------------- high level
 
-class FluidityResult(RunResult):
-    """What :func:`run_fluidity` returns (see :class:`RunResult`); K = 1 for homogeneous
-    runs; steady state: the mean over the last 10% of the window."""
-
-    model: ClassVar[str] = "fluidity"
-    reported: ClassVar[tuple] = ("gdot", "tw", "eta", "l0", "delta")
-    tail: ClassVar[float] = 0.1
+REPORTED = ("gdot", "tw", "eta", "l0", "delta")
 
 
-def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, grid=None,
-                 seeds=1, seed=0, strain_max=None, method="fast", rtol=None, dstrain=0.01,
-                 max_steps=200_000, scheme="kvaerno5"):
-    """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations.
+def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, streamlines=None,
+                 grid=None, seeds=1, seed=0, strain_max=None, method="fast", rtol=None,
+                 dstrain=DSTRAIN, max_steps=200_000, scheme="kvaerno5", dt=0.01):
+    """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations and
+    return a :class:`jaxyield.Run` (float64 inside, whatever the global JAX setting).
 
     homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
-    banding variant on ``grid`` cells (default 300 for method="fast", 3000 for "paper"),
-    all seeds in one vmapped call.  strain_max defaults to 1.5x the homogeneous peak
-    strain + 10; curves are saved every ``dstrain``.  rtol: the fast method's step
-    tolerance (default 1e-5) or the homogeneous solve's (default 1e-10); max_steps caps
-    the adaptive solvers' steps (a run that hits it comes back with ok=False).
+    banding variant on ``streamlines`` cells (alias ``grid``; default 300 for
+    method="fast", 3000 for "paper"), all seeds in one vmapped call.  strain_max defaults
+    to 1.5x the homogeneous peak strain + 10; curves are saved every ``dstrain``.  rtol:
+    the fast method's step tolerance (default 1e-5) or the homogeneous solve's (default
+    1e-10); max_steps caps the adaptive solvers' steps (a seed that hits it comes back
+    with status MAX_STEPS); dt: the paper scheme's step.  New parameter values, seeds and
+    windows (up to the save-grid capacity) reuse the compiled kernel.
     """
-    require_x64()
-    p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
-    V.choice("method", method, ("fast", "paper"))
-    seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
-    seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
-    max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
-    if strain_max is None:
-        strain_max = default_strain_max(p)
-    strain = strain_grid(strain_max, dstrain)
-    if len(strain) > 2_000_001:
-        raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {len(strain) - 1})")
-    t0 = time.perf_counter()
-    if homogeneous:
-        rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
-        cfg = dict(homogeneous=True, method="adaptive-kvaerno5", grid=1, rtol=rtol)
-        fn = lambda q, s: solve_homogeneous(q, s, rtol=rtol, atol=rtol, max_steps=max_steps)
-        exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, jnp.asarray(strain))
-        run = exe(p, jnp.asarray(strain))
-        run = jax.tree_util.tree_map(lambda a: a[None], run)
-    else:
-        grid = (300 if method == "fast" else 3000) if grid is None else grid
-        grid = V.integer("grid", grid, lo=2, hi=100_000)
-        rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
-        V.choice("scheme", scheme, tuple(_SCHEMES))
-        fast = method == "fast"
-        cfg = dict(homogeneous=False, method=method, grid=grid, rtol=rtol if fast else None,
-                   scheme=scheme if fast else None)
-        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        one = lambda q, k, s: solve_banded(q, k, s, grid=grid, method=method, rtol=rtol,
-                                           max_steps=max_steps, scheme=scheme)
-        fn = jax.vmap(one, in_axes=(None, 0, None))
-        exe, comp = compiled("fl-band", (grid, method, rtol, max_steps, scheme), fn, p, keys, jnp.asarray(strain))
-        run = exe(p, keys, jnp.asarray(strain))
-    jax.block_until_ready(run)
-    wall = time.perf_counter() - t0
-    return FluidityResult(p, jnp.asarray(strain), run.stress, run.banding, run.n_steps, run.ok,
-                          wall_s=wall, compile_s=comp, config=cfg)
+    with x64():
+        p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
+        V.choice("method", method, ("fast", "paper"))
+        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
+        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+        max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
+        dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
+        strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
+        if strain_max / dstrain > 2_000_000:
+            raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {strain_max / dstrain:.3g})")
+        strain, t_real = save_grid(strain_max, dstrain, CAPACITY)
+        t0 = time.perf_counter()
+        if homogeneous:
+            rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
+            cfg = dict(homogeneous=True, method="adaptive-kvaerno5", streamlines=1, rtol=rtol)
+            fn = lambda q, s: homogeneous_curves(q, s, rtol=rtol, max_steps=max_steps)
+            exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain)
+            run = jax.tree_util.tree_map(lambda a: a[None], exe(p, strain))
+        else:
+            n = _streamlines(method, streamlines, grid)
+            rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
+            V.choice("scheme", scheme, tuple(_SCHEMES))
+            fast = method == "fast"
+            if not fast:
+                dt = V.number("dt", dt, lo=0, lo_open=True)
+                check_paper_stability(p, n, dt)
+            cfg = dict(homogeneous=False, method=method, streamlines=n, rtol=rtol if fast else None,
+                       scheme=scheme if fast else None, dt=None if fast else dt)
+            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+            one = lambda q, k, s: solve_banded(q, k, s, streamlines=n, method=method, rtol=rtol,
+                                               max_steps=max_steps, scheme=scheme, dt=dt)
+            fn = jax.vmap(one, in_axes=(None, 0, None))
+            exe, comp = compiled("fl-band", (n, method, rtol, max_steps, scheme, dt), fn, p, keys, strain)
+            run = exe(p, keys, strain)
+        run = jax.block_until_ready(run)
+        wall = time.perf_counter() - t0
+        return Run("fluidity", p, trim(jax.tree_util.tree_map(np.asarray, run), t_real), config=cfg,
+                   wall_s=wall, compile_s=comp, tail=0.1, reported=REPORTED, banding_measure="banding_range")
+
+
+FluidityResult = Run  # the result class of earlier versions (one class for every model now)

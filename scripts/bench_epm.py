@@ -51,6 +51,11 @@ import time
 import jaxyield as jy
 from jaxyield import epm
 
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
+
 import jax
 import jax.numpy as jnp
 import numpy as np

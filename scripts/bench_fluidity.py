@@ -45,6 +45,11 @@ import numpy as np
 
 import jaxyield as jy
 
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
+
 HOMOG_RTOLS = [1e-4, 1e-6, 1e-8, 1e-10]
 HOMOG_CASES = [(1e-3, 1e12), (1e-5, 1e12)]
 BANDED_CASES = [(1e-2, 1e6), (1e-2, 1e12), (1e-3, 1e6), (1e-3, 1e12)]

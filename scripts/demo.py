@@ -19,6 +19,12 @@ import numpy as np
 
 import jaxyield as jy
 from jaxyield import plotting
+import jax  # noqa: E402
+
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
 
 GDOT = 1e-3
 TWS = [10.0**k for k in range(5, 13)]

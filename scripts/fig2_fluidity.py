@@ -26,6 +26,12 @@ import numpy as np
 
 import jaxyield as jy
 from jaxyield import plotting
+import jax  # noqa: E402
+
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
 
 GDOT_A = 1e-3
 TW_A = [10.0**k for k in range(5, 13)]
@@ -79,7 +85,7 @@ def run_point(gdot, tw, *, seeds, grid, strain_max):
         S_max_banded=float(np.mean(ob["S_max"])), S_max_banded_std=std(ob["S_max"]),
         B_max=float(np.mean(ob["B_max"])), B_max_std=std(ob["B_max"]),
         S_max_banded_seeds=ob["S_max"].tolist(), B_max_seeds=ob["B_max"].tolist(),
-        n_seeds=seeds, grid=band.config["grid"], strain_max=strain_max,
+        n_seeds=seeds, grid=band.config["streamlines"], strain_max=strain_max,
         ok=bool(np.all(np.asarray(band.ok)) and np.all(np.asarray(hom.ok))),
         wall_s=time.perf_counter() - t0, compile_s=hom.compile_s + band.compile_s,
     )

@@ -49,6 +49,12 @@ from jaxyield import observables as obs
 from jaxyield import plotting
 from jaxyield.checkpoint import PointStore, deferred_interrupt
 from jaxyield.epm import default_epm_strain_max
+import jax  # noqa: E402
+
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
 
 GDOT_AB = 1e-4
 LTILDE_AB = [0.562, 0.421, 0.316, 0.237, 0.177, 0.133, 0.1, 0.0749, 0.0562]

@@ -42,7 +42,12 @@ import numpy as np
 import jaxyield as jy
 from jaxyield import observables as obs
 from jaxyield.checkpoint import deferred_interrupt
-from jaxyield.epm import EPMResult, default_epm_strain_max
+from jaxyield.epm import default_epm_strain_max
+
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
 
 from fig4_epm import (ETA, add_run_arguments, code_version, interrupted, join_workers,
                       open_store, resolve_settings, run_point, settings_text, spawn_workers)
@@ -80,7 +85,7 @@ def overshoot_field(gdots, ltildes):
     for j, (l, win) in enumerate(zip(ltildes, wins)):
         n = max(1, int(np.ceil(win / h - 1e-9))) + 1
         curves = np.asarray(solve(jnp.asarray(gdots), l))[:, :n]
-        out[:, j] = np.asarray(obs.overshoot(jnp.asarray(curves), EPMResult.tail))
+        out[:, j] = np.asarray(obs.overshoot(jnp.asarray(curves), jy.get_model("epm").tail))
     return out
 
 
@@ -238,7 +243,7 @@ def main(argv=None):
         contour=dict(n=args.n_contour, levels=LEVELS.tolist(), gdot=contour[0].tolist(),
                      ltilde=contour[1].tolist(), overshoot=contour[2].tolist(),
                      window="library default per point (3 l_c + 4 ltilde + 2), steady = "
-                            f"mean over the last {EPMResult.tail:g} of it"),
+                            f"mean over the last {jy.get_model("epm").tail:g} of it"),
         points=points, n_computed=counts["computed"], n_reused=counts["reused"],
         code_versions=codes, total_s=time.perf_counter() - t0,
     )

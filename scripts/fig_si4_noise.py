@@ -27,6 +27,11 @@ import numpy as np
 import jaxyield as jy
 from jaxyield import plotting
 
+# kernels called directly here compute in float64; compiled kernels are kept in the
+# persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
+jax.config.update("jax_enable_x64", True)
+jy.enable_compilation_cache()
+
 GDOT = 1e-3
 TW = 1e12
 NS = [3.0, 3.167, 3.33, 3.5, 4.0, 4.5, 5.0]

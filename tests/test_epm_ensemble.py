@@ -90,8 +90,8 @@ def test_vmap_equals_loop_and_determinism():
     p = epm.epm_params(1e-2, 0.1)
     strain = jnp.linspace(0.0, 2.0, 41)
     keys = jax.random.split(jax.random.PRNGKey(4), 3)
-    one = jax.jit(lambda k: epm.solve_epm(p, k, strain, streamlines=4, elements=500))
-    batch = jax.jit(jax.vmap(lambda k: epm.solve_epm(p, k, strain, streamlines=4, elements=500)))(keys)
+    one = jax.jit(lambda k: epm.solve_epm(p, k, strain, method="paper", streamlines=4, elements=500))
+    batch = jax.jit(jax.vmap(lambda k: epm.solve_epm(p, k, strain, method="paper", streamlines=4, elements=500)))(keys)
     for i in range(3):
         r = one(keys[i])
         np.testing.assert_array_equal(np.asarray(r.stress), np.asarray(batch.stress[i]))

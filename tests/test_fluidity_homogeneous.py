@@ -62,13 +62,22 @@ def test_float32_homogeneous_peak_within_1e3_of_float64():
     assert abs(peak32 - peak64) / peak64 < 1e-3
 
 
-def test_banded_float32_refused():
+def test_kernels_refuse_float32_and_run_functions_scope_float64():
+    p = jy.fluidity_params(1e-2, 1e6)
+    strain = jy.strain_grid(1.0, 0.1)
     jax.config.update("jax_enable_x64", False)
     try:
         with pytest.raises(ValueError, match="float64"):
-            jy.run_fluidity(1e-2, 1e6, grid=8, strain_max=1.0)
+            jy.solve_banded(p, jax.random.PRNGKey(0), strain, streamlines=8)
+        with pytest.raises(ValueError, match="float64"):
+            jy.solve_homogeneous(p, strain)
+        r = jy.run_fluidity(1e-3, 1e12, homogeneous=True, strain_max=5.0)
+        assert r.stress.dtype == np.float64 and not jax.config.jax_enable_x64
     finally:
         jax.config.update("jax_enable_x64", True)
+    # float32 would lose the ageing term at tau = 1e12: the scoped run equals the float64 one
+    ref = jy.run_fluidity(1e-3, 1e12, homogeneous=True, strain_max=5.0)
+    np.testing.assert_array_equal(r.stress, ref.stress)
 
 
 def test_homogeneous_gradient_matches_finite_difference():

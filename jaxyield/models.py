@@ -1,0 +1,146 @@
+"""The model registry: everything generic code (sweeps, the CLI, stability, fits) needs to
+address a model by name, without a branch per model.
+
+    m = jaxyield.get_model("epm")
+    p = m.params(1e-3, 0.1)                          # validated parameter Module
+    curves = m.solve(p, key, strain, method="fast")  # kernel -> Curves (pure, jit/vmap)
+    hom = m.solve_homogeneous(p, strain)             # deterministic homogeneous curve
+    run = m.run(1e-3, 0.1, seeds=4)                  # high level -> Run
+    jaxyield.run("epm", 1e-3, 0.1, seeds=4)          # the same
+
+A third model is one more :func:`register` call with its own :class:`Model`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+from . import observables as obs
+
+
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """A model parameter or setting as the CLI and validation see it.  ``kind``: "float",
+    "int" or "flag"; ``default`` None means the model chooses."""
+
+    name: str
+    help: str
+    kind: str = "float"
+    default: object = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """One registered model.
+
+    name; annealing: the name of its annealing parameter ("tw", "ltilde", ...) and
+    annealing_help; params(gdot, annealing, **physical): validated parameter Module;
+    solve(params, key, strain, *, method, streamlines, **options) -> Curves, the kernel;
+    solve_homogeneous(params, strain) -> Curves, the deterministic homogeneous curve
+    (differentiable in the parameters); run(gdot, annealing, **kw) -> Run;
+    methods: banded methods, the default first; homogeneous_methods: the default first
+    (the deterministic one); banding: the degree-of-banding measure of a shear-rate
+    profile, banding_name its name; default_strain_max(params) -> float and dstrain: the
+    default save window and spacing; streamlines: default y-resolution per method;
+    tail: the fraction of the window averaged for the steady state; physical: the
+    physical parameters' names (besides gdot and the annealing one); options: CLI options."""
+
+    name: str
+    description: str
+    annealing: str
+    annealing_help: str
+    params: Callable
+    solve: Callable
+    solve_homogeneous: Callable
+    run: Callable
+    methods: tuple
+    homogeneous_methods: tuple
+    banding: Callable
+    banding_name: str
+    default_strain_max: Callable
+    dstrain: float
+    streamlines: dict
+    tail: float
+    physical: tuple
+    options: tuple = ()
+
+    def strain(self, params, strain_max=None, dstrain=None):
+        """The default save grid for ``params`` (numpy): uniform from 0 past strain_max."""
+        from ._runtime import save_grid
+
+        sm = self.default_strain_max(params) if strain_max is None else float(strain_max)
+        grid, t = save_grid(sm, self.dstrain if dstrain is None else dstrain, 2)
+        return grid[:t]
+
+
+_REGISTRY: dict = {}
+
+
+def register(model: Model):
+    """Add (or replace) a model in the registry; returns it."""
+    _REGISTRY[model.name] = model
+    return model
+
+
+def get_model(name) -> Model:
+    """The registered model called ``name`` (ValueError naming the known ones otherwise)."""
+    if isinstance(name, Model):
+        return name
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"model must be one of {', '.join(sorted(_REGISTRY))} (got {name!r})") from None
+
+
+def model_names():
+    return tuple(sorted(_REGISTRY))
+
+
+def run(model, gdot, annealing, **kw):
+    """Run any registered model at one (gdot, annealing value): ``run("fluidity", 1e-3,
+    1e9, seeds=4)``.  Keyword options are the model's ``run`` options."""
+    return get_model(model).run(gdot, annealing, **kw)
+
+
+def _register_builtin():
+    from . import epm, fluidity
+
+    register(Model(
+        name="fluidity", description="thermal fluidity model (paper Eqs. 1-2)",
+        annealing="tw", annealing_help="sample age before shear [tau0] (>= 1e-3)",
+        params=fluidity.fluidity_params, solve=fluidity.solve_banded,
+        solve_homogeneous=fluidity.homogeneous_curves, run=fluidity.run_fluidity,
+        methods=("fast", "paper"), homogeneous_methods=("adaptive-kvaerno5",),
+        banding=obs.banding_range, banding_name="banding_range",
+        default_strain_max=fluidity.default_strain_max, dstrain=fluidity.DSTRAIN,
+        streamlines=dict(fluidity.STREAMLINES), tail=0.1, physical=("eta", "l0", "delta"),
+        options=(
+            Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
+            Option("l0", "mesoscopic length [Ly] (>= 0), default 1e-3"),
+            Option("delta", "noise amplitude / gdot (>= 0), default 0.01"),
+            Option("rtol", "step tolerance of the fast / homogeneous solver (default 1e-5 / 1e-10)"),
+            Option("scheme", "fast method's integrator: kvaerno5 (default) or euler", kind="str"),
+            Option("max_steps", "cap on adaptive solver steps (default 200000)", kind="int"),
+            Option("dt", "paper scheme's time step [tau0] (default 0.01)"),
+            Option("dstrain", "save spacing in strain (default 0.01)"),
+        )))
+    register(Model(
+        name="epm", description="athermal elastoplastic ensemble",
+        annealing="ltilde", annealing_help="width of the initial strain distribution (> 0; annealing is 1/ltilde)",
+        params=epm.epm_params, solve=epm.solve_epm, solve_homogeneous=epm.master_curves,
+        run=epm.run_epm, methods=("fast", "paper"), homogeneous_methods=epm.HOMOGENEOUS_METHODS,
+        banding=obs.banding_variance, banding_name="banding_variance",
+        default_strain_max=epm.default_epm_strain_max, dstrain=epm.DSTRAIN,
+        streamlines=dict(fast=20, paper=20), tail=0.3, physical=("eta", "w"),
+        options=(
+            Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
+            Option("w", "coupling strength (0 .. 0.5), default 0.05"),
+            Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
+            Option("dstrain", "save spacing in strain (default 0.005; master equation: its own grid)"),
+            Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
+            Option("h_max", "fast method's longest step [tau0] (default 10)"),
+            Option("dl_max", "fast method's most strain of a streamline per step (default 0.0025)"),
+            Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
+            Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
+        )))
