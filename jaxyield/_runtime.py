@@ -40,20 +40,111 @@ def require_x64(what="jaxyield kernels"):
             "(run_fluidity, run_epm, jaxyield.run and the CLI do this themselves)")
 
 
-def compiled(kind, static, fn, *args, compiler_options=None):
+def compiled(kind, static, fn, *args, out=None, compiler_options=None):
     """Compile ``fn`` once per static configuration and argument shapes; later calls
-    with new parameter values reuse it.  Returns (executable, seconds spent tracing,
+    with new parameter values reuse it.  Returns (callable, seconds spent tracing,
     lowering and compiling; 0.0 when it came from memory).
-    compiler_options: XLA options for this executable only (see jaxyield.epm)."""
+
+    out: a callable rebuilding ``fn``'s result from the tuple of its array leaves (e.g.
+    ``lambda leaves: Curves(*leaves)``).  With it, and with the persistent cache on
+    (:func:`enable_compilation_cache`), the traced program is also stored on disk with
+    ``jax.export``, so a new process skips tracing (seconds for the diffrax solvers) as
+    well as compiling.  compiler_options: XLA options for this executable only (see
+    jaxyield.epm)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)  # the treedef holds static fields
     shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
     key = (kind, static, treedef, shapes, bool(jax.config.jax_enable_x64))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t = time.perf_counter()
-    exe = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+    with _errors_as_nan():
+        path = _export_path(key, compiler_options) if out is not None else None
+        if path is None:
+            exe = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+        else:
+            flat = lambda *xs: tuple(jax.tree_util.tree_leaves(fn(*jax.tree_util.tree_unflatten(treedef, xs))))
+            exported = _load_exported(path)
+            if exported is None:
+                exported = jax.export.export(jax.jit(flat))(*leaves)
+                _store_exported(path, exported)  # best effort: a failure only costs a retrace
+            inner = jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
+            exe = lambda *a: out(inner(*jax.tree_util.tree_leaves(a)))
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t
+
+
+@contextlib.contextmanager
+def _errors_as_nan():
+    """Compile equinox's runtime checks (eqx.error_if inside diffrax, optimistix and
+    lineax) as NaN results instead of host callbacks that raise: JAX neither stores an
+    executable with a host callback in its persistent cache nor exports it.  A check
+    that fires then surfaces as a non-finite value, i.e. status NONFINITE, which every
+    run reports anyway.  Scoped to our own traces; the library's setting is restored."""
+    try:
+        import equinox._errors as errors
+    except ImportError:  # pragma: no cover - another equinox layout: just no caching
+        yield
+        return
+    old = getattr(errors, "EQX_ON_ERROR", None)
+    if old != "raise":
+        yield
+        return
+    errors.EQX_ON_ERROR = "nan"
+    try:
+        yield
+    finally:
+        errors.EQX_ON_ERROR = old
+
+
+def _source_hash():
+    """Hash of jaxyield's own source files: an exported program is valid only for them."""
+    import hashlib
+
+    h = hashlib.sha256()
+    folder = os.path.dirname(os.path.abspath(__file__))
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".py"):
+            with open(os.path.join(folder, name), "rb") as fh:
+                h.update(name.encode() + fh.read())
+    return h.hexdigest()
+
+
+def _export_path(key, compiler_options):
+    """File for the exported program of ``key`` in the persistent cache (None if off)."""
+    import hashlib
+
+    folder = jax.config.jax_compilation_cache_dir
+    if not folder:
+        return None
+    text = repr((key, sorted((compiler_options or {}).items()), jax.__version__, _source_hash()))
+    name = f"{key[0]}-{hashlib.sha256(text.encode()).hexdigest()[:32]}.jaxexport"
+    return os.path.join(folder, "jaxyield-exports", name)
+
+
+def _load_exported(path):
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path, "rb") as fh:
+            return jax.export.deserialize(bytearray(fh.read()))
+    except Exception:  # a truncated or stale file: trace again (and overwrite it)
+        return None
+
+
+def _store_exported(path, exported):
+    tmp = f"{path}.{os.getpid()}.part"
+    try:
+        blob = exported.serialize()
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(tmp, "wb") as fh:
+            fh.write(blob)
+        os.replace(tmp, path)  # atomic: a reader sees the whole file or none
+    except Exception as e:  # no flatbuffers, a full disk, ...: run without the disk copy
+        import warnings
+
+        warnings.warn(f"jaxyield: traced program not cached on disk ({type(e).__name__}: {e})", stacklevel=3)
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def default_cache_dir():

@@ -411,7 +411,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             n_per_lc = 1000
             cap = MASTER_CAP * max(1, int(-(-strain_max // MASTER_CAP)))
             fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)
-            exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p)
+            exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p, out=tuple)
             strain, stress = (np.asarray(a) for a in exe(p))
             t_real = int(np.searchsorted(strain, strain_max - 1e-12)) + 1  # first point >= strain_max
             strain, stress = strain[:t_real], stress[:t_real]
@@ -442,7 +442,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             n_batches = -(-seeds // batch)
             padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
             exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
-                                 padded[:batch], strain,
+                                 padded[:batch], strain, out=lambda leaves: Curves(*leaves),
                                  compiler_options=FAST_COMPILER_OPTIONS if core == "fast" else None)
             runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
                     for i in range(n_batches)]

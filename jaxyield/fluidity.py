@@ -43,7 +43,7 @@ from ._flow import force_balance, total_stress
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid, x64
 from ._structured import StructuredSolver
-from .results import Run, Status, make_curves, solver_status, trim
+from .results import Curves, Run, Status, make_curves, solver_status, trim
 
 TAU_FLOOR = 1e-3  # [tau0]: the least tw accepted (tau = 0 is singular: sigma/tau)
 STREAMLINES = {"fast": 300, "paper": 3000}  # default cells across the gap, per method
@@ -421,7 +421,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
             rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
             cfg = dict(homogeneous=True, method="adaptive-kvaerno5", streamlines=1, rtol=rtol)
             fn = lambda q, s: homogeneous_curves(q, s, rtol=rtol, max_steps=max_steps)
-            exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain)
+            exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain, out=lambda leaves: Curves(*leaves))
             run = jax.tree_util.tree_map(lambda a: a[None], exe(p, strain))
         else:
             n = _streamlines(method, streamlines, grid)
@@ -437,7 +437,8 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
             one = lambda q, k, s: solve_banded(q, k, s, streamlines=n, method=method, rtol=rtol,
                                                max_steps=max_steps, scheme=scheme, dt=dt)
             fn = jax.vmap(one, in_axes=(None, 0, None))
-            exe, comp = compiled("fl-band", (n, method, rtol, max_steps, scheme, dt), fn, p, keys, strain)
+            exe, comp = compiled("fl-band", (n, method, rtol, max_steps, scheme, dt), fn, p, keys, strain,
+                                 out=lambda leaves: Curves(*leaves))
             run = exe(p, keys, strain)
         run = jax.block_until_ready(run)
         wall = time.perf_counter() - t0
