@@ -127,10 +127,22 @@ def test_hard_cases_run_clean(gdot, lt, n, m, method):
     sig = np.asarray(res.stress)
     np.testing.assert_allclose((sig - sig[:, :1])[:, early],
                                np.broadcast_to(np.asarray(res.strain)[early], (2, early.sum())), atol=1e-5)
+    assert np.all(res.status == 0) and s["n_failed"] == 0
+    # bounds from the deterministic homogeneous curve: no higher peak than it (up to the
+    # finite-N*M scatter of the initial mean strain), and the stress does come down after it
+    hom = epm.run_epm(gdot, lt, homogeneous=True, strain_max=STRAIN)
+    peak_hom = float(np.max(hom.stress))
+    assert np.all(sig.max(1) < peak_hom + 5 * lt / np.sqrt(n * m) + 5e-3), (sig.max(1), peak_hom)
+    late = sig[:, np.asarray(res.strain) > STRAIN - 0.5]
+    assert np.all(late.mean(1) > 0.5) and np.all(late.mean(1) < peak_hom - 0.1)
     if n == 1:
         assert np.all(np.asarray(res.banding) == 0.0)
     else:
-        assert s["B_max"] > 0.0
+        # athermal: the banded drop is steeper than the homogeneous one, and bands form
+        # (at slow shear an avalanche can fall between two saves, so one seed suffices)
+        o = res.observables()
+        assert np.mean(o["S_max"]) > float(hom.observables()["S_max"][0])
+        assert np.max(o["B_max"]) > 10.0
 
 
 @pytest.mark.parametrize("args", [

@@ -41,3 +41,20 @@ def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
     z = _z(np.asarray(fast.stress), np.asarray(paper.stress), DT_BIAS)[1:]
     assert np.max(z) < 4.5, (np.max(z), float(fast.strain[1 + np.argmax(z)]))
     assert np.all(fast.ok) and np.all(paper.ok)
+
+
+def test_fast_long_and_short_steps_agree_in_banded_flow():
+    """The fast method's step is set by accuracy, not stability, in banded flow too:
+    h_max = 10 (default, dl_max 2.5e-3) against h_max = 0.25, dl_max = 5e-4, independent
+    seeds, M = 2000: S_max, log10 B_max and Sigma at every strain agree within sampling error."""
+    kw = dict(elements=2000, seeds=10, strain_max=3.0)
+    a = jy.run_epm(3e-3, 0.0562, seed=1, **kw)
+    b = jy.run_epm(3e-3, 0.0562, seed=2, h_max=0.25, dl_max=5e-4, **kw)
+    assert np.all(a.ok) and np.all(b.ok)
+    assert int(np.max(a.n_steps)) < int(np.min(b.n_steps)) / 2
+    oa, ob = a.observables(), b.observables()
+    assert _z(oa["S_max"][:, None], ob["S_max"][:, None])[0] < 3.5
+    lb = lambda o: np.log10(o["B_max"])[:, None]
+    assert _z(lb(oa), lb(ob))[0] < 3.5
+    z = _z(a.stress, b.stress)[1:]
+    assert np.max(z) < 4.5, (np.max(z), float(a.strain[1 + np.argmax(z)]))

@@ -175,23 +175,41 @@ def test_hard_cases_run_clean(gdot, tw, kw):
     # Before banding sets in the banded curve follows the homogeneous one.
     early = np.asarray(res.strain) < 0.5 * s["strain_at_peak"]
     assert np.max(np.abs(np.asarray(res.stress)[:, early] - hom[early])) < 1e-2 * np.max(hom)
+    assert np.all(res.status == jy.Status.OK) and s["n_failed"] == 0
+    # banding can only lower the stress below the homogeneous curve's peak
+    assert np.all(np.max(res.stress, axis=1) < np.max(hom) * (1 + 1e-3))
 
 
-@pytest.mark.parametrize("method", ["fast", "paper"])
-def test_noise_floor_of_banding_matches_ou_closed_form(method):
-    """Early on (elastic regime, no instability yet) B is the range across y of the
-    noise-driven rate fluctuation zeta*cos(pi y)/eta, zeta an OU process of variance
-    c^2 eta / (2 G), c = delta gdot / sqrt 12: E B = 2 cos(pi/2N) sqrt(2/pi) std(zeta)/(eta gdot).
-    The paper's explicit Euler (lambda Dt = 0.2) inflates the variance by 1/(1 - lambda Dt/2)."""
-    gdot, eta, n = 1e-2, 0.05, GRID
-    res = jy.run_fluidity(gdot, 1e8, grid=n, seeds=2, method=method, strain_max=STRAIN_MAX
-                          if method == "fast" else 3.0)
-    b = np.asarray(res.banding)[:, (res.strain > 0.2) & (res.strain < 2.5)].ravel()
-    c = 0.01 * gdot / np.sqrt(12.0)
-    std_zeta = c * np.sqrt(eta / 2.0)
-    if method == "paper":
-        lam_dt = (1.0 / eta) * 0.01
-        std_zeta /= np.sqrt(1.0 - lam_dt / 2.0)
+WINDOW = (0.2, 2.5)  # elastic regime at gdot = 1e-2, tw = 1e8: B is the noise floor
+
+
+def _floor(res):
+    return np.asarray(res.banding)[:, (res.strain > WINDOW[0]) & (res.strain < WINDOW[1])].ravel()
+
+
+def test_noise_floor_of_banding_paper_scheme_matches_discrete_ou():
+    """Early on B is the range across y of the noise-driven rate fluctuation
+    zeta*cos(pi y)/eta.  The paper's scheme realises zeta as the AR(1) process
+    z' = (1 - lambda dt) z + r delta gdot sqrt(dt) (lambda = G/eta, r ~ U(-1/2, 1/2)), whose
+    stationary variance is c^2/(lambda (2 - lambda dt)), c^2 = (delta gdot)^2/12; for a
+    Gaussian-like zeta, E B = 2 cos(pi/2N) sqrt(2/pi) std(zeta)/(eta gdot)."""
+    gdot, eta, n, dt = 1e-2, 0.05, GRID, 0.01
+    res = jy.run_fluidity(gdot, 1e8, streamlines=n, seeds=2, method="paper", strain_max=3.0)
+    b = _floor(res)
+    lam = 1.0 / eta
+    std_zeta = 0.01 * gdot / np.sqrt(12.0) / np.sqrt(lam * (2.0 - lam * dt))
     expect = 2 * np.cos(np.pi / (2 * n)) * np.sqrt(2 / np.pi) * std_zeta / (eta * gdot)
     se = b.std(ddof=1) / np.sqrt(b.size)
     assert abs(b.mean() - expect) < 4 * se, (b.mean(), expect, se)
+
+
+def test_noise_floor_of_banding_fast_matches_paper_scheme_at_small_dt():
+    """Ours (the fast mode eliminated, its statistics added back) against an independent
+    reference: the paper's scheme at dt = 0.0025, with its O(dt) variance inflation
+    1/(1 - lambda dt/2) (1.3% in std here) divided out."""
+    gdot, eta, dt = 1e-2, 0.05, 0.0025
+    fast = _floor(jy.run_fluidity(gdot, 1e8, streamlines=GRID, seeds=2, strain_max=STRAIN_MAX))
+    ref = _floor(jy.run_fluidity(gdot, 1e8, streamlines=GRID, seeds=4, method="paper", dt=dt,
+                                 strain_max=3.0)) * np.sqrt(1.0 - dt / eta / 2.0)
+    se = np.sqrt(fast.var(ddof=1) / fast.size + ref.var(ddof=1) / ref.size)
+    assert abs(fast.mean() - ref.mean()) < 4 * se, (fast.mean(), ref.mean(), se)

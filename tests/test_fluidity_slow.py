@@ -47,3 +47,27 @@ def test_large_noise_matches_paper_scheme_converged_in_dt():
         float(np.mean(ref.observables()["peak_stress"])), rel=0.01)
     lb = lambda r: np.log10(np.asarray(r.observables()["B_max"])).mean()
     assert abs(lb(fast) - lb(ref)) < 0.05
+
+
+def test_fast_scheme_converges_pathwise_with_the_noise_on():
+    """Noise on (delta = gdot, so the cells differ), one fixed Brownian path: as the step
+    tolerance tightens, Sigma(gamma) and B(gamma) converge to the rtol = 1e-8 solution of
+    the same path, through the brittle drop where the force-balance mode carries the band."""
+    import jax
+
+    gdot, tw = 1e-2, 1e9
+    p = jy.fluidity_params(gdot, tw, delta=1.0)
+    strain = jy.strain_grid(14.0, 0.02)
+    key = jax.random.PRNGKey(5)
+    run = lambda r: jax.jit(lambda q: jy.solve_banded(q, key, strain, streamlines=16, rtol=r))(p)
+    ref = run(1e-8)
+    assert int(ref.status) == jy.Status.OK and float(np.max(ref.banding)) > 10.0  # it bands
+    errs = []
+    for r in (1e-3, 1e-4, 1e-5, 1e-6):
+        c = run(r)
+        assert int(c.status) == jy.Status.OK
+        errs.append((np.max(np.abs(np.asarray(c.stress) - np.asarray(ref.stress))),
+                     np.max(np.abs(np.log(np.asarray(c.banding)[1:] / np.asarray(ref.banding)[1:])))))
+    es, eb = np.array(errs).T
+    assert es[-1] < es[0] / 10 and eb[-1] < eb[0] / 10 and es[2] < es[0] and eb[2] < eb[0], errs
+    assert es[-1] < 1e-3 * float(np.max(ref.stress)) and eb[-1] < 1e-2, errs

@@ -16,8 +16,10 @@ import pytest
 import jaxyield as jy
 from jaxyield.cli import main, read_curves
 
-FL = dict(streamlines=8, seeds=2, strain_max=12.0)
-EP = dict(streamlines=4, elements=300, seeds=2, strain_max=1.6)
+# the sizes of tests/test_fluidity_banded.py and tests/test_epm_ensemble.py, so that the
+# compiled kernels are shared (the save grid has one length for every window)
+FL = dict(streamlines=48, seeds=3, strain_max=12.0)
+EP = dict(streamlines=4, elements=500, seeds=2, strain_max=1.6)
 FL_GRID = np.asarray(jy.strain_grid(6.0, 0.1))   # kernels below are compiled once per grid
 EP_GRID = np.asarray(jy.strain_grid(1.0, 0.05))
 
@@ -42,11 +44,16 @@ def test_registry_entries_are_complete_and_run_by_name():
         assert m.default_strain_max(p) > 0 and m.streamlines[m.methods[0]] >= 1
         grid = m.strain(p)
         assert grid[0] == 0 and np.allclose(np.diff(grid), m.dstrain)
-        # the deterministic homogeneous kernel is differentiable in gdot
+        # the deterministic homogeneous kernel: Curves on the given grid, and differentiable
+        # in gdot (traced only, no compile; tests/test_fluidity_homogeneous.py and
+        # test_epm_master.py check the gradients against finite differences)
         with jax.enable_x64(True):
             peak = lambda g: jnp.max(m.solve_homogeneous(eqx.tree_at(lambda q: q.gdot, p, g),
                                                          jnp.asarray(grid[:200])).stress)
-            assert np.isfinite(float(jax.grad(peak)(jnp.asarray(1e-2))))
+            out = jax.eval_shape(lambda g: m.solve_homogeneous(eqx.tree_at(lambda q: q.gdot, p, g),
+                                                               jnp.asarray(grid[:200])), 1e-2)
+            assert isinstance(out, jy.Curves) and out.stress.shape == (200,)
+            assert jax.eval_shape(jax.grad(peak), 1e-2).shape == ()
     with pytest.raises(ValueError, match="model must be one of"):
         jy.get_model("sgr-not-yet")
 
@@ -74,15 +81,15 @@ def test_no_recompilation_for_new_parameter_values():
     calls = [
         (lambda **kw: jy.run_fluidity(**kw).summary(),
          dict(gdot=1e-2, tw=1e4, **FL), dict(gdot=3e-2, tw=1e6, eta=0.04, l0=2e-3, delta=0.02, seed=5,
-                                             streamlines=8, seeds=2, strain_max=15.0)),
+                                             streamlines=48, seeds=3, strain_max=15.0)),
         (lambda **kw: jy.run_fluidity(homogeneous=True, **kw).summary(),
          dict(gdot=1e-3, tw=1e9), dict(gdot=1e-4, tw=1e11, eta=0.03)),
         (lambda **kw: jy.run_epm(**kw).summary(),
          dict(gdot=1e-2, ltilde=0.1, **EP), dict(gdot=3e-2, ltilde=0.3, w=0.02, eta=0.04, seed=9,
-                                                 streamlines=4, elements=300, seeds=2, strain_max=2.0)),
+                                                 streamlines=4, elements=500, seeds=2, strain_max=2.0)),
         (lambda **kw: jy.run_epm(method="paper", **kw).summary(),
          dict(gdot=5e-2, ltilde=0.1, **EP), dict(gdot=3e-2, ltilde=0.2, w=0.03, eta=0.06, seed=2,
-                                                 streamlines=4, elements=300, seeds=2, strain_max=1.4)),
+                                                 streamlines=4, elements=500, seeds=2, strain_max=1.4)),
         (lambda **kw: jy.run_epm(homogeneous=True, **kw).summary(),
          dict(gdot=1e-2, ltilde=0.1), dict(gdot=1e-4, ltilde=0.5, eta=0.02)),
     ]
@@ -103,8 +110,8 @@ def test_status_codes_and_honest_summaries(capsys):
     assert s["S_max"] is None and s["peak_stress"] is None  # no mean over failed seeds
     assert "step cap" in r.failure_message()
     # the CLI prints valid JSON (null, not NaN) and exits 1 naming the cause
-    rc = main(["run", "epm", "--gdot", "1e-2", "--ltilde", "0.1", "--streamlines", "4", "--elements", "300",
-               "--strain-max", "1.6", "--max-steps", "50", "--json", "--no-cache"])
+    rc = main(["run", "epm", "--gdot", "1e-2", "--ltilde", "0.1", "--streamlines", "4", "--elements", "500",
+               "--seeds", "2", "--strain-max", "1.6", "--max-steps", "50", "--json", "--no-cache"])
     out, err = capsys.readouterr()
     assert rc == 1
     d = json.loads(out)  # strict: NaN would not parse as an object with null
@@ -191,7 +198,7 @@ def test_padded_save_grid_gives_the_same_curves_as_an_exact_grid():
 
 def test_run_result_views(tmp_path):
     r = jy.run_fluidity(1e-2, 1e4, **FL)
-    assert isinstance(r, jy.Run) and r.n_seeds == 2 and r.stress.shape == (2, r.strain.size)
+    assert isinstance(r, jy.Run) and r.n_seeds == 3 and r.stress.shape == (3, r.strain.size)
     ds = r.to_xarray()
     assert ds.stress.dims == ("seed", "strain") and ds.attrs["model"] == "fluidity"
     assert ds.attrs["jaxyield_version"] == jy.__version__ and float(ds.attrs["tw"]) == 1e4
@@ -199,7 +206,7 @@ def test_run_result_views(tmp_path):
     # --out files read back as plain data
     out = tmp_path / "c.npz"
     assert main(["run", "epm", "--gdot", "1e-2", "--ltilde", "0.1", "--streamlines", "4", "--elements",
-                 "300", "--strain-max", "1.6", "--seeds", "2", "--json", "--out", str(out)]) == 0
+                 "500", "--strain-max", "1.6", "--seeds", "2", "--json", "--out", str(out)]) == 0
     arrays, meta = read_curves(out)
     assert arrays["stress"].shape == (2, arrays["strain"].size) and meta["model"] == "epm"
     assert list(arrays["status"]) == [0, 0] and "var_n" in meta["columns"]
