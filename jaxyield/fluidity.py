@@ -43,7 +43,7 @@ from ._flow import force_balance, total_stress
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid, x64
 from ._structured import StructuredSolver
-from .results import Curves, Run, Status, make_curves, solver_status, trim
+from .results import Curves, Run, make_curves, solver_status, trim
 
 TAU_FLOOR = 1e-3  # [tau0]: the least tw accepted (tau = 0 is singular: sigma/tau)
 STREAMLINES = {"fast": 300, "paper": 3000}  # default cells across the gap, per method

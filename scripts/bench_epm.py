@@ -48,6 +48,10 @@ import platform
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 import jaxyield as jy
 from jaxyield import epm
 
@@ -55,10 +59,6 @@ from jaxyield import epm
 # persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
 jax.config.update("jax_enable_x64", True)
 jy.enable_compilation_cache()
-
-import jax
-import jax.numpy as jnp
-import numpy as np
 
 CASES = [(1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421)]
 FAST = [("coarse", 1e-2, 10.0), ("default", 2.5e-3, 10.0), ("fine", 5e-4, 1.0)]

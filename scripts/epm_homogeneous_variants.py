@@ -51,6 +51,8 @@ import numpy as np
 
 import jaxyield as jy
 
+jy.enable_compilation_cache()  # compiled kernels kept across invocations (~/.cache/jaxyield/xla)
+
 LC = math.sqrt(2.0)
 DEFAULT_POINTS = "1e-2:0.1,1e-2:0.0562,1e-2:0.3,1e-3:0.1,1e-3:0.0562,1e-4:0.1,1e-4:0.0562"
 

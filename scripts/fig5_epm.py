@@ -243,7 +243,7 @@ def main(argv=None):
         contour=dict(n=args.n_contour, levels=LEVELS.tolist(), gdot=contour[0].tolist(),
                      ltilde=contour[1].tolist(), overshoot=contour[2].tolist(),
                      window="library default per point (3 l_c + 4 ltilde + 2), steady = "
-                            f"mean over the last {jy.get_model("epm").tail:g} of it"),
+                            f"mean over the last {jy.get_model('epm').tail:g} of it"),
         points=points, n_computed=counts["computed"], n_reused=counts["reused"],
         code_versions=codes, total_s=time.perf_counter() - t0,
     )

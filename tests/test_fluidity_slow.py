@@ -50,24 +50,30 @@ def test_large_noise_matches_paper_scheme_converged_in_dt():
 
 
 def test_fast_scheme_converges_pathwise_with_the_noise_on():
-    """Noise on (delta = gdot, so the cells differ), one fixed Brownian path: as the step
-    tolerance tightens, Sigma(gamma) and B(gamma) converge to the rtol = 1e-8 solution of
-    the same path, through the brittle drop where the force-balance mode carries the band."""
+    """Noise on (delta = gdot, so the cells differ and band), one fixed Brownian path: as
+    the step cap dstrain_max falls, Sigma(gamma) and B(gamma) converge to the solution of
+    the same path at dstrain_max = 0.002, through the brittle drop.  (The cap, not rtol,
+    sets the pathwise error here: the embedded error estimate sees the drift only, and
+    rtol 1e-3 ... 1e-6 all took 80-110 steps.)  Measured: errors 0.042, 0.0052, 0.0010 in
+    Sigma at caps 0.08, 0.025, 0.008 (order ~1.6); the default cap 0.25 gave 0.018."""
     import jax
 
     gdot, tw = 1e-2, 1e9
     p = jy.fluidity_params(gdot, tw, delta=1.0)
     strain = jy.strain_grid(14.0, 0.02)
     key = jax.random.PRNGKey(5)
-    run = lambda r: jax.jit(lambda q: jy.solve_banded(q, key, strain, streamlines=16, rtol=r))(p)
-    ref = run(1e-8)
-    assert int(ref.status) == jy.Status.OK and float(np.max(ref.banding)) > 10.0  # it bands
+    f = jax.jit(lambda q, d: jy.solve_banded(q, key, strain, streamlines=16, rtol=1e-6, dstrain_max=d),
+                static_argnums=1)
+    ref = f(p, 0.002)
+    S, B = np.asarray(ref.stress), np.asarray(ref.banding)
+    assert int(ref.status) == jy.Status.OK and B.max() > 100.0  # it bands
+    caps = (0.08, 0.025, 0.008)
     errs = []
-    for r in (1e-3, 1e-4, 1e-5, 1e-6):
-        c = run(r)
+    for d in caps:
+        c = f(p, d)
         assert int(c.status) == jy.Status.OK
-        errs.append((np.max(np.abs(np.asarray(c.stress) - np.asarray(ref.stress))),
-                     np.max(np.abs(np.log(np.asarray(c.banding)[1:] / np.asarray(ref.banding)[1:])))))
+        errs.append((np.abs(np.asarray(c.stress) - S).max(), np.abs(np.log(np.asarray(c.banding)[1:] / B[1:])).max()))
     es, eb = np.array(errs).T
-    assert es[-1] < es[0] / 10 and eb[-1] < eb[0] / 10 and es[2] < es[0] and eb[2] < eb[0], errs
-    assert es[-1] < 1e-3 * float(np.max(ref.stress)) and eb[-1] < 1e-2, errs
+    assert np.all(np.diff(es) < 0) and np.all(np.diff(eb) < 0), errs
+    order = np.polyfit(np.log(caps), np.log(es), 1)[0]
+    assert order > 0.8 and es[-1] < 2e-3 * S.max() and eb[-1] < 1e-2, (order, errs)
