@@ -282,7 +282,9 @@ def _solve_paper(p, key, strain, n, m, homogeneous, dt, chunk, observe):
 
     def save(c, real):
         st, ok = jax.lax.fori_loop(0, jnp.where(real, n_inner, 0), inner, c)
-        st = resync(st)  # the float64 sums against the float32 elements (rounding drift)
+        # the float64 sums against the float32 elements (rounding drift); a padding
+        # interval took no step, so it skips this pass over all elements
+        st = jax.lax.cond(real, resync, lambda s: s, st)
         extra = None if observe is None else observe(p, st)
         return (st, ok), (readout(p, st, homogeneous), extra)
 
