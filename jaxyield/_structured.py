@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.lax as lax
 import jax.numpy as jnp
 import lineax as lx
@@ -35,33 +36,54 @@ class _State(eqx.Module):
     w: jnp.ndarray  # (2, N) row of the rank-one term
 
 
-def _probe(operator, mv=None) -> _State:
-    mv = operator.mv if mv is None else mv
-    struct = operator.in_structure()
-    struct = struct[0] if isinstance(struct, tuple) else struct
-    (two, n) = struct.shape
-    dtype = struct.dtype
+def _probe_vectors(n, dtype):
+    """The five probes (2, N) that recover S and u: a zero-mean sigma probe with no zero
+    entry (w^T v = 0, so M v = S v), the all-ones sigma probe (adds u), and three colours
+    of tau entries (they separate the tridiagonal's columns).  Returns (V (5, 2, N), z, masks)."""
     zero = jnp.zeros((n,), dtype)
-    # A zero-mean probe with no zero entry: w^T v = 0, so M v = S v.
     z = jnp.ones((n,), dtype).at[-1].set(-(n - 1.0))
-    out = mv(jnp.stack([z, zero]))
-    dss, dts = out[0] / z, out[1] / z
-    ones = jnp.ones((n,), dtype)
-    u = mv(jnp.stack([ones, zero])) - jnp.stack([dss, dts])
     idx = jnp.arange(n)
-    dst = jnp.zeros((n,), dtype)
-    lo = jnp.zeros((n,), dtype)
-    di = jnp.zeros((n,), dtype)
-    up = jnp.zeros((n,), dtype)
-    for c in range(3):  # three colours separate the tridiagonal's columns
-        mask = (idx % 3 == c).astype(dtype)
-        o = mv(jnp.stack([zero, mask]))
+    masks = [(idx % 3 == c).astype(dtype) for c in range(3)]
+    vs = [jnp.stack([z, zero]), jnp.stack([jnp.ones((n,), dtype), zero])] + [jnp.stack([zero, m]) for m in masks]
+    return jnp.stack(vs), z, masks
+
+
+def _from_probes(out, z, masks) -> _State:
+    """The structure of M from its products with the probes of :func:`_probe_vectors`."""
+    n = z.shape[0]
+    dss, dts = out[0, 0] / z, out[0, 1] / z
+    u = out[1] - jnp.stack([dss, dts])
+    dst, lo, di, up = (jnp.zeros((n,), z.dtype) for _ in range(4))
+    for c, mask in enumerate(masks):
+        o = out[2 + c]
         dst = dst + o[0] * mask
         di = di + o[1] * mask
         lo = lo + o[1] * jnp.roll(mask, 1).at[0].set(0.0)
         up = up + o[1] * jnp.roll(mask, -1).at[-1].set(0.0)
-    w = jnp.stack([ones / n, zero])
+    w = jnp.stack([jnp.ones((n,), z.dtype) / n, jnp.zeros((n,), z.dtype)])
     return _State(dss, dst, dts, lo, di, up, u, w)
+
+
+def _probe(operator) -> _State:
+    """S and u of a (2, N) operator from five matrix-vector products, traced as one
+    vmapped product (five separate ones made the traced program five times larger)."""
+    struct = operator.in_structure()
+    (two, n) = struct.shape
+    V, z, masks = _probe_vectors(n, struct.dtype)
+    return _from_probes(jax.vmap(operator.mv)(V), z, masks)
+
+
+def _probe_pair(operator):
+    """(M11, M12) of a tuple-structured stage operator [[M11, M12], [0, I]] from ten
+    products, traced as one vmapped product."""
+    first = operator.in_structure()[0]
+    (two, n) = first.shape
+    V, z, masks = _probe_vectors(n, first.dtype)
+    zeros = jnp.zeros_like(V)
+    a = jnp.concatenate([V, zeros])   # (v, 0): M11 v in the first output block
+    b = jnp.concatenate([zeros, V])   # (0, v): M12 v
+    out = jax.vmap(lambda x, y: operator.mv((x, y))[0])(a, b)
+    return _from_probes(out[:5], z, masks), _from_probes(out[5:], z, masks)
 
 
 def _solve_s(s: _State, r):
@@ -119,9 +141,7 @@ class StructuredSolver(lx.AbstractLinearSolver):
     def init(self, operator, options: dict[str, Any]):
         del options
         if isinstance(operator.in_structure(), tuple):
-            zeros = jnp.zeros(operator.in_structure()[1].shape, operator.in_structure()[1].dtype)
-            m11 = _probe(operator, lambda v: operator.mv((v, zeros))[0])
-            m12 = _probe(operator, lambda v: operator.mv((zeros, v))[0])
+            m11, m12 = _probe_pair(operator)
             return _PairState(m11, m12, False)
         return _probe(operator)
 
