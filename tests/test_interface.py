@@ -241,3 +241,16 @@ def test_import_sets_nothing_global_and_runs_scope_float64():
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-2000:]
+
+
+def test_mean_shear_rate_is_the_imposed_one_in_the_banded_fluidity_methods():
+    """Elastic regime (tw = 1e12: sigma/tau negligible) with strong noise (delta = gdot), so
+    the cells shear at different rates (B ~ 1): the mean stress still rises exactly as
+    G gdot t, which holds only if mean_y gdot(y) = gdot at every instant."""
+    with jax.enable_x64(True):
+        p = jy.fluidity_params(1e-2, 1e12, delta=1.0)
+        for method in ("fast", "paper"):
+            c = fl_kernel(method)(p, jax.random.PRNGKey(1), FL_GRID)
+            sigma_mean = np.asarray(c.stress) - 0.05 * 1e-2
+            assert np.median(np.asarray(c.banding)[1:]) > 0.3, method  # the cells differ
+            np.testing.assert_allclose(sigma_mean, FL_GRID, rtol=1e-6, atol=1e-9, err_msg=method)

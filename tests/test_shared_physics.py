@@ -105,3 +105,17 @@ def test_zero_flux_diffusion_conserves_the_integral_of_tau():
         tau = jnp.asarray(10 ** rng.uniform(0, 12, size=n))
         lap = np.asarray(_laplacian_zero_flux(tau, n))
         assert abs(lap.sum() / n) < 1e-12 * np.abs(lap).max()
+
+
+def test_fast_ensemble_step_advances_the_mean_streamline_strain_by_gdot_h():
+    """Banded fast step (implicit force balance over h): the streamline strains differ, and
+    their mean advances by exactly gdot*h."""
+    n, m = 6, 64
+    p = jy.epm_params(1e-2, 0.3, w=W)
+    st = F.init(p, jax.random.PRNGKey(3), n, m, pad=1024)
+    st = F.rebuild(p, st, m, 64, 0.05)
+    for h in (0.5, 3.0):
+        st1, ok = F.step(p, st, jnp.asarray(h), m, False, block=1024, chunk=64)
+        dg = np.asarray(st1.gamma) - np.asarray(st.gamma)
+        assert bool(ok) and np.std(dg) > 1e-4  # the streamlines sheared differently
+        np.testing.assert_allclose(dg.mean(), 1e-2 * h, rtol=1e-12)
