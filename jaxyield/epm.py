@@ -374,7 +374,7 @@ def master_curves(p: EPMParams, strain, *, strain_cap=MASTER_CAP, n_per_lc=1000)
 
 
 REPORTED = ("gdot", "ltilde", "eta", "w")
-HOMOGENEOUS_METHODS = ("master", "fast", "ensemble", "paper")
+HOMOGENEOUS_METHODS = ("master", "meanfield", "fast", "ensemble", "paper")
 
 
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
@@ -392,7 +392,10 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         no coupling between elements (one curve, on its own grid of l_c/1000 in strain
         unless ``dstrain`` is given, then interpolated to that grid);
       method "fast", or "ensemble"/"paper" (the paper's scheme): the N x M ensemble with
-        gdot_n = gdot on every streamline and the coupling kicks kept.
+        gdot_n = gdot on every streamline and the coupling kicks kept;
+      method "meanfield": the deterministic (M -> infinity) limit of that ensemble, the
+        master equation with the kicks as a jump term (:mod:`jaxyield._epm_meanfield`;
+        its l-grid is set by gdot and w, so each new gdot or w compiles).
     Curves are saved every ``dstrain`` (default 0.005).  Paper-scheme seeds run as vmapped
     batches of at most ``memory_budget`` bytes (estimated 5 x the 8-byte-per-element
     state: the measured temporaries of a vmapped step), one after another, so a batch
@@ -409,7 +412,18 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
         if dstrain is not None:
             dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()
-        if method == "master":
+        if method == "meanfield":
+            from ._epm_meanfield import meanfield_curve
+
+            comp = 0.0
+            strain, stress = (np.asarray(a) for a in meanfield_curve(
+                float(p.gdot), p.ltilde, strain_max, w=float(p.w), eta=p.eta, tau0=float(p.tau0),
+                dstrain=DSTRAIN if dstrain is None else dstrain))
+            status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
+            curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
+                            np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
+            cfg = dict(homogeneous=True, method="meanfield", streamlines=1, elements=0)
+        elif method == "master":
             n_per_lc = 1000
             cap = MASTER_CAP * max(1, int(-(-strain_max // MASTER_CAP)))
             fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)

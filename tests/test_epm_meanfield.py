@@ -135,7 +135,8 @@ REF = {  # N=20 x M=20000..80000 homogeneous ensemble, w = 0.05, 2 seeds
 TOL = {"S_max": 0.15, "peak": 0.005, "steady": 0.002, "decay": 0.02}
 
 
-@pytest.mark.parametrize("lt", [0.1, 0.0562, 0.3])  # ~5 s each
+@pytest.mark.parametrize("lt", [0.1, pytest.param(0.0562, marks=pytest.mark.slow),
+                                pytest.param(0.3, marks=pytest.mark.slow)])  # ~5 s each
 def test_reference_ensemble(lt):
     gdot = 1e-2
     g, S = meanfield_curve(gdot, lt, 20.0, w=0.05)
@@ -157,3 +158,13 @@ def test_ltilde_traceable_and_bad_sizes():
             meanfield_curve(args.pop("gdot"), args.pop("ltilde"), args.pop("strain_max"), **args)
     with pytest.raises(ValueError):
         jax.jit(lambda gd: meanfield_curve(gd, 0.1, 1.0)[1])(1e-2)
+
+
+def test_run_epm_meanfield_method_is_this_curve():
+    """run_epm(homogeneous=True, method="meanfield") is the deterministic coupled limit,
+    on the banded runs' save grid, with the model's status and summary."""
+    r = jy.run_epm(1e-2, 0.1, homogeneous=True, method="meanfield", strain_max=2.0)
+    g, S = meanfield_curve(1e-2, 0.1, 2.0, w=0.05)
+    np.testing.assert_array_equal(r.stress[0], np.asarray(S))
+    np.testing.assert_array_equal(r.strain, np.asarray(g))
+    assert r.summary()["method"] == "meanfield" and r.ok.all()
