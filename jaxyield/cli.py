@@ -58,8 +58,6 @@ def _parser():
                         help="forbid banding (methods: " + ", ".join(model.homogeneous_methods) + ")")
         defaults = ", ".join(f"{k} {v}" for k, v in model.streamlines.items())
         mp.add_argument("--streamlines", default=None, help=f"y-resolution: streamlines/cells (default {defaults})")
-        if model.name == "fluidity":
-            mp.add_argument("--grid", default=None, help="alias of --streamlines")
         mp.add_argument("--seeds", default="1", help="realisations (>= 1)")
         mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
         mp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
@@ -125,9 +123,6 @@ def _kwargs(a, model):
     for name in ("streamlines", "strain_max", "method"):
         if getattr(a, name) is not None:
             kw[name] = getattr(a, name)
-    if getattr(a, "grid", None) is not None:
-        kw["grid"] = a.grid
-        ints.append("grid")
     for opt in model.options:
         v = getattr(a, opt.name)
         if opt.kind == "flag":

@@ -116,6 +116,7 @@ def _register_builtin():
         default_strain_max=fluidity.default_strain_max, dstrain=fluidity.DSTRAIN,
         streamlines=dict(fluidity.STREAMLINES), tail=0.1, physical=("eta", "l0", "delta"),
         options=(
+            Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("l0", "mesoscopic length [Ly] (>= 0), default 1e-3"),
             Option("delta", "noise amplitude / gdot (>= 0), default 0.01"),
