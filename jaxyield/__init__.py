@@ -45,12 +45,13 @@ from .fluidity import (  # noqa: E402
 from .models import Model, get_model, model_names, register, run  # noqa: E402
 from .models import _register_builtin as _reg  # noqa: E402
 from .results import Curves, Run, Status  # noqa: E402
+from .sweep import load, parse_values, phase_diagram  # noqa: E402
 
 _reg()
 
 __all__ = [
     "Curves", "Model", "Run", "Status", "__version__", "count_compilations", "default_cache_dir",
-    "enable_compilation_cache", "get_model", "model_names", "register", "run",
+    "enable_compilation_cache", "get_model", "load", "parse_values", "phase_diagram", "model_names", "register", "run",
     "EPMParams", "EPMResult", "EPMState", "epm_jit", "epm_params", "master_curves",
     "master_equation_curve", "meanfield_curve", "run_epm", "solve_epm", "steady_stress_renewal",
     "FluidityParams", "FluidityResult", "default_strain_max", "fluidity_params",

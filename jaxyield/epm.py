@@ -346,6 +346,45 @@ def _fast_solver(n, m, homogeneous, cfg):
     return one
 
 
+# --------------------------------------------------------------------------- sweeps
+
+def member_bytes(method, streamlines, options, capacity):
+    """Memory of one member of a vmapped batch [bytes], and the part paid once per device.
+    Fast method: members run one after another, so their ~36 bytes an element of state is
+    paid once; each member keeps its saved curves.  Paper scheme: lockstep, 5 x the
+    8-byte-per-element state each (the measured temporaries of a vmapped step)."""
+    elements = int(options.get("elements", 80_000))
+    state = streamlines * elements
+    if method == "fast":
+        return 8 * 4 * capacity, 36 * state
+    return 40 * state + 8 * 4 * capacity, 0
+
+
+def check_sweep(p, method, streamlines, options):
+    """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
+    _check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
+    if method == "paper":
+        check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
+    else:
+        bad = sorted(set(options) & {"dt", "chunk"})
+        if bad:
+            raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
+        for name, hi in (("h_max", None), ("dl_max", 0.1)):
+            if name in options:
+                V.number(name, options[name], lo=0, lo_open=True, hi=hi)
+
+
+def run_cost(p, strain_max, hom_steps):
+    """Relative cost of one banded run (for ordering a sweep): the strain window, plus the
+    steps of at most h_max = 10 tau0 that slow shear needs between events."""
+    return float(strain_max) * (1.0 + 1e-3 / float(p.gdot))
+
+
+def master_options(strain_max):
+    """master_curves' options for windows up to ``strain_max``: the solve's static cap."""
+    return dict(strain_cap=MASTER_CAP * max(1, int(-(-float(strain_max) // MASTER_CAP))))
+
+
 # --------------------------------------------------------------------------- high level
 
 def batch_size(seeds, per_run_bytes, budget_bytes):

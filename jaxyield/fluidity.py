@@ -385,6 +385,36 @@ def homogeneous_curves(p: FluidityParams, strain, *, rtol=1e-10, max_steps=100_0
     return solve_homogeneous(p, strain, rtol=rtol, atol=rtol, max_steps=max_steps)
 
 
+# --------------------------------------------------------------------------- sweeps
+
+def member_bytes(method, streamlines, options, capacity):
+    """Memory of one member of a vmapped batch [bytes], and the part paid once per device:
+    the (sigma, tau) state and ~30 solver copies of it (Kvaerno5 stages, Newton, error
+    estimate), the saved curves and the fast-mode path over the save grid."""
+    return 8 * (64 * streamlines + 6 * capacity), 0
+
+
+def check_sweep(p, method, streamlines, options):
+    """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
+    _streamlines(method, streamlines, None)
+    if "scheme" in options:
+        V.choice("scheme", options["scheme"], tuple(_SCHEMES))
+    if method == "paper":
+        check_paper_stability(p, streamlines, V.number("dt", options.get("dt", 0.01), lo=0, lo_open=True))
+    if "rtol" in options:
+        V.number("rtol", options["rtol"], lo=1e-12, hi=1e-1)
+    if "max_steps" in options:
+        V.integer("max_steps", options["max_steps"], lo=1, hi=10**9)
+
+
+def run_cost(p, strain_max, hom_steps):
+    """Relative cost of one banded run of the fast method (for ordering a sweep): its
+    strain window.  The step cap (a quarter strain a step) sets most of the step count:
+    over 5 gdot x 6 tw of Fig. 3's plane, banded steps correlate with the window at 0.98
+    and with the homogeneous solve's steps at 0.06 (scripts/bench_phase.py --cost)."""
+    return float(strain_max)
+
+
 # --------------------------------------------------------------------------- high level
 
 REPORTED = ("gdot", "tw", "eta", "l0", "delta")

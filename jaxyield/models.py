@@ -64,6 +64,15 @@ class Model:
     tail: float
     physical: tuple
     options: tuple = ()
+    annealing_units: str = ""
+    capacity: int = 2049
+    lockstep: Callable = lambda method: True
+    member_bytes: Callable = lambda method, streamlines, options, capacity: (64 * capacity, 0)
+    cost: Callable = lambda params, strain_max, hom_steps: strain_max
+    compiler_options: Callable = lambda method: None
+    homogeneous_options: Callable = lambda strain_max: {}
+    overshoot_levels: tuple = ()
+    check: Callable = lambda params, method, streamlines, options: None
 
     def strain(self, params, strain_max=None, dstrain=None):
         """The default save grid for ``params`` (numpy): uniform from 0 past strain_max."""
@@ -115,6 +124,9 @@ def _register_builtin():
         banding=obs.banding_range, banding_name="banding_range",
         default_strain_max=fluidity.default_strain_max, dstrain=fluidity.DSTRAIN,
         streamlines=dict(fluidity.STREAMLINES), tail=0.1, physical=("eta", "l0", "delta"),
+        annealing_units="tau0", capacity=fluidity.CAPACITY, lockstep=lambda method: True,
+        member_bytes=fluidity.member_bytes, cost=fluidity.run_cost,
+        overshoot_levels=tuple(range(2, 41, 2)), check=fluidity.check_sweep,
         options=(
             Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
@@ -134,6 +146,11 @@ def _register_builtin():
         banding=obs.banding_variance, banding_name="banding_variance",
         default_strain_max=epm.default_epm_strain_max, dstrain=epm.DSTRAIN,
         streamlines=dict(fast=20, paper=20), tail=0.3, physical=("eta", "w"),
+        annealing_units="1 (strain)", capacity=epm.CAPACITY, lockstep=lambda method: method != "fast",
+        member_bytes=epm.member_bytes, cost=epm.run_cost,
+        compiler_options=lambda method: epm.FAST_COMPILER_OPTIONS if method == "fast" else None,
+        homogeneous_options=epm.master_options,
+        overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), check=epm.check_sweep,
         options=(
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("w", "coupling strength (0 .. 0.5), default 0.05"),
