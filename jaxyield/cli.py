@@ -8,7 +8,17 @@
         [--seeds K] [--seed S] [--strain-max X] [--method fast|paper|master|ensemble]
         [--w W] [--eta E] [--dstrain D] [--dt DT] [--h-max H] [--dl-max D] [--chunk C]
         [--json] [--out FILE] [--cache-dir DIR | --no-cache]
+    jaxyield phase-diagram fluidity --gdot 1e-5:1e-1:9 --tw 1e2:1e12:11 --seeds 10 --out DIR
+        [--scheduler ADDRESS | --workers K] [--devices D] [--json] [--quiet] [--method M]
+        [--streamlines N] [--strain-max X] [--seed S] [--memory-budget B] [--chunk-size C]
+        [--curves] [model options as for run]
+    jaxyield phase-diagram epm --gdot ... --ltilde ... (likewise)
+    jaxyield plot DIR [--out FILE]
     jaxyield --version
+
+Ranges a:b:n are n log-spaced values from a to b; lists v1,v2,... work too.  A phase
+diagram is stored in DIR as it runs (a rerun of the same command resumes; other settings
+into the same DIR are refused); ``jaxyield plot DIR`` draws its colour maps.
 
 Compiled kernels are kept in JAX's persistent compilation cache (default
 ~/.cache/jaxyield/xla, or $JAXYIELD_CACHE_DIR; delete the folder to clear it), so a
@@ -72,7 +82,145 @@ def _parser():
         mp.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
         mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
         mp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    _sweep_parsers(sub)
     return p
+
+
+def _sweep_parsers(sub):
+    from .models import _REGISTRY
+
+    pd = sub.add_parser("phase-diagram", help="S_max, B_max, overshoot over a (gdot x annealing) plane")
+    models = pd.add_subparsers(dest="model", required=True, parser_class=_Parser)
+    for model in _REGISTRY.values():
+        mp = models.add_parser(model.name, help=model.description)
+        mp.add_argument("--gdot", required=True, help="shear rates: a:b:n (log-spaced) or v1,v2,...")
+        mp.add_argument(_flag(model.annealing), required=True, dest="annealing",
+                        help=f"{model.annealing} values: a:b:n (log-spaced) or v1,v2,...; {model.annealing_help}")
+        mp.add_argument("--seeds", default="1", help="realisations per point (>= 1)")
+        mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
+        mp.add_argument("--out", required=True, help="results folder (resumable store)")
+        mp.add_argument("--method", default=None, help="banded: " + ", ".join(model.methods))
+        mp.add_argument("--streamlines", default=None, help="y-resolution (default: the method's)")
+        mp.add_argument("--strain-max", default=None, help="one strain window for all points (default: per point)")
+        for opt in model.options:
+            if opt.kind == "flag":
+                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
+            else:
+                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+        where = mp.add_mutually_exclusive_group()
+        where.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:port)")
+        where.add_argument("--workers", default=None, help="run on a local Dask cluster of K processes")
+        mp.add_argument("--devices", default=None,
+                        help="CPU devices in this process (default: one a core without Dask, else 1)")
+        mp.add_argument("--memory-budget", default=None, help="bytes a chunk may use (default: half the free memory)")
+        mp.add_argument("--chunk-size", default=None, help="members a chunk (default: from the model and budget)")
+        mp.add_argument("--curves", action="store_true", help="keep every curve in the store")
+        mp.add_argument("--json", action="store_true", help="print one JSON object (seed means)")
+        mp.add_argument("--quiet", action="store_true", help="no progress bar")
+        mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+        mp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
+    pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
+    pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
+
+
+def _set_devices(a):
+    """Force CPU host devices before JAX starts its backend (XLA reads the flag then)."""
+    import os
+
+    if a.devices is None:
+        if a.scheduler is not None or a.workers is not None:
+            return None
+        n = os.cpu_count() or 1
+    else:
+        n = int(_int_arg("devices", a.devices, lo=1))
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return n
+
+
+def _int_arg(name, v, lo=0):
+    from . import _validate as V
+
+    return V.integer(f"--{name}", _as_number(name, v), lo=lo)
+
+
+def _as_number(name, v):
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"--{name} must be an integer (got {v!r})") from None
+    return int(f) if np.isfinite(f) and f.is_integer() else v
+
+
+def _phase_diagram(a):
+    from ._runtime import enable_compilation_cache
+    from .models import get_model
+    from .results import Status, dumps
+    from .sweep import parse_values, phase_diagram
+
+    model = get_model(a.model)
+    n_dev = _set_devices(a)
+    gdot = parse_values("gdot", a.gdot)
+    values = parse_values(model.annealing, a.annealing)
+    kw = {model.annealing: values}
+    for opt in model.options:
+        v = getattr(a, opt.name)
+        if opt.kind == "flag":
+            if v:
+                kw[opt.name] = True
+        elif v is not None:
+            kw[opt.name] = _as_number(opt.name, v) if opt.kind == "int" else v
+    seeds = _int_arg("seeds", a.seeds, lo=1)
+    seed = _int_arg("seed", a.seed)
+    streamlines = None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=1)
+    chunk = None if a.chunk_size is None else _int_arg("chunk-size", a.chunk_size, lo=1)
+    workers = None if a.workers is None else _int_arg("workers", a.workers, lo=1)
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
+    import jax
+
+    devices = min(n_dev, len(jax.local_devices())) if n_dev else None
+    ds = phase_diagram(model.name, gdot, seeds=seeds, seed=seed, method=a.method, streamlines=streamlines,
+                       strain_max=a.strain_max, store=a.out, memory_budget=a.memory_budget, chunk_size=chunk,
+                       client=a.scheduler, workers=workers, devices=devices, progress=False if a.quiet else None,
+                       curves=a.curves, **kw)
+    mean = lambda name: ds[name].mean("seed").values.tolist()  # NaN (failed) seeds skipped
+    n_failed = int(ds.n_failed.sum())
+    out = dict(model=model.name, annealing=model.annealing, gdot=ds.gdot.values.tolist(),
+               **{model.annealing: ds[model.annealing].values.tolist()},
+               S_max=mean("S_max"), B_max=mean("B_max"), overshoot=mean("overshoot"),
+               peak_stress=mean("peak_stress"), overshoot_hom=ds.overshoot_hom.values.tolist(),
+               n_failed=ds.n_failed.values.tolist(), seeds=seeds, wall_s=ds.attrs["wall_s"],
+               n_computed=ds.attrs["n_computed"], n_reused=ds.attrs["n_reused"], store=a.out)
+    if a.json:
+        print(dumps(out))
+    else:
+        print(f"{model.name} phase diagram: {gdot.size} gdot x {values.size} {model.annealing} x {seeds} seed(s) "
+              f"in {out['wall_s']:.1f} s ({out['n_computed']} runs computed, {out['n_reused']} reused) -> {a.out}")
+        print(f"  S_max {np.nanmin(out['S_max']):.3g} .. {np.nanmax(out['S_max']):.3g}, "
+              f"B_max {np.nanmin(out['B_max']):.3g} .. {np.nanmax(out['B_max']):.3g}; plot: jaxyield plot {a.out}")
+    if n_failed:
+        st = ds.status.values
+        causes = {Status(int(c)).name: int((st == c).sum()) for c in np.unique(st[st != Status.OK]) if c >= 0}
+        print(f"jaxyield: error: {n_failed} of {st.size} run(s) failed ({', '.join(f'{k}: {v}' for k, v in causes.items())}); "
+              "they are NaN in the Dataset and not averaged in", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _plot(a):
+    import os
+
+    from .plotting import phase_diagram_figure
+    from .sweep import load
+
+    ds = load(a.dir)
+    path = a.out or os.path.join(a.dir, "phase_diagram.png")
+    phase_diagram_figure(ds, path)
+    print(f"wrote {path}")
+    return 0
 
 
 def write_curves(path, result, meta):
@@ -193,6 +341,10 @@ def main(argv=None):
         a = _parser().parse_args(argv)
         if a.command == "run":
             return _run(a)
+        if a.command == "phase-diagram":
+            return _phase_diagram(a)
+        if a.command == "plot":
+            return _plot(a)
     except (_UsageError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxyield: error: {msg}", file=sys.stderr)

@@ -73,6 +73,7 @@ class Model:
     homogeneous_options: Callable = lambda strain_max: {}
     overshoot_levels: tuple = ()
     check: Callable = lambda params, method, streamlines, options: None
+    annealing_axis: tuple = ("annealing", False)
 
     def strain(self, params, strain_max=None, dstrain=None):
         """The default save grid for ``params`` (numpy): uniform from 0 past strain_max."""
@@ -127,6 +128,7 @@ def _register_builtin():
         annealing_units="tau0", capacity=fluidity.CAPACITY, lockstep=lambda method: True,
         member_bytes=fluidity.member_bytes, cost=fluidity.run_cost,
         overshoot_levels=tuple(range(2, 41, 2)), check=fluidity.check_sweep,
+        annealing_axis=(r"sample age $t_w$ [$\tau_0$]", False),
         options=(
             Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
@@ -151,6 +153,7 @@ def _register_builtin():
         compiler_options=lambda method: epm.FAST_COMPILER_OPTIONS if method == "fast" else None,
         homogeneous_options=epm.master_options,
         overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), check=epm.check_sweep,
+        annealing_axis=(r"annealing $1/\tilde l$", True),
         options=(
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("w", "coupling strength (0 .. 0.5), default 0.05"),

@@ -73,3 +73,79 @@ def plot_smax_bmax(ax, x, smax_hom, smax_band, bmax, *, smax_seeds=None, bmax_se
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left")
     return ax2
+
+
+# --------------------------------------------------------------------------- phase diagrams
+
+def cell_edges(centres):
+    """Cell edges of a log-spaced axis (geometric midpoints, extended at both ends)."""
+    x = np.log(np.asarray(centres, dtype=float))
+    if len(x) == 1:
+        return np.exp([x[0] - 0.5, x[0] + 0.5])
+    mid = 0.5 * (x[1:] + x[:-1])
+    return np.exp(np.concatenate([[2 * x[0] - mid[0]], mid, [2 * x[-1] - mid[-1]]]))
+
+
+def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
+    """Figs. 3 and 5 of the paper from a phase-diagram Dataset: S_max (left) and B_max
+    (right, log colour) as seed means over (annealing, gdot), both on log colour scales,
+    with the homogeneous overshoot contours (``levels``, default the model's).  contour:
+    another Dataset (e.g. a finer homogeneous-only grid) to take the contours from.
+    Saves to ``path`` if given; returns the figure."""
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.colors as mcolors
+    import matplotlib.patheffects as patheffects
+    import matplotlib.pyplot as plt
+
+    from .models import get_model
+
+    model = get_model(ds.attrs["model"])
+    ann = ds.attrs["annealing"]
+    label, invert = model.annealing_axis
+    levels = model.overshoot_levels if levels is None else levels
+    xs = lambda v: 1.0 / np.asarray(v, float) if invert else np.asarray(v, float)
+    gdot, values = ds.gdot.values, ds[ann].values
+    c = ds if contour is None else contour
+    # pcolormesh wants increasing cell edges: sort both axes
+    ix, iy = np.argsort(xs(values)), np.argsort(gdot)
+    fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8))
+    outline = [patheffects.withStroke(linewidth=1.6, foreground="k")]
+    with np.errstate(invalid="ignore"):
+        fields = [ds.S_max.mean("seed").values, ds.B_max.mean("seed").values]
+    for ax, field, name, cmap in zip(axes, fields, (r"$S_{\max}$", r"$B_{\max}$"), ("viridis", "magma")):
+        f = field[np.ix_(iy, ix)]
+        pos = f[np.isfinite(f) & (f > 0)]
+        # floor of the log scale at 1e-4 of the top: ductile points have S_max ~ 0 (no drop)
+        lo = max(pos.min(), pos.max() * 1e-4) if pos.size else None
+        norm = mcolors.LogNorm(lo, pos.max(), clip=True) if pos.size and pos.max() > lo else None
+        mesh = ax.pcolormesh(cell_edges(xs(values)[ix]), cell_edges(gdot[iy]), np.ma.masked_invalid(f),
+                             cmap=cmap, norm=norm, shading="flat")
+        fig.colorbar(mesh, ax=ax, label=name)
+        cx, cy = xs(c[ann].values), c.gdot.values
+        jx, jy = np.argsort(cx), np.argsort(cy)
+        co = c.overshoot_hom.values[np.ix_(jy, jx)]
+        if min(co.shape) >= 2 and np.isfinite(co).any():
+            cs = ax.contour(cx[jx], cy[jy], co, levels=list(levels), colors="w", linewidths=0.8)
+            cs.set(path_effects=outline)
+            if len(cs.levels):
+                ax.clabel(cs, fontsize=6, fmt="%g")
+                for t in cs.labelTexts:
+                    t.set_path_effects(outline)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel(r"shear rate $\bar{\dot\gamma}$ [$1/\tau_0$]")
+        ax.set_title(f"{name}, mean of {ds.sizes['seed']} seed(s); contours: homogeneous overshoot",
+                     loc="left", fontsize=9)
+    n_failed = int(ds.n_failed.sum())
+    note = (f"{model.name}, method={ds.attrs['method']}, {ds.attrs['streamlines']} streamlines, "
+            f"{ds.sizes['gdot']} x {ds.sizes[ann]} points" + (f"; {n_failed} failed run(s) left out" if n_failed else ""))
+    fig.text(0.01, 0.005, title or note, fontsize=7, ha="left", va="bottom")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    if path is not None:
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+    return fig

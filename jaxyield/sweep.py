@@ -575,7 +575,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
             from dask.distributed import as_completed
 
             futures = client.map(run_chunk, specs, pure=False)
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 finished(fut.result())
     finally:
         if bar is not None:

@@ -42,7 +42,6 @@ errors at gdot = 1e-4 come from both methods at a reduced size the paper can aff
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -51,6 +50,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from benchlib import fmt, make_log, ratio, table, timed, write_report
 
 import jaxyield as jy
 from jaxyield import epm
@@ -70,8 +70,7 @@ SMOOTH = 0.05  # strain half-width over which the paper's seed std of Σ is smoo
 LONG_BATCH_S = 40.0  # a batch longer than this is repeated only twice
 
 
-def log(msg):
-    print(f"[bench_epm {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+log = make_log("bench_epm")
 
 
 def grid(window):
@@ -94,17 +93,10 @@ def compiled(p, strain, m, method, keys, **kw):
     return exe, time.perf_counter() - t
 
 
-def timed(exe, keys, repeats):
+def timed_exe(exe, keys, repeats):
     """(result of the first run, median wall of the runs, all walls)."""
-    walls, first = [], None
-    for i in range(repeats):
-        t = time.perf_counter()
-        r = jax.block_until_ready(exe(keys))
-        walls.append(time.perf_counter() - t)
-        first = r if first is None else first
-        if i == 1 and walls[0] > LONG_BATCH_S:
-            break
-    return first, float(np.median(walls)), walls
+    t = timed(lambda: jax.block_until_ready(exe(keys)), repeats, long_s=LONG_BATCH_S)
+    return t.first, t.median, t.walls
 
 
 def stats(strain, r):
@@ -130,11 +122,10 @@ def errors(st, ref, strain):
     """dS, dB; dSig against the paper's seed std of Σ smoothed over +-SMOOTH in strain
     (with K seeds the pointwise std is itself noisy and comes near 0 wherever the seeds'
     curves cross, which would make a max over strain meaningless); dSig_raw: pointwise."""
-    rel = lambda d, s: float(d / s) if s > 0 else float("nan")
     diff = np.abs(st["curve"] - ref["curve"])
     peak = np.max(ref["curve"])
-    out = dict(dS=rel(abs(st["S"] - ref["S"]), ref["S_std"]),
-               dB=rel(abs(st["logB"] - ref["logB"]), ref["logB_std"]))
+    out = dict(dS=ratio(abs(st["S"] - ref["S"]), ref["S_std"]),
+               dB=ratio(abs(st["logB"] - ref["logB"]), ref["logB_std"]))
     half = int(round(SMOOTH / DSTRAIN))
     for name, sd in (("dSig", smoothed_std(ref["curve_std"], half)), ("dSig_raw", ref["curve_std"])):
         e = diff / np.where(sd > 0, sd, peak)
@@ -167,12 +158,12 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
     if not estimate_only:
         log(f"{tag}: paper scheme, {k} seeds, {paper_steps(gdot, strain)} steps a run")
         exe, tc = compiled(p, strain, m, "paper", keys_paper)
-        r, w, _ = timed(exe, keys_paper, 1)
+        r, w, _ = timed_exe(exe, keys_paper, 1)
         ref = stats(strain, r)
         walls = [w]
         if floor:
             log(f"{tag}: paper scheme, independent seeds")
-            r2, w2, _ = timed(exe, keys_floor, 1)
+            r2, w2, _ = timed_exe(exe, keys_floor, 1)
             walls.append(w2)
         paper_wall = float(np.median(walls)) / k
         rows.append(row(case, m, strain, "paper", f"Dt {DT:g}", paper_wall, ref, compile_s=tc,
@@ -185,7 +176,7 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
         log(f"{tag}: paper scheme over {SHORT_STEPS} steps (estimate)")
         exe, tc = compiled(p, short, m, "paper", keys_paper)
         jax.block_until_ready(exe(keys_paper))  # warm call
-        _, w, walls = timed(exe, keys_paper, repeats)
+        _, w, walls = timed_exe(exe, keys_paper, repeats)
         per_step = w / (k * SHORT_STEPS)
         paper_wall = per_step * paper_steps(gdot, strain)
         rows.append(row(case, m, strain, "paper (estimated)", f"Dt {DT:g}", paper_wall,
@@ -194,11 +185,11 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
     for name, dl, hm in FAST:
         log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}), {k} seeds")
         exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm)
-        r, w, walls = timed(exe, keys_fast, repeats)
+        r, w, walls = timed_exe(exe, keys_fast, repeats)
         st = stats(strain, r)
         rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
                         compile_s=tc, walls=[x / k for x in walls],
-                        ratio=None if paper_wall is None else paper_wall / (w / k)))
+                        ratio=ratio(paper_wall, w / k)))
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (repeats {[round(x / k, 3) for x in walls]}), "
             f"ok={st['ok']}")
         if not st["ok"]:
@@ -206,30 +197,28 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
     return rows
 
 
-def fmt(x, d=3):
-    if x is None or (isinstance(x, float) and not np.isfinite(x)):
-        return "–"
-    return f"{x:.{d}g}"
+def pm(r, key):
+    return f"{fmt(r[key])} ± {fmt(r.get(key + '_std'), '.2g')}" if key in r else "–"
 
 
-def table(rows):
-    head = ("| gdot | ltilde | M | window | method | setting | steps | wall s/run | timing | "
-            "equiv. element-updates/s | paper/ours wall | S_max | log10 B_max | dS | dB | dSig (at γ) | "
-            "dSig pointwise | ok |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    for r in rows:
-        ps = f"{fmt(r.get('S'))} ± {fmt(r.get('S_std'), 2)}" if "S" in r else "–"
-        pb = f"{fmt(r.get('logB'))} ± {fmt(r.get('logB_std'), 2)}" if "logB" in r else "–"
-        dsig = f"{fmt(r['dSig'], 2)} ({r['dSig_at']:.3g})" if "dSig" in r else "–"
-        draw = f"{fmt(r['dSig_raw'], 2)} ({r['dSig_raw_at']:.3g})" if "dSig_raw" in r else "–"
-        steps = f"{r['steps']:.0f}" if "steps" in r else "–"
-        ok = "–" if "ok" not in r else ("yes" if r["ok"] else "**NO**")
-        lines.append(
-            f"| {r['gdot']:g} | {r['ltilde']:g} | {r['M']} | {r['window']:g} | {r['method']} | "
-            f"{r['setting']} | {steps} | {r['wall']:.3g} | {r['timing']} | {r['upd']:.2e} | "
-            f"{fmt(r.get('ratio'), 3)} | {ps} | {pb} | {fmt(r.get('dS'), 2)} | {fmt(r.get('dB'), 2)} | "
-            f"{dsig} | {draw} | {ok} |")
-    return lines
+def at(r, key):
+    return f"{fmt(r[key], '.2g')} ({r[key + '_at']:.3g})" if key in r else "–"
+
+
+# (header, cell) of the table's columns, for benchlib.table
+COLUMNS = [
+    ("gdot", lambda r: f"{r['gdot']:g}"), ("ltilde", lambda r: f"{r['ltilde']:g}"),
+    ("M", lambda r: str(r["M"])), ("window", lambda r: f"{r['window']:g}"),
+    ("method", lambda r: r["method"]), ("setting", lambda r: r["setting"]),
+    ("steps", lambda r: f"{r['steps']:.0f}" if "steps" in r else "–"),
+    ("wall s/run", lambda r: f"{r['wall']:.3g}"), ("timing", lambda r: r["timing"]),
+    ("equiv. element-updates/s", lambda r: f"{r['upd']:.2e}"),
+    ("paper/ours wall", lambda r: fmt(r.get("ratio"))),
+    ("S_max", lambda r: pm(r, "S")), ("log10 B_max", lambda r: pm(r, "logB")),
+    ("dS", lambda r: fmt(r.get("dS"), ".2g")), ("dB", lambda r: fmt(r.get("dB"), ".2g")),
+    ("dSig (at γ)", lambda r: at(r, "dSig")), ("dSig pointwise", lambda r: at(r, "dSig_raw")),
+    ("ok", lambda r: "–" if "ok" not in r else ("yes" if r["ok"] else "**NO**")),
+]
 
 
 def main(argv=None):
@@ -306,12 +295,8 @@ def write(out, cmd, rows, total, m, m_small, k, repeats, final):
         f"sqrt(2/K) = {np.sqrt(2 / k):.2f}; the 'paper, independent seeds' rows measure the floor.",
         "",
     ]
-    text = "\n".join(notes + table(rows))
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as fh:
-        fh.write(text + "\n")
-    with open(os.path.splitext(out)[0] + ".json", "w") as fh:
-        json.dump(dict(command=cmd, total_s=total, final=final, rows=rows), fh, indent=1, default=float)
+    text = "\n".join(notes + table(rows, COLUMNS))
+    write_report(out, text + "\n", dict(command=cmd, total_s=total, final=final, rows=rows))
     return text
 
 

@@ -33,15 +33,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
-import math
-import os
-import statistics
-import sys
 import time
 
 import jax
 import numpy as np
+from benchlib import fmt, make_log, ratio, table, timed, write_report
 
 import jaxyield as jy
 
@@ -61,20 +57,15 @@ SLOW_RTOL = 1e-5
 TARGET_CASE = (1e-3, 1e12)
 
 
-def log(msg):
-    print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+log = make_log("bench")
 
 
 # --------------------------------------------------------------------------- running
 
 def timed_warm(call, repeats):
     """Call once to compile/warm up, then ``repeats`` times; (last result, median wall_s)."""
-    res = call()
-    walls = []
-    for _ in range(repeats):
-        res = call()
-        walls.append(res.wall_s)
-    return res, statistics.median(walls)
+    t = timed(call, repeats, warmup=1, wall=lambda res: res.wall_s)
+    return t.last, t.median
 
 
 def timed_once(call):
@@ -108,11 +99,10 @@ def seed_stats(res):
 
 def compare(st, ref):
     """Errors of a run against the reference, in units of the reference's seed scatter."""
-    ratio = lambda d, sd: abs(d) / sd if sd > 0 else float("nan")
     peak = float(np.max(ref["mean_curve"]))
     return dict(
-        dS=ratio(st["S_mean"] - ref["S_mean"], ref["S_std"]),
-        dB=ratio(st["logB_mean"] - ref["logB_mean"], ref["logB_std"]),
+        dS=ratio(abs(st["S_mean"] - ref["S_mean"]), ref["S_std"]),
+        dB=ratio(abs(st["logB_mean"] - ref["logB_mean"]), ref["logB_std"]),
         curve_err=float(np.max(np.abs(st["mean_curve"] - ref["mean_curve"]))) / peak,
     )
 
@@ -129,7 +119,7 @@ def fill_stats(row, st, ref):
                logB_std=st["logB_std"], n_steps=st["n_steps"])
     if ref is not None:
         row.update(compare(st, ref))
-        row["speedup"] = ref["per_seed_s"] / row["per_seed_s"]
+        row["speedup"] = ratio(ref["per_seed_s"], row["per_seed_s"])
         rel = abs(st["S_mean"] - ref["S_mean"]) / abs(ref["S_mean"])
         row["note"] = (row["note"] + "; " if row["note"] else "") + f"|ΔS_max|/S_max {rel:.1e}"
     if st["n_ok"] < st["n_seeds"]:
@@ -235,7 +225,7 @@ def bench_slow(args, est_case):
                          f"gdot={est_case[0]:g} tw={est_case[1]:g})")
         paper["estimated"] = True
         fill_stats(ours, ours_st, None)
-        ours["speedup"] = paper["per_seed_s"] / ours["per_seed_s"]
+        ours["speedup"] = ratio(paper["per_seed_s"], ours["per_seed_s"])
         ours["note"] = "speed-up vs ESTIMATED paper time"
         return [paper, ours]
 
@@ -295,35 +285,33 @@ def targets(rows, args):
 
 # --------------------------------------------------------------------------- output
 
-def fmt(x, spec=".3g"):
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "–"
-    return format(x, spec)
-
-
 def pm(mean, std):
     if mean is None:
         return "–"
     return f"{mean:.4g} ± {fmt(std, '.2g')}"
 
 
-def table(rows):
-    head = ["section", "gdot", "tw", "method", "grid", "rtol", "seeds", "wall s", "per-seed s",
-            "speed-up", "S_max (mean ± std)", "log10 B_max (mean ± std)", "|ΔS_max|/std",
-            "|Δlog10 B_max|/std", "Σ err", "notes"]
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        speed = "–" if r["speedup"] is None else f"{r['speedup']:.3g}x"
-        if r.get("estimated"):
-            speed = "–"
-        cells = [r["section"], f"{r['gdot']:g}", f"{r['tw']:g}", r["method"], str(r["grid"]),
-                 fmt(r["rtol"], "g"), str(r["seeds"]),
-                 ("~" if r.get("estimated") else "") + fmt(r["wall_s"]),
-                 ("~" if r.get("estimated") else "") + fmt(r["per_seed_s"]), speed,
-                 pm(r["S_mean"], r["S_std"]), pm(r["logB_mean"], r["logB_std"]),
-                 fmt(r["dS"], ".2f"), fmt(r["dB"], ".2f"), fmt(r["curve_err"], ".2e"), r["note"]]
-        out.append("| " + " | ".join(cells) + " |")
-    return out
+def speed(r):
+    return "–" if r["speedup"] is None or r.get("estimated") else f"{r['speedup']:.3g}x"
+
+
+def est(r):
+    return "~" if r.get("estimated") else ""
+
+
+# (header, cell) of the table's columns, for benchlib.table
+COLUMNS = [
+    ("section", lambda r: r["section"]), ("gdot", lambda r: f"{r['gdot']:g}"),
+    ("tw", lambda r: f"{r['tw']:g}"), ("method", lambda r: r["method"]),
+    ("grid", lambda r: str(r["grid"])), ("rtol", lambda r: fmt(r["rtol"], "g")),
+    ("seeds", lambda r: str(r["seeds"])), ("wall s", lambda r: est(r) + fmt(r["wall_s"])),
+    ("per-seed s", lambda r: est(r) + fmt(r["per_seed_s"])), ("speed-up", speed),
+    ("S_max (mean ± std)", lambda r: pm(r["S_mean"], r["S_std"])),
+    ("log10 B_max (mean ± std)", lambda r: pm(r["logB_mean"], r["logB_std"])),
+    ("|ΔS_max|/std", lambda r: fmt(r["dS"], ".2f")),
+    ("|Δlog10 B_max|/std", lambda r: fmt(r["dB"], ".2f")),
+    ("Σ err", lambda r: fmt(r["curve_err"], ".2e")), ("notes", lambda r: r["note"]),
+]
 
 
 NOTES = """Columns: wall s = median over warm repeats of the wall time of one call with all
@@ -373,18 +361,14 @@ def main():
           f"jax {jax.__version__}; seeds {args.seeds}; repeats {args.repeats}; fair grid "
           f"{args.fair_grid}; our grid {args.grid}; paper Dt {PAPER_DT}; "
           f"benchmark runtime {runtime:.0f} s", ""]
-    md += table(rows) + ["", NOTES, "", "## Targets", "", "```"] + target_lines + ["```", ""]
+    md += table(rows, COLUMNS) + ["", NOTES, "", "## Targets", "", "```"]
+    md += target_lines + ["```", ""]
     text = "\n".join(md)
     print(text)
 
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    json_path = os.path.splitext(args.out)[0] + ".json"
-    with open(json_path, "w") as f:
-        json.dump(dict(mode=mode, args=vars(args), device=str(jax.devices()[0]),
-                       jax=jax.__version__, runtime_s=runtime, rows=rows,
-                       targets=target_flags, target_summary=target_lines), f, indent=1)
+    json_path = write_report(args.out, text, dict(
+        mode=mode, args=vars(args), device=str(jax.devices()[0]), jax=jax.__version__,
+        runtime_s=runtime, rows=rows, targets=target_flags, target_summary=target_lines))
     log(f"wrote {args.out} and {json_path} ({runtime:.0f} s)")
 
 
