@@ -423,6 +423,13 @@ def _interactive():
         return False
 
 
+def _address(client):
+    try:
+        return str(client.scheduler.address)
+    except AttributeError:  # pragma: no cover - another client layout
+        return "dask"
+
+
 def _client(client, workers):
     """(client, owned cluster or None) from a Client, a scheduler address, or a worker count."""
     if client is None and workers is None:
@@ -474,7 +481,7 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
         plan = make_plan(model, gdot, seeds=seeds, seed=seed, method=method, streamlines=streamlines,
                          strain_max=strain_max, dstrain=dstrain, curves=curves, **kw)
     V.choice("order", order, ("cost", "grid"))
-    budget = default_memory_budget() if memory_budget is None else V.number("memory_budget", memory_budget, lo=1e6)
+    budget = default_memory_budget() if memory_budget is None else V.number("memory_budget", memory_budget, lo=0, lo_open=True)
     if chunk_size is not None:
         chunk_size = V.integer("chunk_size", chunk_size, lo=1)
     if devices is not None:
@@ -522,6 +529,8 @@ def chunk_size_for(plan, budget, n_dev, chunk_size=None):
 def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
     """Run what the store lacks; returns counts and all records."""
     gl, al = plan.gdot, plan.values
+    n_dev = devices or len(_devices())
+    size = chunk_size_for(plan, budget, n_dev, chunk_size)  # refuses a budget too small, first
     points = [(i, j) for i in range(gl.size) for j in range(al.size)]
     # homogeneous curves first: deterministic, cheap, one call; their step counts predict costs
     have_h = st.records("homogeneous") if st is not None else {}
@@ -547,8 +556,6 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
                 todo.append((cost, (g, a, s, plan.strain_max[i, j])))
     if order == "cost":  # most expensive first, so the cheap tail fills idle workers
         todo.sort(key=lambda c: -c[0])
-    n_dev = devices or len(_devices())
-    size = chunk_size_for(plan, budget, n_dev, chunk_size)
     chunks = _chunks([m for _, m in todo], size)
     specs = [_spec(plan, "banded", c, size, n_dev) for c in chunks]
     n_points = len(points)
@@ -583,7 +590,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
     records = _merge(([have] if have else []) + new)
     return dict(records=records, hom_records=have_h, n_computed=int(len(todo)), n_reused=int(plan.seeds * n_points - len(todo)),
                 n_chunks=len(specs), chunk_size=size, devices=n_dev,
-                scheduler="in-process" if client is None else str(getattr(client, "scheduler", "dask")))
+                scheduler="in-process" if client is None else _address(client))
 
 
 # --------------------------------------------------------------------------- assembly

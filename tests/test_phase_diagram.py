@@ -1,0 +1,233 @@
+"""Phase diagrams (jaxyield.phase_diagram, the store, the CLI): against points run one by
+one, across devices and Dask workers, through a kill and a resume."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield import cli
+from jaxyield.sweep import SweepStore, parse_values
+
+# the EPM sizes the other EPM tests use (shared compiled kernels where the shapes agree)
+EPM = dict(streamlines=4, elements=500, strain_max=2.0)
+GDOT, LTILDE, SEEDS = [1e-2, 1e-3], [0.1, 0.3], 2
+CLI_EPM = ["phase-diagram", "epm", "--gdot", "1e-2,1e-3", "--ltilde", "0.1,0.3", "--seeds", "2",
+           "--streamlines", "4", "--elements", "500", "--strain-max", "2", "--quiet"]
+OBS = ("S_max", "B_max", "peak_stress", "strain_at_peak", "steady_stress", "overshoot")
+
+
+@pytest.fixture(scope="module")
+def epm_diagram():
+    return jy.phase_diagram("epm", GDOT, ltilde=LTILDE, seeds=SEEDS, progress=False, **EPM)
+
+
+def _load(path, ref):
+    """A store's Dataset (coordinates ascending) on the reference's coordinate order."""
+    return jy.load(path).sel(gdot=ref.gdot.values, ltilde=ref.ltilde.values)
+
+
+def _cli(args, env=None, **kw):
+    return subprocess.run([sys.executable, "-m", "jaxyield", *args], capture_output=True, text=True,
+                          env=dict(os.environ, **(env or {})), **kw)
+
+
+def test_epm_diagram_equals_points_run_one_by_one_bitwise(epm_diagram):
+    ds = epm_diagram
+    assert dict(ds.sizes) == {"gdot": 2, "ltilde": 2, "seed": 2}
+    assert ds.attrs["n_computed"] == 8 and ds.attrs["w"] == 0.05 and ds.attrs["jaxyield_version"]
+    for g in GDOT:
+        for l in LTILDE:
+            run = jy.run("epm", g, l, seeds=SEEDS, **EPM)
+            o = run.observables()
+            cell = ds.sel(gdot=g, ltilde=l)
+            for k in OBS:
+                # the fast stepper runs batch members one after another: same code, same bits
+                np.testing.assert_array_equal(cell[k].values, o[k], err_msg=k)
+            np.testing.assert_array_equal(cell.n_steps.values, run.n_steps)
+            hom = jy.run("epm", g, l, homogeneous=True, strain_max=EPM["strain_max"], dstrain=0.005)
+            # the master equation on the save grid: its overshoot within interpolation error
+            assert abs(float(cell.overshoot_hom) - hom.observables()["overshoot"][0]) < 2e-3
+    assert (ds.status == 0).all() and int(ds.n_failed.sum()) == 0
+
+
+def test_fluidity_diagram_equals_points_to_rounding():
+    """Lockstep vmap over members of other parameters: XLA vectorises differently than over
+    one point's seeds, so results agree to rounding (1e-13 at the start), amplified by the
+    banding instability in a brittle drop; the ductile point agrees closely, and every
+    member takes the same steps."""
+    kw = dict(streamlines=48)
+    ds = jy.phase_diagram("fluidity", [1e-2], tw=[1e3, 1e8], seeds=3, progress=False, **kw)
+    for tw, rtol in ((1e3, 1e-7), (1e8, 1e-3)):
+        run = jy.run("fluidity", 1e-2, tw, seeds=3, **kw)
+        o = run.observables()
+        cell = ds.sel(gdot=1e-2, tw=tw)
+        for k in OBS:
+            np.testing.assert_allclose(cell[k].values, o[k], rtol=rtol, atol=1e-9, err_msg=f"{k} tw={tw}")
+        np.testing.assert_array_equal(cell.n_steps.values, run.n_steps)
+        hom = jy.run("fluidity", 1e-2, tw, homogeneous=True)
+        np.testing.assert_allclose(float(cell.overshoot_hom), hom.observables()["overshoot"][0], rtol=1e-6)
+    # the brittle point bands, the ductile one does not
+    assert ds.B_max.sel(tw=1e8).min() > 10 * ds.B_max.sel(tw=1e3).max()
+
+
+def test_two_host_devices_give_the_same_numbers(epm_diagram, tmp_path):
+    r = _cli(CLI_EPM + ["--devices", "2", "--json", "--out", str(tmp_path / "d2")],
+             env={"XLA_FLAGS": ""}, timeout=240)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    ds = _load(tmp_path / "d2", epm_diagram)
+    # members split over two devices: equal to rounding (summation order), not bitwise
+    np.testing.assert_allclose(ds.S_max.values, epm_diagram.S_max.values, rtol=1e-12)
+    np.testing.assert_allclose(ds.B_max.values, epm_diagram.B_max.values, rtol=1e-12)
+    np.testing.assert_allclose(out["S_max"], epm_diagram.S_max.mean("seed").values, rtol=1e-12)
+    assert out["n_computed"] == 8
+    np.testing.assert_array_equal(ds.n_steps.values, epm_diagram.n_steps.values)
+
+
+def test_dask_local_cluster_gives_the_same_numbers(epm_diagram, tmp_path):
+    pytest.importorskip("dask.distributed")
+    ds = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, seeds=SEEDS, progress=False, workers=2,
+                          store=tmp_path / "dask", **EPM)
+    assert ds.attrs["scheduler"].startswith("tcp://")
+    for k in OBS:
+        np.testing.assert_array_equal(ds[k].values, epm_diagram[k].values, err_msg=k)
+    assert len(os.listdir(tmp_path / "dask" / "chunks")) >= 2  # results landed in the store
+
+
+def test_killed_sweep_resumes_without_recomputing(epm_diagram, tmp_path):
+    store = tmp_path / "killed"
+    args = CLI_EPM + ["--devices", "1", "--chunk-size", "1", "--out", str(store)]
+    p = subprocess.Popen([sys.executable, "-m", "jaxyield", *args], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    chunks = store / "chunks"
+    deadline = time.time() + 180
+    while time.time() < deadline and p.poll() is None:
+        if chunks.is_dir() and any(f.startswith("banded-") for f in os.listdir(chunks)):
+            break
+        time.sleep(0.02)
+    time.sleep(random.Random(7).uniform(0.0, 0.3))
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = SweepStore.open(store).records("banded")  # every file left behind reads whole
+    n_done = len(done["key"])
+    assert n_done >= 1
+    r = _cli(args + ["--json"], timeout=240)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["n_reused"] == n_done and out["n_computed"] == 8 - n_done
+    ds = _load(store, epm_diagram)
+    for k in OBS:
+        np.testing.assert_array_equal(ds[k].values, epm_diagram[k].values, err_msg=k)
+    # a third run computes nothing
+    again = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, seeds=SEEDS, progress=False, store=store, **EPM)
+    assert again.attrs["n_computed"] == 0 and again.attrs["n_reused"] == 8
+
+
+def test_memory_budget_chunks_and_no_recompilation(epm_diagram):
+    # a budget that holds one member a chunk: chunked, not crashed; same numbers
+    per, fixed = jy.get_model("epm").member_bytes("fast", 4, dict(elements=500), 2049)
+    with jy.count_compilations() as n:
+        ds = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, seeds=SEEDS, progress=False,
+                              memory_budget=fixed + 1.5 * per, chunk_size=8, **EPM)
+    assert ds.attrs["chunk_size"] == 1 and ds.attrs["n_chunks"] == 8
+    # one banded kernel of chunk size 1 (and one homogeneous solve) for all eight chunks
+    assert n[0] <= 2
+    np.testing.assert_array_equal(ds.S_max.values, epm_diagram.S_max.values)
+    # new points of the same sweep shape: nothing compiles
+    with jy.count_compilations() as n:
+        jy.phase_diagram("epm", [3e-3, 2e-2], ltilde=[0.2, 0.15], seeds=SEEDS, progress=False, **EPM)
+    assert n[0] == 0
+    with pytest.raises(ValueError, match="memory_budget"):
+        jy.phase_diagram("epm", GDOT, ltilde=LTILDE, memory_budget=2e6, progress=False,
+                         streamlines=20, elements=80_000)
+
+
+def test_failed_members_are_recorded_not_averaged(epm_diagram, tmp_path):
+    steps = epm_diagram.n_steps.values
+    cap = int((steps.min() + steps.max()) // 2)  # some members run out of steps
+    args = CLI_EPM + ["--devices", "1", "--max-steps", str(cap), "--json", "--out", str(tmp_path / "f")]
+    import contextlib
+    import io
+
+    buf, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+        rc = cli.main(args)
+    assert rc == 1
+    assert "MAX_STEPS" in err.getvalue() and len(err.getvalue().strip().splitlines()) == 1
+    ds = _load(tmp_path / "f", epm_diagram)
+    failed = ds.status.values == jy.Status.MAX_STEPS
+    assert failed.any() and (~failed).any()
+    assert np.array_equal(failed, steps > cap - 1) or np.array_equal(failed, steps >= cap)
+    assert np.isnan(ds.S_max.values[failed]).all() and np.isfinite(ds.S_max.values[~failed]).all()
+    assert (ds.n_failed.values == failed.sum(-1)).all()
+    out = json.loads(buf.getvalue())
+    means = ds.S_max.mean("seed").values  # over the good seeds; null where none is good
+    for got, want in zip(np.ravel(np.array(out["S_max"], dtype=float)), means.ravel()):
+        assert (np.isnan(want) and np.isnan(got)) or got == pytest.approx(want)
+    np.testing.assert_array_equal(ds.S_max.values[~failed], epm_diagram.S_max.values[~failed])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--gdot", "1e-1:1e-5:0"], "count n"),
+    (["--gdot", "1e-1:1e-5"], "a:b:n"),
+    (["--gdot", "a:b:3"], "must be a number"),
+    (["--gdot=-1e-3,1e-2"], "gdot must be in"),
+    (["--ltilde", "0.1,0.1"], "must not repeat"),
+    (["--seeds", "0"], "seeds"),
+    (["--memory-budget", "10"], "memory_budget"),
+    (["--method", "rk4"], "method must be one of"),
+])
+def test_cli_bad_input_one_line_exit_2(args, message, capsys, tmp_path):
+    base = ["phase-diagram", "epm", "--gdot", "1e-2", "--ltilde", "0.1", "--quiet", "--out", str(tmp_path / "x")]
+    rc = cli.main(base + args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_cli_unknown_model_and_annealing_name(capsys, tmp_path):
+    for args in (["phase-diagram", "sgr-typo", "--gdot", "1e-2", "--x0", "1", "--out", str(tmp_path)],
+                 ["phase-diagram", "fluidity", "--gdot", "1e-2", "--ltilde", "0.1", "--out", str(tmp_path)]):
+        rc = cli.main(args)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1, err
+
+
+def test_store_refuses_other_settings(epm_diagram, tmp_path, capsys):
+    store = tmp_path / "s"
+    jy.phase_diagram("epm", [1e-2], ltilde=[0.3], seeds=1, progress=False, store=store, **EPM)
+    with pytest.raises(ValueError, match="w: stored 0.05, now 0.1"):
+        jy.phase_diagram("epm", [1e-2], ltilde=[0.3], seeds=1, progress=False, store=store, w=0.1, **EPM)
+    rc = cli.main(["phase-diagram", "epm", "--gdot", "1e-2", "--ltilde", "0.3", "--seeds", "2",
+                   "--streamlines", "4", "--elements", "500", "--strain-max", "2", "--quiet", "--out", str(store)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "seeds: stored 1, now 2" in err[0]
+    # the store is plain data: no pickle anywhere
+    for f in os.listdir(store / "chunks"):
+        with np.load(store / "chunks" / f, allow_pickle=False) as z:
+            assert all(z[k].dtype != object for k in z.files)
+
+
+def test_parse_values_ranges_and_lists():
+    np.testing.assert_allclose(parse_values("gdot", "1e-5:1e-1:5"), [1e-5, 1e-4, 1e-3, 1e-2, 1e-1])
+    np.testing.assert_allclose(parse_values("tw", "1e2,1e4"), [1e2, 1e4])
+    np.testing.assert_allclose(parse_values("tw", "3:3:1"), [3.0])
+
+
+def test_plot_draws_both_maps(epm_diagram, tmp_path):
+    from jaxyield.plotting import phase_diagram_figure
+
+    fig = phase_diagram_figure(epm_diagram)
+    meshes = [c for ax in fig.axes[:4] for c in ax.collections if hasattr(c, "get_array")]
+    assert len(fig.axes) == 4  # two maps, two colour bars
+    assert any(np.ma.count(m.get_array()) == 4 for m in meshes)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
