@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm figures figures-epm clean
+.PHONY: venv demo test test-slow bench bench-epm bench-phase figures figures-epm clean
 
 venv: $(STAMP)
 
@@ -32,15 +32,21 @@ bench: $(STAMP)
 bench-epm: $(STAMP)
 	$(BIN)/python scripts/bench_epm.py --estimate-slow
 
+# phase diagrams end to end in fresh processes (compilation included): Fig. 3, Fig. 5,
+# scaling with points, devices and Dask workers, and the paper scheme's estimated cost
+bench-phase: $(STAMP)
+	$(BIN)/python scripts/bench_phase.py --out out
+
 figures: $(STAMP)
 	$(BIN)/python scripts/fig2_fluidity.py --out out
 	$(BIN)/python scripts/fig_si4_noise.py --out out
+	$(BIN)/python scripts/fig3_fluidity.py --out out --quiet
 
-# EPM Fig. 4 (25 runs) and Fig. 5 (81 runs) at the paper's N = 20, M = 80000, on two worker
-# processes; every point is checkpointed under out/fig*_points (a rerun resumes)
+# EPM Fig. 4 (25 runs) and Fig. 5 (81 runs) at the paper's N = 20, M = 80000, sharded over
+# one JAX device a core; stored under out/fig*_pd as they finish (a rerun resumes)
 figures-epm: $(STAMP)
-	$(BIN)/python scripts/fig4_epm.py --out out
-	$(BIN)/python scripts/fig5_epm.py --out out
+	$(BIN)/python scripts/fig4_epm.py --out out --quiet
+	$(BIN)/python scripts/fig5_epm.py --out out --quiet
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -17,7 +17,7 @@ except _NotFound:  # running from a source tree that is not installed
 from . import observables  # noqa: E402
 from ._epm_master import master_equation_curve, steady_stress_renewal  # noqa: E402
 from ._epm_meanfield import meanfield_curve  # noqa: E402
-from ._runtime import count_compilations, default_cache_dir, enable_compilation_cache  # noqa: E402
+from ._runtime import count_compilations, default_cache_dir, enable_compilation_cache, use_host_devices  # noqa: E402
 from .epm import (  # noqa: E402
     EPMParams,
     EPMResult,
@@ -45,16 +45,16 @@ from .fluidity import (  # noqa: E402
 from .models import Model, get_model, model_names, register, run  # noqa: E402
 from .models import _register_builtin as _reg  # noqa: E402
 from .results import Curves, Run, Status  # noqa: E402
-from .sweep import load, parse_values, phase_diagram  # noqa: E402
+from .sweep import crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
 
 _reg()
 
 __all__ = [
     "Curves", "Model", "Run", "Status", "__version__", "count_compilations", "default_cache_dir",
-    "enable_compilation_cache", "get_model", "load", "parse_values", "phase_diagram", "model_names", "register", "run",
+    "crossover", "enable_compilation_cache", "fit_crossover", "get_model", "load", "parse_values", "phase_diagram", "model_names", "register", "run",
     "EPMParams", "EPMResult", "EPMState", "epm_jit", "epm_params", "master_curves",
     "master_equation_curve", "meanfield_curve", "run_epm", "solve_epm", "steady_stress_renewal",
     "FluidityParams", "FluidityResult", "default_strain_max", "fluidity_params",
     "homogeneous_curves", "homogeneous_exact", "homogeneous_tau_exact", "observables",
-    "run_fluidity", "solve_banded", "solve_homogeneous", "steady_stress_exact", "strain_grid",
+    "run_fluidity", "solve_banded", "use_host_devices", "solve_homogeneous", "steady_stress_exact", "strain_grid",
 ]

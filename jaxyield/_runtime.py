@@ -147,6 +147,26 @@ def _store_exported(path, exported):
             os.remove(tmp)
 
 
+def use_host_devices(n=None):
+    """Split the CPU into ``n`` JAX devices (default: one a core) so that a sweep runs its
+    chunks' members on all cores (:func:`jaxyield.phase_diagram` shards over local devices).
+    Must run before JAX starts its backend (the first computation); afterwards, or where
+    XLA_FLAGS already sets a device count, it changes nothing.  Returns the device count
+    asked for, or None if it could not act."""
+    try:
+        from jax._src import xla_bridge
+
+        started = xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # pragma: no cover - another jax layout
+        started = True
+    flags = os.environ.get("XLA_FLAGS", "")
+    if started or "xla_force_host_platform_device_count" in flags:
+        return None
+    n = int(n or os.cpu_count() or 1)
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return n
+
+
 def default_cache_dir():
     """$JAXYIELD_CACHE_DIR, else $XDG_CACHE_HOME/jaxyield/xla, else ~/.cache/jaxyield/xla."""
     env = os.environ.get("JAXYIELD_CACHE_DIR")

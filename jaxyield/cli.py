@@ -126,17 +126,12 @@ def _sweep_parsers(sub):
 
 def _set_devices(a):
     """Force CPU host devices before JAX starts its backend (XLA reads the flag then)."""
-    import os
+    from ._runtime import use_host_devices
 
-    if a.devices is None:
-        if a.scheduler is not None or a.workers is not None:
-            return None
-        n = os.cpu_count() or 1
-    else:
-        n = int(_int_arg("devices", a.devices, lo=1))
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    if a.devices is None and (a.scheduler is not None or a.workers is not None):
+        return None
+    n = None if a.devices is None else int(_int_arg("devices", a.devices, lo=1))
+    use_host_devices(n)
     return n
 
 
@@ -181,7 +176,7 @@ def _phase_diagram(a):
         enable_compilation_cache(a.cache_dir)
     import jax
 
-    devices = min(n_dev, len(jax.local_devices())) if n_dev else None
+    devices = min(n_dev, len(jax.local_devices())) if n_dev else None  # None: all there are
     ds = phase_diagram(model.name, gdot, seeds=seeds, seed=seed, method=a.method, streamlines=streamlines,
                        strain_max=a.strain_max, store=a.out, memory_budget=a.memory_budget, chunk_size=chunk,
                        client=a.scheduler, workers=workers, devices=devices, progress=False if a.quiet else None,

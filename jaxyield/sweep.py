@@ -31,12 +31,14 @@ with another chunk size or an extended grid reuse what is there.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -44,7 +46,7 @@ from . import _validate as V
 from . import observables as obs
 from .models import get_model
 
-__all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore"]
+__all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "crossover", "fit_crossover"]
 
 FORMAT = "jaxyield-phase-diagram/1"
 OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max")
@@ -452,7 +454,8 @@ def _client(client, workers):
 
 def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, strain_max=None,
                   dstrain=None, store=None, memory_budget=None, chunk_size=None, client=None,
-                  workers=None, devices=None, progress=None, order="cost", curves=False, **kw):
+                  workers=None, devices=None, progress=None, order="cost", curves=False,
+                  banded=True, **kw):
     """Run ``model`` over every (gdot, annealing value, seed) and return an ``xarray.Dataset``.
 
     gdot: imposed mean shear rates [1/tau0]; the annealing values are passed by the
@@ -469,7 +472,9 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
     local devices to use (default all); client: a ``dask.distributed.Client`` or scheduler
     address, or workers=K for a local cluster of K processes; progress: a tqdm bar
     (default: on in a terminal or Jupyter); order: "cost" (group members of similar
-    predicted cost) or "grid" (as given); curves: keep every curve in the Dataset.
+    predicted cost) or "grid" (as given); curves: keep every curve in the Dataset;
+    banded=False: the homogeneous curves only (deterministic, cheap: e.g. a finer grid for
+    the overshoot contours).
 
     Dataset: dims (gdot, <annealing>, seed); the observables, ``status`` and ``n_steps``
     per member (observables NaN where status is not OK), ``n_failed`` per point, the
@@ -490,7 +495,7 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
     cl, cluster = _client(client, workers)
     t0 = time.perf_counter()
     try:
-        counts = _execute(plan, st, budget, chunk_size, cl, devices, progress, order)
+        counts = _execute(plan, st, budget, chunk_size, cl, devices, progress, order, bool(banded))
     finally:
         if cluster is not None:
             cl.close()
@@ -526,7 +531,7 @@ def chunk_size_for(plan, budget, n_dev, chunk_size=None):
     return max(n_dev, (size // n_dev) * n_dev) if fit >= n_dev else size
 
 
-def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
+def _execute(plan, st, budget, chunk_size, client, devices, progress, order, banded=True):
     """Run what the store lacks; returns counts and all records."""
     gl, al = plan.gdot, plan.values
     n_dev = devices or len(_devices())
@@ -551,7 +556,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
         g, a = gl[i], al[j]
         steps = hom_steps[plan.member_key(g, a, 0)]
         cost = plan.model.cost(plan.params[i][j], plan.strain_max[i, j], steps)
-        for s in range(plan.seeds):
+        for s in range(plan.seeds if banded else 0):
             if plan.member_key(g, a, s) not in done:
                 todo.append((cost, (g, a, s, plan.strain_max[i, j])))
     if order == "cost":  # most expensive first, so the cheap tail fills idle workers
@@ -559,7 +564,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
     chunks = _chunks([m for _, m in todo], size)
     specs = [_spec(plan, "banded", c, size, n_dev) for c in chunks]
     n_points = len(points)
-    bar = _progress_bar(n_points, progress, f"{plan.model.name} phase diagram")
+    bar = _progress_bar(n_points, progress if banded else False, f"{plan.model.name} phase diagram")
     if bar is not None:
         bar.update((plan.seeds * n_points - len(todo)) / plan.seeds)
     new = []
@@ -588,7 +593,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order):
         if bar is not None:
             bar.close()
     records = _merge(([have] if have else []) + new)
-    return dict(records=records, hom_records=have_h, n_computed=int(len(todo)), n_reused=int(plan.seeds * n_points - len(todo)),
+    return dict(records=records, hom_records=have_h, n_computed=int(len(todo)), n_reused=int(plan.seeds * n_points * banded - len(todo)),
                 n_chunks=len(specs), chunk_size=size, devices=n_dev,
                 scheduler="in-process" if client is None else _address(client))
 
@@ -611,7 +616,8 @@ def _dataset(plan, rec, hom, st):
     steps = np.zeros((G, A, K), np.int64)
     wall = np.zeros((G, A, K))
     idx = _index(rec, gi, ai, K)
-    if plan.curves:
+    with_curves = plan.curves and "stress" in rec
+    if with_curves:
         T = rec["stress"].shape[1]
         curves = {k: np.full((G, A, K, T), np.nan) for k in ("stress", "banding")}
         strain_c = np.full((G, A, T), np.nan)
@@ -622,7 +628,7 @@ def _dataset(plan, rec, hom, st):
         if rec["status"][r] == Status.OK:  # failed members stay NaN: never averaged in
             for k in OBSERVABLES:
                 data[k][i, j, s] = rec[k][r]
-        if plan.curves:
+        if with_curves:
             curves["stress"][i, j, s] = rec["stress"][r]
             curves["banding"][i, j, s] = rec["banding"][r]
             strain_c[i, j] = rec["strain"][r]
@@ -633,8 +639,10 @@ def _dataset(plan, rec, hom, st):
                                           flag_meanings=" ".join(s.name for s in Status)))
     vars_["n_steps"] = (dims, steps, dict(long_name="stepper steps"))
     vars_["wall_s"] = (dims, wall, dict(units="s", long_name="wall time of the member's chunk share"))
-    vars_["n_failed"] = (("gdot", ann), (status != Status.OK).sum(-1).astype(np.int64),
-                         dict(long_name="seeds not finished OK"))
+    vars_["n_failed"] = (("gdot", ann), (status > Status.OK).sum(-1).astype(np.int64),
+                         dict(long_name="seeds that ran and did not finish OK"))
+    vars_["n_done"] = (("gdot", ann), (status >= Status.OK).sum(-1).astype(np.int64),
+                       dict(long_name="seeds run (OK or failed)"))
     vars_["strain_max"] = (("gdot", ann), plan.strain_max, dict(long_name="strain window"))
     hdata = {k: np.full((G, A), np.nan) for k in OBSERVABLES if k != "B_max"}
     hstat = np.full((G, A), -1, np.int32)
@@ -646,10 +654,17 @@ def _dataset(plan, rec, hom, st):
     for k, v in hdata.items():
         vars_[k + "_hom"] = (("gdot", ann), v, dict(units=UNITS[k], long_name=LONG_NAMES[k] + ", homogeneous flow"))
     vars_["status_hom"] = (("gdot", ann), hstat, dict(long_name="status of the homogeneous run"))
+    if plan.curves and "stress" in hom:
+        T = hom["stress"].shape[1]
+        hs, hg = np.full((G, A, T), np.nan), np.full((G, A, T), np.nan)
+        for r, (i, j, _) in _index(hom, gi, ai, 1):
+            hs[i, j], hg[i, j] = hom["stress"][r], hom["strain"][r]
+        vars_["stress_hom"] = (("gdot", ann, "step_hom"), hs, dict(units="G", long_name="Sigma, homogeneous flow"))
+        vars_["strain_hom"] = (("gdot", ann, "step_hom"), hg, dict(long_name="mean strain of stress_hom"))
     coords = {"gdot": ("gdot", plan.gdot, dict(units="1/tau0", long_name="imposed mean shear rate")),
               ann: (ann, plan.values, dict(units=plan.model.annealing_units, long_name=plan.model.annealing_help)),
               "seed": ("seed", np.arange(K))}
-    if plan.curves:
+    if with_curves:
         vars_["stress"] = (dims + ("step",), curves["stress"], dict(units="G", long_name="total shear stress Sigma"))
         vars_["banding"] = (dims + ("step",), curves["banding"], dict(long_name="degree of banding B"))
         vars_["strain"] = (("gdot", ann, "step"), strain_c, dict(long_name="mean strain gdot*t"))
@@ -699,3 +714,73 @@ def load(directory):
     ds = _dataset(plan, rec, hom, st)
     ds.attrs.update(n_computed=0, n_reused=int(len(rec.get("key", []))))
     return ds
+
+
+# --------------------------------------------------------------------------- analysis
+
+def crossover(ds, level=10.0, var="B_max", seeds=None):
+    """Ductile -> brittle crossover per shear rate: the annealing value where the seed mean
+    of log10(``var``) first reaches log10(``level``) going from weak to strong annealing,
+    interpolated linearly in (log annealing, log var).  Returns a numpy array over
+    ``ds.gdot`` (NaN where a row does not cross inside the grid).  seeds: optional (G, A, S)
+    index array picking the seeds to average (the bootstrap uses it)."""
+    ann = ds.attrs["annealing"]
+    a = ds[ann].values
+    order = np.argsort(a)
+    la = np.log10(a[order])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.log10(ds[var].values[:, order, :])
+    if seeds is not None:
+        v = np.take_along_axis(v, seeds[:, order, :], axis=-1)
+    with np.errstate(invalid="ignore"), _quiet_nanmean():
+        row = np.nanmean(np.where(np.isfinite(v), v, np.nan), axis=-1)
+    target = np.log10(level)
+    out = np.full(row.shape[0], np.nan)
+    for i, r in enumerate(row):
+        hit = np.nonzero(r >= target)[0]
+        if hit.size == 0 or hit[0] == 0 or not np.isfinite(r[hit[0] - 1]):
+            continue
+        j = hit[0]
+        f = (target - r[j - 1]) / (r[j] - r[j - 1])
+        out[i] = 10.0 ** (la[j - 1] + f * (la[j] - la[j - 1]))
+    return out
+
+
+@contextlib.contextmanager
+def _quiet_nanmean():
+    """Silence numpy's warnings for all-NaN slices (rows with no good seed stay NaN)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+def fit_crossover(ds, level=10.0, var="B_max", gdot_max=1e-2, n_boot=1000, seed=0):
+    """Fit the crossover line gdot = 10^m / a* (a*: :func:`crossover`, e.g. t_w) over the
+    rows with gdot <= gdot_max: m = mean of log10(gdot a*), with its uncertainty from a
+    bootstrap over seeds (each point's seeds resampled with replacement); also the free
+    slope of log10 gdot against log10 a*.  Returns a dict (JSON-ready)."""
+    g = ds.gdot.values
+    use = g <= gdot_max
+    S = ds.sizes["seed"]
+    rng = np.random.default_rng(seed)
+
+    def fit(star):
+        ok = use & np.isfinite(star)
+        if ok.sum() == 0:
+            return np.nan, np.nan
+        m = float(np.mean(np.log10(g[ok] * star[ok])))
+        slope = float(np.polyfit(np.log10(star[ok]), np.log10(g[ok]), 1)[0]) if ok.sum() >= 2 else np.nan
+        return m, slope
+
+    star = crossover(ds, level, var)
+    m, slope = fit(star)
+    boot = []
+    for _ in range(n_boot if S > 1 else 0):
+        idx = rng.integers(0, S, size=ds[var].shape)
+        boot.append(fit(crossover(ds, level, var, seeds=idx)))
+    boot = np.array(boot) if boot else np.full((1, 2), np.nan)
+    with _quiet_nanmean():
+        std = np.nanstd(boot, axis=0, ddof=1) if len(boot) > 1 else np.array([np.nan, np.nan])
+    return dict(level=level, var=var, gdot_max=gdot_max, m=m, m_std=float(std[0]), slope=slope,
+                slope_std=float(std[1]), n_rows=int((use & np.isfinite(star)).sum()), n_boot=len(boot),
+                gdot=g.tolist(), crossover=[None if not np.isfinite(x) else float(x) for x in star])

@@ -30,6 +30,7 @@ def main(argv=None):
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    jy.use_host_devices()  # one JAX device a core: chunks are sharded over them
     jy.enable_compilation_cache()
     t0 = time.perf_counter()
     ds = jy.phase_diagram("fluidity", jy.parse_values("gdot", GDOT), tw=jy.parse_values("tw", TW),

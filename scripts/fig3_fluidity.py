@@ -1,0 +1,103 @@
+"""Fig. 3 of the paper: the thermal fluidity model's phase diagram over (t_w, gdot).
+
+Left S_max, right B_max (seed means, log colour), with the homogeneous overshoot contours
+2, 4, ..., 40; one ``jaxyield.phase_diagram`` call (stored in DIR/fig3_pd: a rerun
+resumes).  Then the ductile -> brittle crossover line: per gdot, the t_w where the seed
+mean of log B_max reaches --level (default 10), fitted as gdot = 10^m / t_w over
+gdot <= 1e-2, m with a bootstrap error over seeds (the paper: m ~ 4.5).
+
+--cutoff adds the diffusive cutoff study (beyond the paper): slow rows gdot = 1e-6 ... 1e-4
+with t_w up to 1e16, at l0 = 1e-3 (the paper's) and l0 = 1e-4, to show where brittle
+yielding stops (tau diffusion damps banding once gdot < ~pi^2 l0^2 / tau0).
+
+Defaults: 9 gdot (1e-5 ... 1e-1) x 11 t_w (1e2 ... 1e12) x 10 seeds on 300 streamlines (the
+resolution the fluidity bench found converged); --quick: 4 x 5 x 3 on 100.
+Writes DIR/fig3.png, DIR/fig3.json (seed means, crossover fit, cutoff rows).  Usage:
+    python scripts/fig3_fluidity.py [--out DIR] [--seeds K] [--streamlines N] [--quick]
+        [--cutoff] [--level B] [--workers K | --scheduler ADDRESS] [--quiet]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+import jaxyield as jy
+from jaxyield.plotting import phase_diagram_figure
+from jaxyield.results import dumps
+
+FULL = dict(gdot="1e-5:1e-1:9", tw="1e2:1e12:11", seeds=10, streamlines=300)
+QUICK = dict(gdot="1e-4:1e-1:4", tw="1e2:1e10:5", seeds=3, streamlines=100)
+CUTOFF = dict(gdot="1e-6:1e-4:5", tw="1e8:1e16:9")
+
+
+def seed_means(ds):
+    return {k: ds[k].mean("seed").values.tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress")}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="out", help="output folder (default: out)")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds per point (default 10; 3 with --quick)")
+    ap.add_argument("--streamlines", type=int, default=None, help="cells across the gap (default 300; 100 --quick)")
+    ap.add_argument("--quick", action="store_true", help="a small plane (a smoke test, about a minute)")
+    ap.add_argument("--cutoff", action="store_true", help="add the diffusive-cutoff rows at l0 = 1e-3 and 1e-4")
+    ap.add_argument("--level", type=float, default=10.0, help="B_max level of the crossover line (default 10)")
+    ap.add_argument("--workers", type=int, default=None, help="a local Dask cluster of K processes")
+    ap.add_argument("--scheduler", default=None, help="a Dask scheduler address")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    cfg = dict(QUICK if args.quick else FULL)
+    for k in ("seeds", "streamlines"):
+        if getattr(args, k) is not None:
+            cfg[k] = getattr(args, k)
+    os.makedirs(args.out, exist_ok=True)
+    if args.workers is None and args.scheduler is None:
+        jy.use_host_devices()  # one JAX device a core: chunks are sharded over them
+    jy.enable_compilation_cache()
+    run = dict(seeds=cfg["seeds"], streamlines=cfg["streamlines"], client=args.scheduler, workers=args.workers,
+               progress=False if args.quiet else None)
+    t0 = time.perf_counter()
+    ds = jy.phase_diagram("fluidity", jy.parse_values("gdot", cfg["gdot"]), tw=jy.parse_values("tw", cfg["tw"]),
+                          store=os.path.join(args.out, "fig3_pd"), **run)
+    wall = time.perf_counter() - t0
+    png = os.path.join(args.out, "fig3.png")
+    phase_diagram_figure(ds, png)
+    fit = jy.fit_crossover(ds, level=args.level)
+    result = dict(figure="fig3", quick=args.quick, gdot=ds.gdot.values.tolist(), tw=ds.tw.values.tolist(),
+                  seeds=cfg["seeds"], streamlines=cfg["streamlines"], **seed_means(ds),
+                  overshoot_hom=ds.overshoot_hom.values.tolist(), n_failed=int(ds.n_failed.sum()),
+                  n_computed=ds.attrs["n_computed"], n_reused=ds.attrs["n_reused"], wall_s=wall,
+                  crossover=fit)
+    print(f"fig3: {ds.sizes['gdot']} x {ds.sizes['tw']} x {cfg['seeds']} runs in {wall:.1f} s "
+          f"({ds.attrs['n_computed']} computed, {ds.attrs['n_reused']} reused, {result['n_failed']} failed)")
+    print(f"crossover (B_max = {args.level:g}): gdot = 10^m / t_w with m = {fit['m']:.3f} +- {fit['m_std']:.3f} "
+          f"(bootstrap over seeds, {fit['n_rows']} rows with gdot <= {fit['gdot_max']:g}); free slope "
+          f"{fit['slope']:.3f} +- {fit['slope_std']:.3f} (paper: m ~ 4.5, slope -1)")
+    if args.cutoff:
+        result["cutoff"] = {}
+        for l0 in (1e-3, 1e-4):
+            c = jy.phase_diagram("fluidity", jy.parse_values("gdot", CUTOFF["gdot"]),
+                                 tw=jy.parse_values("tw", CUTOFF["tw"]), l0=l0,
+                                 store=os.path.join(args.out, f"fig3_cutoff_l0={l0:g}"), **run)
+            bmax = c.B_max.mean("seed").values
+            brittle = [bool(np.nanmax(r) >= args.level) for r in bmax]
+            result["cutoff"][f"{l0:g}"] = dict(
+                gdot=c.gdot.values.tolist(), tw=c.tw.values.tolist(), B_max=bmax.tolist(),
+                S_max=c.S_max.mean("seed").values.tolist(), S_max_hom=c.S_max_hom.values.tolist(),
+                brittle=brittle, diffusive_rate=float(np.pi**2 * l0**2))
+            phase_diagram_figure(c, os.path.join(args.out, f"fig3_cutoff_l0={l0:g}.png"))
+            rows = ", ".join(f"{g:.0e}: {'brittle' if b else 'ductile'} (B_max {np.nanmax(r):.3g})"
+                             for g, b, r in zip(c.gdot.values, brittle, bmax))
+            print(f"cutoff l0={l0:g} (pi^2 l0^2/tau0 = {np.pi**2 * l0**2:.2g}): {rows}")
+    with open(os.path.join(args.out, "fig3.json"), "w") as fh:
+        fh.write(dumps(result, indent=1))
+    print(f"wrote {png} and fig3.json")
+
+
+if __name__ == "__main__":
+    main()
