@@ -754,13 +754,14 @@ def _quiet_nanmean():
         yield
 
 
-def fit_crossover(ds, level=10.0, var="B_max", gdot_max=1e-2, n_boot=1000, seed=0):
+def fit_crossover(ds, level=10.0, var="B_max", gdot_max=1e-2, gdot_min=0.0, n_boot=1000, seed=0):
     """Fit the crossover line gdot = 10^m / a* (a*: :func:`crossover`, e.g. t_w) over the
-    rows with gdot <= gdot_max: m = mean of log10(gdot a*), with its uncertainty from a
+    rows with gdot_min <= gdot <= gdot_max (slow rows near the diffusive cutoff bend the
+    line: exclude them with gdot_min): m = mean of log10(gdot a*), with its uncertainty from a
     bootstrap over seeds (each point's seeds resampled with replacement); also the free
     slope of log10 gdot against log10 a*.  Returns a dict (JSON-ready)."""
     g = ds.gdot.values
-    use = g <= gdot_max
+    use = (g <= gdot_max) & (g >= gdot_min)
     S = ds.sizes["seed"]
     rng = np.random.default_rng(seed)
 
@@ -781,6 +782,6 @@ def fit_crossover(ds, level=10.0, var="B_max", gdot_max=1e-2, n_boot=1000, seed=
     boot = np.array(boot) if boot else np.full((1, 2), np.nan)
     with _quiet_nanmean():
         std = np.nanstd(boot, axis=0, ddof=1) if len(boot) > 1 else np.array([np.nan, np.nan])
-    return dict(level=level, var=var, gdot_max=gdot_max, m=m, m_std=float(std[0]), slope=slope,
+    return dict(level=level, var=var, gdot_min=gdot_min, gdot_max=gdot_max, m=m, m_std=float(std[0]), slope=slope,
                 slope_std=float(std[1]), n_rows=int((use & np.isfinite(star)).sum()), n_boot=len(boot),
                 gdot=g.tolist(), crossover=[None if not np.isfinite(x) else float(x) for x in star])

@@ -4,7 +4,8 @@ Left S_max, right B_max (seed means, log colour), with the homogeneous overshoot
 2, 4, ..., 40; one ``jaxyield.phase_diagram`` call (stored in DIR/fig3_pd: a rerun
 resumes).  Then the ductile -> brittle crossover line: per gdot, the t_w where the seed
 mean of log B_max reaches --level (default 10), fitted as gdot = 10^m / t_w over
-gdot <= 1e-2, m with a bootstrap error over seeds (the paper: m ~ 4.5).
+3e-4 <= gdot <= 1e-2 (--gdot-min: slower rows bend towards the diffusive cutoff), m with
+a bootstrap error over seeds (the paper: m ~ 4.5).
 
 --cutoff adds the diffusive cutoff study (beyond the paper): slow rows gdot = 1e-6 ... 1e-4
 with t_w up to 1e16, at l0 = 1e-3 (the paper's) and l0 = 1e-4, to show where brittle
@@ -47,6 +48,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="a small plane (a smoke test, about a minute)")
     ap.add_argument("--cutoff", action="store_true", help="add the diffusive-cutoff rows at l0 = 1e-3 and 1e-4")
     ap.add_argument("--level", type=float, default=10.0, help="B_max level of the crossover line (default 10)")
+    ap.add_argument("--gdot-min", type=float, default=3e-4,
+                    help="slowest row of the crossover fit (default 3e-4: above the diffusive cutoff)")
     ap.add_argument("--workers", type=int, default=None, help="a local Dask cluster of K processes")
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler address")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -67,7 +70,7 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     png = os.path.join(args.out, "fig3.png")
     phase_diagram_figure(ds, png)
-    fit = jy.fit_crossover(ds, level=args.level)
+    fit = jy.fit_crossover(ds, level=args.level, gdot_min=args.gdot_min)
     result = dict(figure="fig3", quick=args.quick, gdot=ds.gdot.values.tolist(), tw=ds.tw.values.tolist(),
                   seeds=cfg["seeds"], streamlines=cfg["streamlines"], **seed_means(ds),
                   overshoot_hom=ds.overshoot_hom.values.tolist(), n_failed=int(ds.n_failed.sum()),
@@ -76,7 +79,7 @@ def main(argv=None):
     print(f"fig3: {ds.sizes['gdot']} x {ds.sizes['tw']} x {cfg['seeds']} runs in {wall:.1f} s "
           f"({ds.attrs['n_computed']} computed, {ds.attrs['n_reused']} reused, {result['n_failed']} failed)")
     print(f"crossover (B_max = {args.level:g}): gdot = 10^m / t_w with m = {fit['m']:.3f} +- {fit['m_std']:.3f} "
-          f"(bootstrap over seeds, {fit['n_rows']} rows with gdot <= {fit['gdot_max']:g}); free slope "
+          f"(bootstrap over seeds, {fit['n_rows']} rows with {fit['gdot_min']:g} <= gdot <= {fit['gdot_max']:g}); free slope "
           f"{fit['slope']:.3f} +- {fit['slope_std']:.3f} (paper: m ~ 4.5, slope -1)")
     if args.cutoff:
         result["cutoff"] = {}

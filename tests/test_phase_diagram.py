@@ -231,3 +231,46 @@ def test_plot_draws_both_maps(epm_diagram, tmp_path):
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def _synthetic(m=4.5, slope=-1.0, noise=0.0, seeds=6):
+    """A Dataset whose log B_max is linear in log t_w and crosses 10 at t_w* = (10^m / gdot)^(-1/slope)."""
+    import xarray as xr
+
+    gdot = np.geomspace(1e-5, 1e-1, 5)
+    tw = np.geomspace(1e2, 1e14, 13)
+    star = 10.0 ** ((np.log10(gdot) - m) / slope)
+    rng = np.random.default_rng(3)
+    logb = 1.0 + 0.8 * (np.log10(tw)[None, :, None] - np.log10(star)[:, None, None]) \
+        + noise * rng.standard_normal((5, 13, seeds))
+    ds = xr.Dataset({"B_max": (("gdot", "tw", "seed"), 10.0 ** logb)},
+                    coords=dict(gdot=gdot, tw=tw, seed=np.arange(seeds)), attrs=dict(annealing="tw"))
+    return ds, star
+
+
+def test_crossover_recovers_a_known_line():
+    ds, star = _synthetic()
+    np.testing.assert_allclose(jy.crossover(ds, level=10.0), star, rtol=1e-10)
+    fit = jy.fit_crossover(ds, gdot_max=1.0, n_boot=50)
+    assert fit["m"] == pytest.approx(4.5, abs=1e-10) and fit["slope"] == pytest.approx(-1.0, abs=1e-10)
+    assert fit["m_std"] == pytest.approx(0.0, abs=1e-10)  # identical seeds: no spread
+    # a line of another slope is fitted as such; m is then the mean of log10(gdot t_w*)
+    ds2, star2 = _synthetic(m=4.0, slope=-0.5)
+    assert jy.fit_crossover(ds2, gdot_max=1.0, n_boot=10)["slope"] == pytest.approx(-0.5, abs=1e-9)
+
+
+def test_crossover_bootstrap_error_matches_the_seed_scatter():
+    # noise sigma on log10 B of each seed, slope 0.8 per decade: a row's crossover
+    # log10 t_w has std sigma / (0.8 sqrt(S)); m averages 5 rows of it
+    sigma, seeds = 0.2, 8
+    ds, _ = _synthetic(noise=sigma, seeds=seeds)
+    fit = jy.fit_crossover(ds, gdot_max=1.0, n_boot=400, seed=1)
+    expected = sigma / 0.8 / np.sqrt(seeds) / np.sqrt(5)
+    assert 0.6 * expected < fit["m_std"] < 1.6 * expected
+    assert abs(fit["m"] - 4.5) < 4 * expected
+
+
+def test_homogeneous_only_diagram(epm_diagram):
+    ds = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, banded=False, progress=False, **EPM)
+    np.testing.assert_array_equal(ds.overshoot_hom.values, epm_diagram.overshoot_hom.values)
+    assert np.isnan(ds.S_max.values).all() and (ds.status == -1).all() and int(ds.n_failed.sum()) == 0
