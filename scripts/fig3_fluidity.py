@@ -7,9 +7,11 @@ mean of log B_max reaches --level (default 10), fitted as gdot = 10^m / t_w over
 3e-4 <= gdot <= 1e-2 (--gdot-min: slower rows bend towards the diffusive cutoff), m with
 a bootstrap error over seeds (the paper: m ~ 4.5).
 
---cutoff adds the diffusive cutoff study (beyond the paper): slow rows gdot = 1e-6 ... 1e-4
-with t_w up to 1e16, at l0 = 1e-3 (the paper's) and l0 = 1e-4, to show where brittle
-yielding stops (tau diffusion damps banding once gdot < ~pi^2 l0^2 / tau0).
+--cutoff adds the diffusive cutoff study (beyond the paper): at l0 = 1e-3 (the paper's) and
+1e-4, five slow rows from 0.1 to 10 x pi^2 l0^2/tau0 (1e-6 ... 1e-4 for l0 = 1e-3) with ages
+up to 1e16 (l0/1e-3)^-2, to show where brittle yielding stops: tau diffusion damps the
+banding mode cos(pi y) at rate pi^2 l0^2/tau0.  The cutoff rate is where the row maximum
+of B_max crosses --level.
 
 Defaults: 9 gdot (1e-5 ... 1e-1) x 11 t_w (1e2 ... 1e12) x 10 seeds on 300 streamlines (the
 resolution the fluidity bench found converged); --quick: 4 x 5 x 3 on 100.
@@ -33,7 +35,27 @@ from jaxyield.results import dumps
 
 FULL = dict(gdot="1e-5:1e-1:9", tw="1e2:1e12:11", seeds=10, streamlines=300)
 QUICK = dict(gdot="1e-4:1e-1:4", tw="1e2:1e10:5", seeds=3, streamlines=100)
-CUTOFF = dict(gdot="1e-6:1e-4:5", tw="1e8:1e16:9")
+
+
+
+def cutoff_grid(l0):
+    """Rows 0.1 ... 10 x the diffusive rate pi^2 l0^2/tau0, ages up to ~1e16 (l0/1e-3)^-2."""
+    s = (1e-3 / l0) ** 2
+    return np.geomspace(1e-6 / s, 1e-4 / s, 5), np.geomspace(1e8 * s, 1e16 * s, 9)
+
+
+def cutoff_rate(gdot, bmax_rows, level):
+    """The shear rate below which no age gives B_max >= level (log-interpolated between
+    the last ductile and the first brittle row, slow to fast), or None."""
+    order = np.argsort(gdot)
+    top = np.log10(np.nanmax(np.asarray(bmax_rows)[order], axis=1))
+    lg = np.log10(np.asarray(gdot)[order])
+    hit = np.nonzero(top >= np.log10(level))[0]
+    if hit.size == 0 or hit[0] == 0:
+        return None
+    j = hit[0]
+    f = (np.log10(level) - top[j - 1]) / (top[j] - top[j - 1])
+    return float(10.0 ** (lg[j - 1] + f * (lg[j] - lg[j - 1])))
 
 
 def seed_means(ds):
@@ -84,19 +106,22 @@ def main(argv=None):
     if args.cutoff:
         result["cutoff"] = {}
         for l0 in (1e-3, 1e-4):
-            c = jy.phase_diagram("fluidity", jy.parse_values("gdot", CUTOFF["gdot"]),
-                                 tw=jy.parse_values("tw", CUTOFF["tw"]), l0=l0,
+            cg, ct = cutoff_grid(l0)
+            c = jy.phase_diagram("fluidity", cg, tw=ct, l0=l0,
                                  store=os.path.join(args.out, f"fig3_cutoff_l0={l0:g}"), **run)
             bmax = c.B_max.mean("seed").values
             brittle = [bool(np.nanmax(r) >= args.level) for r in bmax]
             result["cutoff"][f"{l0:g}"] = dict(
                 gdot=c.gdot.values.tolist(), tw=c.tw.values.tolist(), B_max=bmax.tolist(),
                 S_max=c.S_max.mean("seed").values.tolist(), S_max_hom=c.S_max_hom.values.tolist(),
-                brittle=brittle, diffusive_rate=float(np.pi**2 * l0**2))
+                brittle=brittle, diffusive_rate=float(np.pi**2 * l0**2),
+                cutoff_rate=cutoff_rate(c.gdot.values, bmax, args.level))
             phase_diagram_figure(c, os.path.join(args.out, f"fig3_cutoff_l0={l0:g}.png"))
             rows = ", ".join(f"{g:.0e}: {'brittle' if b else 'ductile'} (B_max {np.nanmax(r):.3g})"
                              for g, b, r in zip(c.gdot.values, brittle, bmax))
-            print(f"cutoff l0={l0:g} (pi^2 l0^2/tau0 = {np.pi**2 * l0**2:.2g}): {rows}")
+            rate = result["cutoff"][f"{l0:g}"]["cutoff_rate"]
+            print(f"cutoff l0={l0:g}: brittle yielding stops below gdot = "
+                  f"{'(not in range)' if rate is None else f'{rate:.3g}'} (pi^2 l0^2/tau0 = {np.pi**2 * l0**2:.2g}); {rows}")
     with open(os.path.join(args.out, "fig3.json"), "w") as fh:
         fh.write(dumps(result, indent=1))
     print(f"wrote {png} and fig3.json")
