@@ -375,9 +375,10 @@ def check_sweep(p, method, streamlines, options):
 
 
 def run_cost(p, strain_max, hom_steps):
-    """Relative cost of one banded run (for ordering a sweep): the strain window, plus the
-    steps of at most h_max = 10 tau0 that slow shear needs between events."""
-    return float(strain_max) * (1.0 + 1e-3 / float(p.gdot))
+    """Relative cost of one banded run (for ordering a sweep): the strain window.  Over
+    Fig. 5's plane (window 3, M = 80000) the fast method's cost is nearly uniform: 4.6 to
+    15 s a run, median 7.4 s, with no trend in gdot strong enough to order by."""
+    return float(strain_max)
 
 
 def master_options(strain_max):

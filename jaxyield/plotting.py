@@ -118,8 +118,9 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
     for ax, field, name, cmap in zip(axes, fields, (r"$S_{\max}$", r"$B_{\max}$"), ("viridis", "magma")):
         f = field[np.ix_(iy, ix)]
         pos = f[np.isfinite(f) & (f > 0)]
-        # floor of the log scale at 1e-4 of the top: ductile points have S_max ~ 0 (no drop)
-        lo = max(pos.min(), pos.max() * 1e-4) if pos.size else None
+        # S_max: floor of the log scale at 1e-4 of the top (ductile points have S_max ~ 0,
+        # no drop); B_max keeps its whole range (its ductile floor, ~0.06, is physical)
+        lo = (max(pos.min(), pos.max() * 1e-4) if "S" in name else pos.min()) if pos.size else None
         norm = mcolors.LogNorm(lo, pos.max(), clip=True) if pos.size and pos.max() > lo else None
         mesh = ax.pcolormesh(cell_edges(xs(values)[ix]), cell_edges(gdot[iy]), np.ma.masked_invalid(f),
                              cmap=cmap, norm=norm, shading="flat")
@@ -136,6 +137,13 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
                     t.set_path_effects(outline)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        x = xs(values)
+        if x.max() / x.min() < 1e3:  # a narrow log axis: ticks at 1, 2, 5 x 10^k, plain numbers
+            import matplotlib.ticker as mticker
+
+            ax.xaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(mticker.NullFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel(r"shear rate $\bar{\dot\gamma}$ [$1/\tau_0$]")
         ax.set_title(f"{name}, mean of {ds.sizes['seed']} seed(s); contours: homogeneous overshoot",
