@@ -11,7 +11,7 @@
     jaxyield phase-diagram fluidity --gdot 1e-5:1e-1:9 --tw 1e2:1e12:11 --seeds 10 --out DIR
         [--scheduler ADDRESS | --workers K] [--devices D] [--json] [--quiet] [--method M]
         [--streamlines N] [--strain-max X] [--seed S] [--memory-budget B] [--chunk-size C]
-        [--curves] [model options as for run]
+        [--curves] [--order cost|grid] [model options as for run]
     jaxyield phase-diagram epm --gdot ... --ltilde ... (likewise)
     jaxyield plot DIR [--out FILE]
     jaxyield --version
@@ -115,6 +115,7 @@ def _sweep_parsers(sub):
         mp.add_argument("--memory-budget", default=None, help="bytes a chunk may use (default: half the free memory)")
         mp.add_argument("--chunk-size", default=None, help="members a chunk (default: from the model and budget)")
         mp.add_argument("--curves", action="store_true", help="keep every curve in the store")
+        mp.add_argument("--order", default="cost", help="cost (group members of similar cost, default) or grid")
         mp.add_argument("--json", action="store_true", help="print one JSON object (seed means)")
         mp.add_argument("--quiet", action="store_true", help="no progress bar")
         mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
@@ -180,7 +181,7 @@ def _phase_diagram(a):
     ds = phase_diagram(model.name, gdot, seeds=seeds, seed=seed, method=a.method, streamlines=streamlines,
                        strain_max=a.strain_max, store=a.out, memory_budget=a.memory_budget, chunk_size=chunk,
                        client=a.scheduler, workers=workers, devices=devices, progress=False if a.quiet else None,
-                       curves=a.curves, **kw)
+                       curves=a.curves, order=a.order, **kw)
     mean = lambda name: ds[name].mean("seed").values.tolist()  # NaN (failed) seeds skipped
     n_failed = int(ds.n_failed.sum())
     out = dict(model=model.name, annealing=model.annealing, gdot=ds.gdot.values.tolist(),
@@ -188,7 +189,9 @@ def _phase_diagram(a):
                S_max=mean("S_max"), B_max=mean("B_max"), overshoot=mean("overshoot"),
                peak_stress=mean("peak_stress"), overshoot_hom=ds.overshoot_hom.values.tolist(),
                n_failed=ds.n_failed.values.tolist(), seeds=seeds, wall_s=ds.attrs["wall_s"],
-               n_computed=ds.attrs["n_computed"], n_reused=ds.attrs["n_reused"], store=a.out)
+               n_computed=ds.attrs["n_computed"], n_reused=ds.attrs["n_reused"], store=a.out,
+               compile_s=ds.attrs["compile_s"], n_chunks=ds.attrs["n_chunks"], chunk_size=ds.attrs["chunk_size"], devices=ds.attrs["devices"],
+               scheduler=ds.attrs["scheduler"])
     if a.json:
         print(dumps(out))
     else:

@@ -479,7 +479,8 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
     Dataset: dims (gdot, <annealing>, seed); the observables, ``status`` and ``n_steps``
     per member (observables NaN where status is not OK), ``n_failed`` per point, the
     homogeneous curve's observables per point (``overshoot_hom`` ...), parameters,
-    settings and code version in ``attrs``."""
+    settings and code version in ``attrs`` (with ``wall_s`` and ``compile_s``: seconds,
+    the second the tracing and compiling inside the first)."""
     from ._runtime import x64
 
     with x64():
@@ -543,7 +544,9 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
     todo_h = [(gl[i], al[j], 0, plan.strain_max[i, j]) for i, j in points
               if plan.member_key(gl[i], al[j], 0) not in done_h]
     if todo_h:
-        rec = run_chunk(_spec(plan, "homogeneous", todo_h, len(todo_h), 1))
+        # padded to a power of two: a resumed or extended sweep reuses the compiled solve
+        size_h = 1 << (len(todo_h) - 1).bit_length()
+        rec = run_chunk(_spec(plan, "homogeneous", todo_h, size_h, 1))
         if st is not None:
             st.save("homogeneous", rec)
         have_h = _merge([have_h, rec]) if have_h else rec
@@ -593,7 +596,8 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
         if bar is not None:
             bar.close()
     records = _merge(([have] if have else []) + new)
-    return dict(records=records, hom_records=have_h, n_computed=int(len(todo)), n_reused=int(plan.seeds * n_points * banded - len(todo)),
+    compile_s = float(sum(np.sum(r["compile_s"]) for r in new) + (np.sum(rec["compile_s"]) if todo_h else 0.0))
+    return dict(records=records, compile_s=compile_s, hom_records=have_h, n_computed=int(len(todo)), n_reused=int(plan.seeds * n_points * banded - len(todo)),
                 n_chunks=len(specs), chunk_size=size, devices=n_dev,
                 scheduler="in-process" if client is None else _address(client))
 

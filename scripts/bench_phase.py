@@ -3,14 +3,14 @@ the paper scheme's estimated cost of Fig. 3.
 
 Run from the repository root:
 
-    .venv/bin/python scripts/bench_phase.py                # full benchmark (hours)
+    .venv/bin/python scripts/bench_phase.py                # full benchmark (about 15 min on 2 cores)
     .venv/bin/python scripts/bench_phase.py --quick        # smoke test, a few minutes
     make bench-phase                                       # the same as the first line
 
-Options: --out DIR (default out), --only fig3,fig5,scaling,paper (sections to run),
+Options: --out DIR (default out), --only fig3,fig5,scaling,balance,paper (sections),
 --fig5-seeds4 (add Fig. 5 at 4 seeds: long), --devices D (default 2), --gdot/--tw/--seeds/
 --streamlines (the Fig. 3 plane), --scaling-grid GDOT TW (repeatable), --compare-grid GDOT
-TW, --scaling-seeds, --scaling-streamlines, --timeout S (per subprocess).
+TW, --balance-grid GDOT TW, --scaling-seeds, --scaling-streamlines, --timeout S.
 
 Every sweep is one fresh subprocess running the CLI (``python -m jaxyield phase-diagram
 ... --json --quiet``) with its own empty --cache-dir and store, so JAX start-up, tracing
@@ -25,7 +25,10 @@ from its JSON.  A failed subprocess is recorded (rc and stderr's last line) and 
    the Fig. 3 plane) on D devices, then on the 2 x 5 grid against devices (1, 2) and Dask
    workers (--workers 1, 2: a LocalCluster, one device each).  Identical runs are
    measured once (the full-plane row is the fig3 run).
-4. paper: the paper's scheme (explicit Euler, dt = 0.01, N = --streamlines, 1 seed) in
+4. balance (fluidity, 9 x 5 points, 10 seeds, N = 300): 2 devices with members ordered by
+   predicted cost and in grid order, against the sum of single-point costs (1 device, a
+   point's seeds a chunk) halved; compilation excluded.
+5. paper: the paper's scheme (explicit Euler, dt = 0.01, N = --streamlines, 1 seed) in
    this process at a few cheap points: time per step = (wall - compile) / steps of a warm
    call, median over points; the Fig. 3 plane's paper cost is then estimated as
    sum over points x seeds of (strain window / gdot / dt) steps x that time, in CPU-hours
@@ -52,7 +55,8 @@ from benchlib import fmt, make_log, ratio, table, timed, write_report
 
 import jaxyield as jy
 
-SECTIONS = ("fig3", "fig5", "scaling", "paper")
+SECTIONS = ("fig3", "fig5", "scaling", "balance", "paper")
+BALANCE_GRID = ("1e-5:1e-1:9", "1e4:1e12:5")
 FIG3 = dict(gdot="1e-5:1e-1:9", tw="1e2:1e12:11", seeds=10, streamlines=300)
 FIG5 = dict(gdot="1e-4:1e-2:9", ltilde="0.0562:0.562:9", streamlines=20, elements=80000,
             strain_max=3)
@@ -76,13 +80,13 @@ def n_values(spec):
     return len(jy.parse_values("values", spec))
 
 
-def sweep(model, cli_args, *, devices=None, workers=None, timeout=None):
+def sweep(model, cli_args, *, devices=None, workers=None, timeout=None, extra=()):
     """One CLI phase diagram in a fresh subprocess: a row's measured fields."""
     where = ["--workers", str(workers)] if workers else ["--devices", str(devices)]
     with tempfile.TemporaryDirectory(prefix="bench_phase-") as tmp:
         cmd = [sys.executable, "-m", "jaxyield", "phase-diagram", model, *cli_args, *where,
                "--out", os.path.join(tmp, "pd"), "--cache-dir", os.path.join(tmp, "xla"),
-               "--json", "--quiet"]
+               "--json", "--quiet", *extra]
         log(" ".join(cmd[3:]))
         t = time.perf_counter()
         try:
@@ -101,7 +105,7 @@ def sweep(model, cli_args, *, devices=None, workers=None, timeout=None):
     if out and rc == 1:  # the sweep finished, some of its runs failed
         note = last
     log(f"  -> {wall:.1f} s end-to-end" + (f"; {note}" if note else ""))
-    return dict(e2e_s=wall if out else None, wall_s=out.get("wall_s"),
+    return dict(e2e_s=wall if out else None, wall_s=out.get("wall_s"), compile_s=out.get("compile_s"),
                 n_computed=out.get("n_computed"), rc=rc, note=note)
 
 
@@ -250,6 +254,29 @@ estimate row, estimated paper-scheme time / measured fig3 end-to-end.  paper row
 1-seed call in this process (wall - compile).  "~" marks an estimate."""
 
 
+def bench_balance(args):
+    """Cost balance of lockstep batches: the plane on 2 devices ordered by predicted cost
+    (the default) and in grid order, against the sum of single-point costs (1 device, one
+    point's seeds a chunk: each chunk is one point run alone) halved for 2 devices.
+    Compilation is taken out (the sweep's compile_s)."""
+    g, tw = args.balance_grid
+    k, n = args.scaling_seeds, args.scaling_streamlines
+    rows = []
+    for devices, order in ((1, "cost"), (2, "cost"), (2, "grid")):
+        row = make_row("balance", f"{n_values(g)} gdot x {n_values(tw)} tw, order {order}", "fluidity",
+                       n_values(g) * n_values(tw), k, n, devices)
+        row.update(sweep("fluidity", fluidity_args(g, tw, k, n), devices=devices, timeout=args.timeout,
+                         extra=("--order", order)))
+        rows.append(row)
+    run_s = [None if r["wall_s"] is None else r["wall_s"] - (r["compile_s"] or 0.0) for r in rows]
+    ideal = None if run_s[0] is None else run_s[0] / 2
+    rows[0]["note"] = (f"sum of single-point costs {fmt(run_s[0])} s (compile excluded)")
+    for r, t in zip(rows[1:], run_s[1:]):
+        r["speedup"] = ratio(ideal, t)
+        r["note"] = f"run {fmt(t)} s vs ideal {fmt(ideal)} s (half the single-point sum); speed-up = ideal / run"
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out", help="output folder (default out)")
@@ -269,6 +296,8 @@ def main():
                     help="the grid of the devices/workers rows (default 2 x 5)")
     ap.add_argument("--scaling-seeds", type=int, default=None, help="default 10")
     ap.add_argument("--scaling-streamlines", type=int, default=None, help="default 300")
+    ap.add_argument("--balance-grid", nargs=2, metavar=("GDOT", "TW"), default=None,
+                    help=f"the grid of the balance rows (default {BALANCE_GRID[0]} x {BALANCE_GRID[1]})")
     ap.add_argument("--timeout", type=float, default=None, help="seconds a subprocess may take")
     args = ap.parse_args()
     only = [s.strip() for s in args.only.split(",") if s.strip()]
@@ -283,6 +312,7 @@ def main():
     args.scaling_grid = args.scaling_grid or (QUICK_SCALING_GRIDS if args.quick else SCALING_GRIDS)
     args.compare_grid = tuple(args.compare_grid or (args.scaling_grid[-1] if args.quick
                                                     else COMPARE_GRID))
+    args.balance_grid = tuple(args.balance_grid or (args.compare_grid if args.quick else BALANCE_GRID))
     args.scaling_seeds = args.scaling_seeds or args.seeds
     args.scaling_streamlines = args.scaling_streamlines or args.streamlines
 
@@ -298,6 +328,8 @@ def main():
         rows += bench_fig5(args)
     if "scaling" in only:
         rows += bench_scaling(args, runner)
+    if "balance" in only:
+        rows += bench_balance(args)
     if "paper" in only:
         paper_rows, paper = bench_paper(args, fig3_row)
         rows += paper_rows
