@@ -161,13 +161,8 @@ def _phase_diagram(a):
     gdot = parse_values("gdot", a.gdot)
     values = parse_values(model.annealing, a.annealing)
     kw = {model.annealing: values}
-    for opt in model.options:
-        v = getattr(a, opt.name)
-        if opt.kind == "flag":
-            if v:
-                kw[opt.name] = True
-        elif v is not None:
-            kw[opt.name] = _as_number(opt.name, v) if opt.kind == "int" else v
+    for name, v in _given_options(a, model).items():
+        kw[name] = _as_number(name, v) if _option_kind(model, name) == "int" else v
     seeds = _int_arg("seeds", a.seeds, lo=1)
     seed = _int_arg("seed", a.seed)
     streamlines = None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=1)
@@ -269,17 +264,26 @@ def _kwargs(a, model):
     for name in ("streamlines", "strain_max", "method"):
         if getattr(a, name) is not None:
             kw[name] = getattr(a, name)
-    for opt in model.options:
-        v = getattr(a, opt.name)
-        if opt.kind == "flag":
-            if v:
-                kw[opt.name] = True
-        elif v is not None:
-            kw[opt.name] = v
-            if opt.kind == "int":
-                ints.append(opt.name)
+    given = _given_options(a, model)
+    kw.update(given)
+    ints += [name for name in given if _option_kind(model, name) == "int"]
     _as_int(kw, ints)
     return kw
+
+
+def _given_options(a, model):
+    """The model options set on the command line (flags only when on), as given."""
+    out = {}
+    for opt in model.options:
+        v = getattr(a, opt.name)
+        if (opt.kind == "flag" and v) or (opt.kind != "flag" and v is not None):
+            out[opt.name] = True if opt.kind == "flag" else v
+    return out
+
+
+def _option_kind(model, name):
+    """The declared kind ("float", "int", "str", "flag") of a model option."""
+    return next(o.kind for o in model.options if o.name == name)
 
 
 def _as_int(kw, names):

@@ -165,7 +165,7 @@ def test_batch_larger_than_memory_budget_is_split():
     same curves as one batch of 5."""
     assert epm.batch_size(5, 1, 2) == 2 and epm.batch_size(5, 1, 100) == 5
     assert epm.batch_size(7, 1, 3) == 3 and epm.batch_size(1, 10, 1) == 1
-    kw = dict(streamlines=4, elements=500, seeds=5, strain_max=STRAIN, seed=3, method="paper")
+    kw = dict(streamlines=4, elements=500, seeds=5, strain_max=1.0, seed=3, method="paper")
     whole = epm.run_epm(1e-2, 0.1, **kw)
     split = epm.run_epm(1e-2, 0.1, memory_budget=2 * 5 * 8 * 4 * 500, **kw)
     assert split.stress.shape == whole.stress.shape == (5, whole.strain.shape[0])
