@@ -339,6 +339,7 @@ def _run(a):
 
 
 def main(argv=None):
+    a = None
     try:
         a = _parser().parse_args(argv)
         if a.command == "run":
@@ -354,7 +355,9 @@ def main(argv=None):
     except SystemExit as e:  # --version and --help exit through argparse
         return e.code if isinstance(e.code, int) else 0
     except KeyboardInterrupt:
-        print("jaxyield: interrupted", file=sys.stderr)
+        resume = (f"; finished chunks are kept in {a.out}: rerun the same command to resume"
+                  if a is not None and a.command == "phase-diagram" else "")
+        print(f"jaxyield: interrupted{resume}", file=sys.stderr)
         return 130
     return 2
 
