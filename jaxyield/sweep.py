@@ -86,6 +86,8 @@ def parse_values(name, text):
 
 
 def _values(name, values):
+    if isinstance(values, str):  # "a:b:n" or "v1,v2"
+        return parse_values(name, values)
     arr = np.atleast_1d(np.asarray(values, dtype=object))
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(f"{name} must be a non-empty 1-D list of numbers (got {values!r})")
@@ -458,7 +460,8 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
                   banded=True, **kw):
     """Run ``model`` over every (gdot, annealing value, seed) and return an ``xarray.Dataset``.
 
-    gdot: imposed mean shear rates [1/tau0]; the annealing values are passed by the
+    gdot: imposed mean shear rates [1/tau0] (a list, or a string "a:b:n" of n log-spaced
+    values or "v1,v2,..."); the annealing values, given the same way, are passed by the
     model's name for them (``tw=[...]`` for the fluidity model, ``ltilde=[...]`` for the
     EPM); seeds: realisations per point (seed index k uses the k-th of
     ``jax.random.split(PRNGKey(seed), seeds)``, as :func:`jaxyield.run` does, so a point
