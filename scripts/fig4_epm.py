@@ -56,6 +56,7 @@ def draw(path, panels, ab, cd, ltildes, gdots, caption):
 
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
     import matplotlib.pyplot as plt
+    import matplotlib.ticker as mticker
 
     ncols = 1 if len(panels) == 1 else 2
     nrows = -(-len(panels) // 2)
@@ -73,9 +74,17 @@ def draw(path, panels, ab, cd, ltildes, gdots, caption):
             ax2 = plotting.plot_smax_bmax(ax, ltildes, row.S_max_hom.values, row.S_max.mean("seed").values,
                                           row.B_max.mean("seed").values, smax_seeds=row.S_max.values,
                                           bmax_seeds=row.B_max.values, xlabel=r"$\tilde l$")
+            # the legend above the data: room on the (log) S_max axis for both axes' entries
+            lo, hi = ax.get_ylim()
+            ax.set_ylim(lo, hi * (hi / lo) ** 0.6)
+            lo, hi = ax2.get_ylim()
+            ax2.set_ylim(lo, hi * (hi / lo) ** 0.6)
             h1, l1 = ax.get_legend_handles_labels()
             h2, l2 = ax2.get_legend_handles_labels()
             ax.legend(h1 + h2, l1 + l2, fontsize=6.5, loc="upper left")
+            ax.xaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(mticker.NullFormatter())
             ax.set_title(rf"(b) $\bar{{\dot\gamma}}={GDOT_AB:g}$, mean of {ab.sizes['seed']} seed(s)",
                          loc="left", fontsize=10)
         else:
