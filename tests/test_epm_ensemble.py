@@ -70,7 +70,8 @@ def test_force_balance_to_round_off():
 STRAIN = 3.0
 
 
-@pytest.mark.parametrize("method", ["ensemble", "fast"])
+# the paper-scheme variant (25 s) runs with the slow tests, to keep `make test` within budget
+@pytest.mark.parametrize("method", [pytest.param("ensemble", marks=pytest.mark.slow), "fast"])
 def test_homogeneous_ensemble_equals_master_equation(method):
     """No coupling (w = 0): the homogeneous ensemble's mean Sigma equals the master
     equation within 4 standard errors of the seed mean (plus the O(Dt) difference of
