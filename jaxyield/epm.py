@@ -374,7 +374,7 @@ def check_sweep(p, method, streamlines, options):
                 V.number(name, options[name], lo=0, lo_open=True, hi=hi)
 
 
-def run_cost(p, strain_max, hom_steps):
+def run_cost(p, strain_max):
     """Relative cost of one banded run (for ordering a sweep): the strain window.  Over
     Fig. 5's plane (window 3, M = 80000) the fast method's cost is nearly uniform: 4.6 to
     15 s a run, median 7.4 s, with no trend in gdot strong enough to order by."""

@@ -407,11 +407,11 @@ def check_sweep(p, method, streamlines, options):
         V.integer("max_steps", options["max_steps"], lo=1, hi=10**9)
 
 
-def run_cost(p, strain_max, hom_steps):
+def run_cost(p, strain_max):
     """Relative cost of one banded run of the fast method (for ordering a sweep): its
     strain window.  The step cap (a quarter strain a step) sets most of the step count:
     over 5 gdot x 6 tw of Fig. 3's plane, banded steps correlate with the window at 0.98
-    and with the homogeneous solve's steps at 0.06 (scripts/bench_phase.py --cost)."""
+    and with the homogeneous solve's steps at 0.06 (sweeps with chunk_size=1, N = 100)."""
     return float(strain_max)
 
 

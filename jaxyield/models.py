@@ -68,7 +68,7 @@ class Model:
     capacity: int = 2049
     lockstep: Callable = lambda method: True
     member_bytes: Callable = lambda method, streamlines, options, capacity: (64 * capacity, 0)
-    cost: Callable = lambda params, strain_max, hom_steps: strain_max
+    cost: Callable = lambda params, strain_max: strain_max
     compiler_options: Callable = lambda method: None
     homogeneous_options: Callable = lambda strain_max: {}
     overshoot_levels: tuple = ()

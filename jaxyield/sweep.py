@@ -34,7 +34,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -63,6 +62,12 @@ LONG_NAMES = dict(
 
 def _fmt(v):
     return f"{float(v):.12g}"
+
+
+def _key(g, a, s=0):
+    """A member's name in the store: gdot, annealing value (12 digits) and seed index;
+    homogeneous records are seed 0 of their point."""
+    return f"{_fmt(g)}|{_fmt(a)}|{int(s)}"
 
 
 def parse_values(name, text):
@@ -137,26 +142,18 @@ class Plan:
         else:
             self.strain_max = np.full((gdot.size, annealing_values.size), float(strain_max))
         self.strain_max_setting = strain_max
-        need = int(math.ceil(self.strain_max.max() / dstrain - 1e-9)) + 1
-        cap = model.capacity
-        while cap < need:
-            cap = 2 * cap - 1
-        self.capacity = cap
+        from ._runtime import save_grid
+
+        # the save-grid length that holds the widest window (one for the whole sweep)
+        self.capacity = save_grid(self.strain_max.max(), dstrain, model.capacity)[0].shape[0]
 
     @property
     def settings(self):
-        from ._runtime import _source_hash
-
         return dict(format=FORMAT, model=self.model.name, annealing=self.annealing, method=self.method,
                     streamlines=self.streamlines, seeds=self.seeds, seed=self.seed, dstrain=self.dstrain,
                     strain_max=self.strain_max_setting, curves=self.curves, physical=self.physical,
                     options=dict(sorted(self.options.items())))
 
-    def member_key(self, g, a, s):
-        return f"{_fmt(g)}|{_fmt(a)}|{int(s)}"
-
-    def point_key(self, g, a):
-        return f"{_fmt(g)}|{_fmt(a)}"
 
 
 def _fields(module):
@@ -392,7 +389,7 @@ def _records(model, spec, members, curves, t_real, wall, comp):
     g, a, s, sm = (np.array(c) for c in zip(*members))
     rec.update(gdot=g.astype(float), annealing=a.astype(float), seed=s.astype(np.int64),
                strain_max=sm.astype(float), status=status, n_steps=np.asarray(curves.n_steps[:n], np.int64),
-               key=np.array([f"{_fmt(x)}|{_fmt(y)}|{int(z)}" for x, y, z, _ in members]),
+               key=np.array([_key(x, y, z) for x, y, z, _ in members]),
                wall_s=np.full(n, wall / n), compile_s=np.full(n, comp / n))
     return rec
 
@@ -541,11 +538,11 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
     n_dev = devices or len(_devices())
     size = chunk_size_for(plan, budget, n_dev, chunk_size)  # refuses a budget too small, first
     points = [(i, j) for i in range(gl.size) for j in range(al.size)]
-    # homogeneous curves first: deterministic, cheap, one call; their step counts predict costs
+    # homogeneous curves first: deterministic, cheap, one call
     have_h = st.records("homogeneous") if st is not None else {}
     done_h = set(have_h.get("key", []))
     todo_h = [(gl[i], al[j], 0, plan.strain_max[i, j]) for i, j in points
-              if plan.member_key(gl[i], al[j], 0) not in done_h]
+              if _key(gl[i], al[j], 0) not in done_h]
     if todo_h:
         # padded to a power of two: a resumed or extended sweep reuses the compiled solve
         size_h = 1 << (len(todo_h) - 1).bit_length()
@@ -553,17 +550,15 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
         if st is not None:
             st.save("homogeneous", rec)
         have_h = _merge([have_h, rec]) if have_h else rec
-    hom_steps = dict(zip(have_h["key"], have_h["n_steps"]))
 
     have = st.records("banded") if st is not None else {}
     done = set(have.get("key", []))
     todo = []
     for i, j in points:
         g, a = gl[i], al[j]
-        steps = hom_steps[plan.member_key(g, a, 0)]
-        cost = plan.model.cost(plan.params[i][j], plan.strain_max[i, j], steps)
+        cost = plan.model.cost(plan.params[i][j], plan.strain_max[i, j])
         for s in range(plan.seeds if banded else 0):
-            if plan.member_key(g, a, s) not in done:
+            if _key(g, a, s) not in done:
                 todo.append((cost, (g, a, s, plan.strain_max[i, j])))
     if order == "cost":  # most expensive first, so the cheap tail fills idle workers
         todo.sort(key=lambda c: -c[0])
@@ -716,8 +711,8 @@ def load(directory):
                          streamlines=s["streamlines"], strain_max=s["strain_max"], dstrain=s["dstrain"],
                          curves=s["curves"], **{model.annealing: values}, **s["physical"], **s["options"])
     # the windows as run (a default window per point)
-    hk = {f"{_fmt(g)}|{_fmt(a)}": sm for g, a, sm in zip(hom["gdot"], hom["annealing"], hom["strain_max"])}
-    plan.strain_max = np.array([[hk.get(plan.point_key(g, a), np.nan) for a in values] for g in gdot])
+    hk = {_key(g, a): sm for g, a, sm in zip(hom["gdot"], hom["annealing"], hom["strain_max"])}
+    plan.strain_max = np.array([[hk.get(_key(g, a), np.nan) for a in values] for g in gdot])
     ds = _dataset(plan, rec, hom, st)
     ds.attrs.update(n_computed=0, n_reused=int(len(rec.get("key", []))))
     return ds
