@@ -7,20 +7,13 @@ each of streamlines n-1, n, n+1 (periodic in y) changes by w*l*(-1, +2, -1).  Fo
 balance: sigma_n = G <l>_n, gdot_n = gdot + (mean(sigma) - sigma_n)/eta,
 Sigma = mean(sigma) + eta*gdot.  Start: l ~ N(0, ltilde^2).  Units G = tau0 = E = 1.
 
-State layout.  Elements store l relative to their streamline's accumulated strain,
-l = l_rel + Gamma_n, so advection touches N numbers, not N*M; the streamline sums of l_rel
-are kept in float64 and updated by each yield and kick, so sigma_n costs nothing to read.
-l_rel is float32 (4 bytes an element); Gamma_n and the sums are float64.
+The stepping code (state layout, clocks, yield queue, kicks, readout, the paper scheme and
+our fast active-set scheme) is the streamline-ensemble core shared with SGR,
+:mod:`jaxyield._ensemble` and :mod:`jaxyield._ensemble_fast`; what is the EPM's own is its
+yield law (:func:`epm_law`: l ~ N(0, ltilde^2), one threshold l_c), its parameters, the
+master equation and the high-level :func:`run_epm`.
 
-``method="paper"``: the published scheme, Dt = 0.05, explicit force balance, each element
-above threshold yields in a step with probability p = Dt/tau0, independently each step.
-Drawing those Bernoulli trials in advance is the same process: every element carries a
-clock, the number of above-threshold steps it will survive, K ~ Geometric(p), drawn at
-the start and at each rebirth; a step decrements the clocks of the elements above
-threshold and yields those that reach zero.  So random numbers are drawn per yield, not
-per element and step, and yields are processed in compacted chunks: a step costs one
-pass over the elements plus work proportional to the number of yields.
-
+``method="paper"``: the published scheme, Dt = 0.05 (see :mod:`jaxyield._ensemble`).
 ``homogeneous=True`` in the ensemble: gdot_n = gdot on every streamline (coupling kept).
 The deterministic homogeneous limit (master equation) is in :mod:`jaxyield._epm_master`.
 
@@ -32,7 +25,6 @@ Dt = 0.05) it is unstable, and such runs are refused with a ValueError naming th
 
 from __future__ import annotations
 
-import functools
 import time
 
 import equinox as eqx
@@ -40,14 +32,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _ensemble
 from . import _validate as V
-from . import _epm_fast
-from . import observables as obs
+from ._ensemble import (FAST_COMPILER_OPTIONS, EnsembleState, GaussianStart, check_paper_stability,
+                        epm_jit, paper_init, paper_step, readout, resync)
+from ._ensemble import check_sizes as _check_sizes
+from ._ensemble import geometric as _geometric
 from ._epm_master import master_equation_curve
-from ._flow import force_balance, kick_rows, kick_sizes, total_stress
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid, x64
 from .results import Curves, Run, Status, make_curves, trim
+
+EPMState = EnsembleState  # the paper scheme's state (shared with SGR)
 
 DSTRAIN = 0.005     # default save spacing in strain
 CAPACITY = 2049     # default save-grid length: holds every default window (ltilde <= 1)
@@ -91,151 +87,15 @@ def epm_params(gdot, ltilde, eta=0.05, w=0.05, tau0=1.0, G=1.0, E=1.0):
     )
 
 
-class EPMState(eqx.Module):
-    """l_rel (N, M) float32; clock (N, M) int32: above-threshold steps left before the
-    element yields; gamma (N,) accumulated strain of each streamline; lsum (N,) float64 sum
-    over the streamline of l_rel; key: the run's PRNG key."""
-
-    l_rel: jax.Array
-    clock: jax.Array
-    gamma: jax.Array
-    lsum: jax.Array
-    key: jax.Array
-
-
-def _geometric(key, shape, prob):
-    """K ~ Geometric(prob) on {1, 2, ...}: the trial of the first success."""
-    u = jax.random.uniform(key, shape, dtype=jnp.float64, minval=1e-300)
-    k = jnp.floor(jnp.log(u) / jnp.log1p(-jnp.minimum(prob, 1.0 - 1e-16))) + 1.0
-    return jnp.clip(k, 1, 2**30).astype(jnp.int32)
+def epm_law(p: EPMParams) -> GaussianStart:
+    """The EPM's yield law for the shared ensemble core: l ~ N(0, ltilde^2), threshold l_c."""
+    return GaussianStart(p.ltilde, p.lc)
 
 
 def epm_init(p: EPMParams, key, n, m, dt) -> EPMState:
-    """Initial state: l ~ N(0, ltilde^2) on every element, Gamma = 0, fresh clocks."""
-    k_init, k_clock, k_run = jax.random.split(key, 3)
-    l0 = (p.ltilde * jax.random.normal(k_init, (n, m), dtype=jnp.float64)).astype(jnp.float32)
-    clock = _geometric(k_clock, (n, m), dt / p.tau0)
-    return EPMState(l0, clock, jnp.zeros((n,)), jnp.sum(l0, axis=1, dtype=jnp.float64), k_run)
+    """Initial paper-scheme state: l ~ N(0, ltilde^2) on every element, Gamma = 0, fresh clocks."""
+    return paper_init(p, epm_law(p), key, n, m, dt)
 
-
-def _sigma(p, s: EPMState):
-    m = s.l_rel.shape[1]
-    return p.G * (s.lsum / m + s.gamma)
-
-
-def _gdot_profile(p, s: EPMState, homogeneous):
-    """Streamline shear rates from explicit force balance, gdot + (mean(sigma) - sigma_n)/eta."""
-    sig = _sigma(p, s)
-    if homogeneous:
-        return jnp.full_like(sig, p.gdot)
-    return force_balance(sig, p.gdot, p.eta)
-
-
-def readout(p, s: EPMState, homogeneous=False):
-    """(Sigma [G], B = var_n(gdot_n)/gdot^2) of a paper-scheme state, with the explicit
-    rates the paper's scheme uses."""
-    gd = _gdot_profile(p, s, homogeneous)
-    return total_stress(_sigma(p, s), p.gdot, p.eta), obs.banding_variance(gd, p.gdot)
-
-
-def resync(s: EPMState) -> EPMState:
-    """The state with its float64 streamline sums recomputed from the float32 elements
-    (removes the rounding drift of the running sums; the paper stepper does it per save)."""
-    return EPMState(s.l_rel, s.clock, s.gamma, jnp.sum(s.l_rel, axis=1, dtype=jnp.float64), s.key)
-
-
-def _compact(mask, chunk, block=256, max_blocks=256):
-    """Indices of up to ``chunk`` True entries of a flat boolean mask (fill: mask.size).
-
-    Two levels, because a flat jnp.nonzero over 1.6M elements costs ~10 ms: find the
-    blocks holding any True entry, gather at most ``max_blocks`` of them, compact inside."""
-    size = mask.shape[0]
-    nb = -(-size // block)
-    padded = jnp.zeros((nb * block,), bool).at[:size].set(mask)
-    blocks = padded.reshape(nb, block)
-    bidx = jnp.nonzero(jnp.any(blocks, axis=1), size=max_blocks, fill_value=nb)[0]
-    sub = blocks[jnp.minimum(bidx, nb - 1)] & (bidx < nb)[:, None]
-    loc = jnp.nonzero(sub.ravel(), size=chunk, fill_value=max_blocks * block)[0]
-    idx = bidx[jnp.minimum(loc // block, max_blocks - 1)] * block + loc % block
-    return jnp.where(loc < max_blocks * block, idx, size)
-
-
-def _yield_chunks(p, s: EPMState, yields, new_clock, chunk, max_chunks):
-    """Apply every yield in the boolean mask: the element restarts from l = 0, draws a new
-    clock, and kicks one random element on each of n-1, n, n+1 by w*l*(-1, +2, -1), l the
-    yield size."""
-    n, m = s.l_rel.shape
-    size = n * m
-
-    def cond(c):
-        _, remaining, _, i = c
-        return jnp.any(remaining) & (i < max_chunks)
-
-    def body(c):
-        st, remaining, key, i = c
-        key, k_c, k_t = jax.random.split(key, 3)
-        idx = _compact(remaining.ravel(), chunk)
-        yes = idx < size
-        safe = jnp.minimum(idx, size - 1)
-        row = safe // m
-        flat = st.l_rel.ravel()
-        l_end = flat[safe].astype(jnp.float64) + st.gamma[row]
-        l_y = jnp.where(yes, l_end, 0.0)  # strain released by the yield
-        flat = flat.at[idx].set((-st.gamma[row]).astype(jnp.float32), mode="drop")
-        clock = st.clock.ravel().at[idx].set(new_clock(k_c, (chunk,)), mode="drop")
-        dsum = jnp.zeros((n,)).at[row].add(-l_y)
-        # coupling kicks, one random element on each of n-1, n, n+1
-        rows = kick_rows(row, n)
-        cols = jax.random.randint(k_t, (chunk, 3), 0, m)
-        kick = kick_sizes(p.w, l_y).astype(jnp.float32)
-        tgt = jnp.where(yes[:, None], rows * m + cols, size)
-        flat = flat.at[tgt.ravel()].add(kick.ravel(), mode="drop")
-        dsum = dsum.at[rows.ravel()].add(kick.astype(jnp.float64).ravel())
-        remaining = remaining.ravel().at[idx].set(False, mode="drop").reshape(n, m)
-        st = EPMState(flat.reshape(n, m), clock.reshape(n, m), st.gamma, st.lsum + dsum, st.key)
-        return st, remaining, key, i + 1
-
-    key, sub = jax.random.split(s.key)
-    s, remaining, _, _ = jax.lax.while_loop(cond, body, (s, yields, sub, 0))
-    return EPMState(s.l_rel, s.clock, s.gamma, s.lsum, key), ~jnp.any(remaining)
-
-
-def paper_step(p: EPMParams, s: EPMState, dt, homogeneous=False, chunk=512, max_chunks=4096):
-    """One step of the published scheme: explicit force balance, advect, then each element
-    above threshold spends one step of its clock and yields when it runs out.
-    Returns (state, ok); ok is False if the yields overflowed max_chunks * chunk."""
-    gd = _gdot_profile(p, s, homogeneous)
-    gamma = s.gamma + gd * dt
-    l_abs = s.l_rel + gamma[:, None].astype(jnp.float32)
-    above = jnp.abs(l_abs) > p.lc.astype(jnp.float32)
-    clock = s.clock - above.astype(jnp.int32)
-    s = EPMState(s.l_rel, clock, gamma, s.lsum, s.key)
-    new_clock = lambda k, shape: _geometric(k, shape, dt / p.tau0)
-    return _yield_chunks(p, s, above & (clock <= 0), new_clock, chunk, max_chunks)
-
-
-def check_paper_stability(p, dt):
-    """ValueError if the paper scheme's explicit force balance is unstable at step ``dt``:
-    it multiplies stress differences by 1 - G dt/eta a step, so it needs G dt/eta < 2
-    (checked when the parameters are concrete)."""
-    try:
-        G, eta, dt = float(p.G), float(p.eta), float(dt)
-    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-        return
-    if G * dt / eta >= 2.0:
-        raise ValueError(f"dt must be < 2 eta/G = {2 * eta / G:g} for the paper scheme's explicit force "
-                         f"balance (got dt={dt:g}, eta={eta:g}: stress differences would grow by "
-                         f"|1 - G dt/eta| = {abs(1 - G * dt / eta):g} a step); use method='fast' or a smaller dt")
-
-
-def _check_sizes(n, m, chunk=None):
-    n = V.integer("streamlines", n, lo=1, hi=10_000)
-    m = V.integer("elements", m, lo=1, hi=10_000_000)
-    if n * m > 2**31 - 2**20:
-        raise ValueError(f"streamlines*elements must be < 2^31 - 2^20 (got {n * m})")
-    if chunk is not None:
-        chunk = V.integer("chunk", chunk, lo=1, hi=1 << 20)
-    return n, m, chunk
 
 
 def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
@@ -244,7 +104,7 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
     (uniform grid from 0, possibly padded by repeats of its last value).
 
     method="fast" (default, as in :func:`run_epm`): our continuous-time active-set scheme
-    (:mod:`jaxyield._epm_fast`); keyword options there (h_max [tau0], dl_max: most strain
+    (:mod:`jaxyield._ensemble_fast`); keyword options there (h_max [tau0], dl_max: most strain
     of any streamline per step, lag_max, max_steps, ...).  method="paper": fixed Dt = ``dt``
     (refused where unstable, see :func:`check_paper_stability`); ``chunk``: yields
     processed per inner iteration.  observe (paper method only): a function
@@ -260,104 +120,20 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
         if observe is not None:
             raise ValueError("observe applies to method='paper' only")
         cfg = tuple(sorted(fast.items()))
-        return _fast_solver(n, m, homogeneous, cfg)(p, key, strain)
+        return _ensemble.fast_solver(n, m, homogeneous, cfg)(p, epm_law(p), key, strain)
     if fast:
         raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
     V.choice("method", method, ("fast", "paper"))
     check_paper_stability(p, dt)
-    curves, extra = _solve_paper(p, key, strain, n, m, homogeneous, dt, chunk, observe)
+    curves, extra = _ensemble.solve_paper(p, epm_law(p), key, strain, n, m, homogeneous, dt, chunk, observe)
     return curves if observe is None else (curves, extra)
 
 
-def _solve_paper(p, key, strain, n, m, homogeneous, dt, chunk, observe):
-    dt_save = (strain[1] - strain[0]) / p.gdot
-    n_inner = jnp.maximum(jnp.round(dt_save / dt), 1).astype(jnp.int32)
-    h = dt_save / n_inner
-    s0 = epm_init(p, key, n, m, h)
-
-    def inner(i, c):
-        st, ok = c
-        st, ok_i = paper_step(p, st, h, homogeneous, chunk)
-        return st, ok & ok_i
-
-    def save(c, real):
-        st, ok = jax.lax.fori_loop(0, jnp.where(real, n_inner, 0), inner, c)
-        # the float64 sums against the float32 elements (rounding drift); a padding
-        # interval took no step, so it skips this pass over all elements
-        st = jax.lax.cond(real, resync, lambda s: s, st)
-        extra = None if observe is None else observe(p, st)
-        return (st, ok), (readout(p, st, homogeneous), extra)
-
-    real = jnp.diff(strain) > 0
-    (_, ok), ((stress, banding), extra) = jax.lax.scan(save, (s0, jnp.array(True)), real)
-    st0, _ = readout(p, s0, homogeneous)
-    # B at the start is not banding (the initial random stress differences relax within
-    # one step): the first saved value is repeated there
-    n_steps = n_inner.astype(jnp.int64) * jnp.sum(real, dtype=jnp.int64)
-    status = jnp.where(ok, jnp.int32(Status.OK), jnp.int32(Status.QUEUE_OVERFLOW))
-    curves = make_curves(strain, jnp.concatenate([st0[None], stress]),
-                         jnp.concatenate([banding[:1], banding]), n_steps, status)
-    return curves, extra
-
-
-# XLA's CPU copy insertion, left to itself, copies whole element arrays on every iteration
-# of the fast method's inner loops (it cannot order a read of a loop-carried array before
-# the in-place update of it); with region analysis it does not (measured 10x faster at
-# 1.6M elements, results bit-identical).  Set per executable, not through XLA_FLAGS: as a
-# process-wide flag it changed the results of a diffrax solve (the fluidity Euler test).
-FAST_COMPILER_OPTIONS = {"xla_cpu_copy_insertion_use_region_analysis": True}
-
-
-def epm_jit(fn, **kw):
-    """jax.jit with the compiler options the fast method needs to be fast (use it instead of
-    jax.jit around your own calls of ``solve_epm(..., method="fast")``)."""
-    return jax.jit(fn, compiler_options=FAST_COMPILER_OPTIONS, **kw)
-
-
-@functools.lru_cache(maxsize=None)
-def _fast_solver(n, m, homogeneous, cfg):
-    """The fast method for one run as a function of (params, key, strain), with a batching
-    rule: under jax.vmap the runs go one after another (lax.map) instead of in lockstep.
-    Lockstep would turn every data-dependent loop into masked selects over whole element
-    arrays (measured 30x slower); the active-set step's cost is per run anyway.  One level
-    of vmap: for a grid, vmap once over the flattened (gdot, ltilde, key) points."""
-    kw = dict(cfg)
-
-    def run(args):
-        p, key, strain = args
-        stress, banding, count, _, status = _epm_fast.solve(p, key, strain, n, m, homogeneous, **kw)
-        return make_curves(strain, stress, banding, count, status)
-
-    @jax.custom_batching.custom_vmap
-    def one(p, key, strain):
-        # a map of length one, so that a lone run compiles to the same code as a batch
-        # member and gives bit-identical results
-        args = jax.tree_util.tree_map(lambda x: x[None], (p, key, strain))
-        return jax.tree_util.tree_map(lambda x: x[0], jax.lax.map(run, args))
-
-    @one.def_vmap
-    def _rule(axis_size, in_batched, p, key, strain):
-        def full(x, batched):
-            return x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
-        args = jax.tree_util.tree_map(full, (p, key, strain), tuple(in_batched))
-        out = jax.lax.map(run, args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
-    return one
-
-
-# --------------------------------------------------------------------------- sweeps
 
 def member_bytes(method, streamlines, options, capacity):
-    """Memory of one member of a vmapped batch [bytes], and the part paid once per device.
-    Fast method: members run one after another, so their ~36 bytes an element of state is
-    paid once; each member keeps its saved curves.  Paper scheme: lockstep, 5 x the
-    8-byte-per-element state each (the measured temporaries of a vmapped step)."""
-    elements = int(options.get("elements", 80_000))
-    state = streamlines * elements
-    if method == "fast":
-        return 8 * 4 * capacity, 36 * state
-    return 40 * state + 8 * 4 * capacity, 0
+    """Memory of one member of a vmapped batch [bytes], and the part paid once per device
+    (see :func:`jaxyield._ensemble.member_bytes`)."""
+    return _ensemble.member_bytes(method, streamlines, options, capacity)
 
 
 def check_sweep(p, method, streamlines, options):
@@ -426,7 +202,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
 
     Banded runs: method "fast" (default; our continuous-time active-set scheme, steps of
     at most ``h_max`` tau0 and ``dl_max`` strain on any streamline, at most ``max_steps``
-    steps, see :mod:`jaxyield._epm_fast`) or "paper" (the published scheme, Dt = ``dt`` = 0.05).
+    steps, see :mod:`jaxyield._ensemble_fast`) or "paper" (the published scheme, Dt = ``dt`` = 0.05).
     homogeneous=True has two variants:
       method "master" (default): the deterministic master equation -- homogeneous flow and
         no coupling between elements (one curve, on its own grid of l_c/1000 in strain

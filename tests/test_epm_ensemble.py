@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxyield import epm
+from jaxyield import _ensemble, epm
 from jaxyield._epm_master import master_equation_curve
 from jaxyield.cli import main
 
@@ -38,7 +38,7 @@ def test_yields_reset_and_coupling_conserves_total_stress():
     p = epm.epm_params(1e-2, 0.1, w=0.05)
     s = _state_with_yields(p)
     dt = 0.05
-    gd = np.asarray(epm._gdot_profile(p, s, False))
+    gd = np.asarray(_ensemble._gdot_profile(p, s, False))
     l_before = np.asarray(s.l_rel, float) + np.asarray(s.gamma)[:, None] + gd[:, None] * dt
     s1, ok = epm.paper_step(p, s, dt)
     assert bool(ok)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import jaxyield as jy
-from jaxyield import _epm_fast as F
+from jaxyield import _ensemble_fast as F
+from jaxyield import epm
 from jaxyield.epm import solve_epm
 
 N, M = 8, 400
@@ -20,7 +21,7 @@ PAD = 1024
 def kernels():
     p = jy.epm_params(1e-2, 0.0562)
     reb = jax.jit(lambda p, st, wt, mf: F.rebuild(p, st, M, wt, mf, block=PAD))
-    stp = jax.jit(lambda p, st, h, hom: F.step(p, st, h, M, hom, block=PAD, chunk=64), static_argnums=3)
+    stp = jax.jit(lambda p, st, h, hom: F.step(p, epm.epm_law(p), st, h, M, hom, block=PAD, chunk=64), static_argnums=3)
     return p, reb, stp
 
 
@@ -39,7 +40,7 @@ def test_active_set_invariants_through_the_yield_wave(kernels):
     clock left), W has no duplicates and slot/wi agree, and the float64 streamline sums
     equal the element sums."""
     p, reb, stp = kernels
-    st = F.init(p, jax.random.PRNGKey(5), N, M, pad=PAD)
+    st = F.init(p, epm.epm_law(p), jax.random.PRNGKey(5), N, M, pad=PAD)
     lc = float(p.lc)
     dl_max, t, checked = 2.5e-3, 0.0, 0
     while t * float(p.gdot) < 2.0:
@@ -69,7 +70,7 @@ def test_active_set_invariants_through_the_yield_wave(kernels):
 def _cascade_state(p, clock_nb):
     """N = 3, M = 1: the middle element sits above threshold with clock 0.3; its
     neighbours sit just inside -l_c, so the yield's kicks -w l push them past threshold."""
-    st = F.init(p, jax.random.PRNGKey(0), 3, 1, pad=PAD)
+    st = F.init(p, epm.epm_law(p), jax.random.PRNGKey(0), 3, 1, pad=PAD)
     lc = float(p.lc)
     l0 = jnp.array([-lc + 0.01, lc + 1e-4, -lc + 0.01], jnp.float32)
     clock = jnp.array([clock_nb, 0.3, clock_nb], jnp.float32)
@@ -87,7 +88,7 @@ def test_kicked_neighbours_yield_inside_the_same_step(clock_nb, yields):
     p = jy.epm_params(1e-6, 0.1)
     st = _cascade_state(p, clock_nb)
     st = F.rebuild(p, st, 1, 3, 1e-2)
-    st, ok = F.step(p, st, jnp.asarray(1.0), 1, True, block=PAD, chunk=64)
+    st, ok = F.step(p, epm.epm_law(p), st, jnp.asarray(1.0), 1, True, block=PAD, chunk=64)
     assert bool(ok)
     l, c, _ = merged(st)
     lc = float(p.lc)

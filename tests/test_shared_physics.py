@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxyield as jy
-from jaxyield import _epm_fast as F
+from jaxyield import _ensemble_fast as F
 from jaxyield import epm
 from jaxyield._flow import force_balance, kick_rows, kick_sizes
 from jaxyield.fluidity import _laplacian_zero_flux
@@ -60,14 +60,14 @@ def test_kick_geometry_in_the_paper_stepper(row):
 def test_kick_geometry_in_the_fast_stepper(row):
     n, m = 5, 16
     p = jy.epm_params(1e-9, 1e-6, w=W)
-    st = F.init(p, jax.random.PRNGKey(2), n, m, pad=1024)
+    st = F.init(p, epm.epm_law(p), jax.random.PRNGKey(2), n, m, pad=1024)
     l = np.zeros(n * m, np.float32)
     clock = np.full(n * m, 1e6, np.float32)
     l[row * m + 3], clock[row * m + 3] = LY, 1e-3
     st = eqx.tree_at(lambda t: (t.l_rel, t.clock, t.lsum), st,
                      (jnp.asarray(l), jnp.asarray(clock), jnp.asarray(l.reshape(n, m).sum(1), jnp.float64)))
     st = F.rebuild(p, st, m, 64, 1e-2)
-    st, ok = F.step(p, st, jnp.asarray(1.0), m, True, block=1024, chunk=64)
+    st, ok = F.step(p, epm.epm_law(p), st, jnp.asarray(1.0), m, True, block=1024, chunk=64)
     assert bool(ok)
     before = l.reshape(n, m).sum(1)
     np.testing.assert_allclose(np.asarray(st.lsum) - before, _expected_row_change(n, row), atol=1e-6)
@@ -112,10 +112,10 @@ def test_fast_ensemble_step_advances_the_mean_streamline_strain_by_gdot_h():
     their mean advances by exactly gdot*h."""
     n, m = 6, 64
     p = jy.epm_params(1e-2, 0.3, w=W)
-    st = F.init(p, jax.random.PRNGKey(3), n, m, pad=1024)
+    st = F.init(p, epm.epm_law(p), jax.random.PRNGKey(3), n, m, pad=1024)
     st = F.rebuild(p, st, m, 64, 0.05)
     for h in (0.5, 3.0):
-        st1, ok = F.step(p, st, jnp.asarray(h), m, False, block=1024, chunk=64)
+        st1, ok = F.step(p, epm.epm_law(p), st, jnp.asarray(h), m, False, block=1024, chunk=64)
         dg = np.asarray(st1.gamma) - np.asarray(st.gamma)
         assert bool(ok) and np.std(dg) > 1e-4  # the streamlines sheared differently
         np.testing.assert_allclose(dg.mean(), 1e-2 * h, rtol=1e-12)

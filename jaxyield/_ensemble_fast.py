@@ -1,7 +1,10 @@
-"""Our EPM stepping method (``method="fast"``): the continuous-time model on an active set.
+"""The fast stepper of the streamline ensembles (``method="fast"``): the continuous-time
+model on an active set, shared by the EPM and athermal SGR (x = 0).
 
-The model is the paper's with its time step taken to zero: an element above threshold
-yields at rate 1/tau0.  Each element carries an Exp(1) clock of above-threshold time
+The model is the paper's with its time step taken to zero: an element above its threshold
+yields at rate 1/tau0.  Thresholds are uniform (EPM: l_c) or per element (SGR at x = 0:
+sqrt(2E/k), a new E at each rebirth); the :class:`~jaxyield._ensemble.YieldLaw` passed in
+says which, how elements start and what a reborn element draws.  Each element carries an Exp(1) clock of above-threshold time
 (units tau0), drawn at the start and at every rebirth; it yields when the clock runs out.
 That is the same law as Bernoulli trials of probability Dt/tau0 per step as Dt -> 0, and
 it means random numbers are drawn per yield only.
@@ -34,7 +37,7 @@ What makes it fast:
 All loops are ``lax.while_loop``, never ``lax.cond``.  Batches do not run in lockstep:
 :func:`jaxyield.epm.solve_epm` gives this solver a vmap rule that maps over the members
 (lockstep would mask every data-dependent loop with selects over whole arrays).  Compile
-with ``jaxyield.epm_jit`` (an XLA copy-insertion option, see jaxyield.epm).
+with ``jaxyield.epm_jit`` (an XLA copy-insertion option, see jaxyield._ensemble).
 """
 
 from __future__ import annotations
@@ -58,7 +61,9 @@ class FastState(eqx.Module):
     l_rel and clock, authoritative while it is in W).  Per streamline (float64): gamma
     (strain since the last fold), gref (gamma at the last rebuild), lsum (sum of l_rel).
     margin of the list; the yield queue qpos (W positions) / qty (instants in the step);
-    h_prev and the last step's stress jumps per streamline, plain and decayed."""
+    h_prev and the last step's stress jumps per streamline, plain and decayed.  thr / wthr:
+    the yield thresholds of the elements / of the W entries (float32), or one scalar for
+    all (a uniform law: then nothing per element is stored)."""
 
     l_rel: jax.Array
     clock: jax.Array
@@ -78,6 +83,22 @@ class FastState(eqx.Module):
     jump: jax.Array
     jump_w: jax.Array
     key: jax.Array
+    thr: jax.Array
+    wthr: jax.Array
+
+
+def _at(a, i):
+    """Threshold(s) at flat positions i (a uniform threshold is a scalar)."""
+    return a if a.ndim == 0 else a[i]
+
+
+def _block(a, start, size):
+    return a if a.ndim == 0 else jax.lax.dynamic_slice(a, (start,), (size,))
+
+
+def _put(a, i, v):
+    """a with entries i set to v (out-of-range i dropped); a scalar stays as it is."""
+    return a if a.ndim == 0 else a.at[i].set(v, mode="drop")
 
 
 def _above_time(x0, x1, dur, lc):
@@ -119,13 +140,14 @@ def readout(p, st, m, homogeneous):
     return total, obs.banding_variance(gd, p.gdot)
 
 
-def init(p, key, n, m, *, pad):
-    """l ~ N(0, ltilde^2), fresh Exp(1) clocks, an empty watch list (margin 0 forces a
-    rebuild before the first step)."""
+def init(p, law, key, n, m, *, pad):
+    """The law's start (l and thresholds), fresh Exp(1) clocks, an empty watch list
+    (margin 0 forces a rebuild before the first step)."""
     k_l, k_c, k_run = jax.random.split(key, 3)
     s = n * m
     c = s + pad
-    l0 = (p.ltilde * jax.random.normal(k_l, (s,), dtype=jnp.float64)).astype(jnp.float32)
+    l0, thr = law.start(k_l, n, m)
+    wthr = thr if thr.ndim == 0 else jnp.zeros((c,), jnp.float32)
     clock = jax.random.exponential(k_c, (s,), dtype=jnp.float32)
     zc = lambda: jnp.zeros((c,), jnp.float32)
     return FastState(
@@ -134,7 +156,7 @@ def init(p, key, n, m, *, pad):
         wlen=jnp.zeros((), jnp.int32), margin=jnp.zeros((n,)), gamma=jnp.zeros((n,)),
         gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
         qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
-        jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run)
+        jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run, thr=thr, wthr=wthr)
 
 
 def _compact_words(near, count_cap, block):
@@ -189,13 +211,14 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
     s = n * m
 
     def write_back(start, valid, c):
-        l_rel, clock, slot = c
+        l_rel, clock, slot, thr = c
         i = jnp.where(valid, jax.lax.dynamic_slice(st.wi, (start,), (block,)), s)
         l_rel = l_rel.at[i].set(jax.lax.dynamic_slice(st.wl, (start,), (block,)), mode="drop")
         clock = clock.at[i].set(jax.lax.dynamic_slice(st.wc, (start,), (block,)), mode="drop")
-        return l_rel, clock, slot.at[i].set(-1, mode="drop")
+        thr = _put(thr, i, _block(st.wthr, start, block))
+        return l_rel, clock, slot.at[i].set(-1, mode="drop"), thr
 
-    l_rel, clock, slot = _blocks(st.wlen, block, write_back, (st.l_rel, st.clock, st.slot))
+    l_rel, clock, slot, thr = _blocks(st.wlen, block, write_back, (st.l_rel, st.clock, st.slot, st.thr))
 
     def fold(c):
         l_rel, gamma, gref, lsum, _ = c
@@ -208,7 +231,8 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
     l_rel, gamma, gref, lsum, _ = jax.lax.while_loop(
         lambda c: c[-1], fold, (l_rel, st.gamma, st.gref, st.lsum, need))
     g32 = gamma.astype(jnp.float32)
-    dist = (p.lc.astype(jnp.float32) - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
+    thr_nm = thr if thr.ndim == 0 else thr.reshape(n, m)
+    dist = (thr_nm - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
     rho = jnp.sum((dist < m_ceil).reshape(n, m), axis=1, dtype=jnp.int32) / m_ceil
     m_floor = jnp.broadcast_to(jnp.minimum(m_floor, m_ceil), (n,))
     grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
@@ -217,24 +241,26 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
     wi, wlen = _compact_words(near, st.wi.shape[0], block)
 
     def gather(start, valid, c):
-        wl, wc, slot = c
+        wl, wc, slot, wthr = c
         i = jax.lax.dynamic_slice(wi, (start,), (block,))
         safe = jnp.minimum(i, s - 1)
         wl = jax.lax.dynamic_update_slice(wl, l_rel[safe], (start,))
         wc = jax.lax.dynamic_update_slice(wc, clock[safe], (start,))
-        return wl, wc, slot.at[jnp.where(valid, i, s)].set(start + jnp.arange(block, dtype=jnp.int32), mode="drop")
+        if thr.ndim:
+            wthr = jax.lax.dynamic_update_slice(wthr, thr[safe], (start,))
+        return wl, wc, slot.at[jnp.where(valid, i, s)].set(start + jnp.arange(block, dtype=jnp.int32), mode="drop"), wthr
 
-    wl, wc, slot = _blocks(wlen, block, gather, (st.wl, st.wc, slot))
+    wl, wc, slot, wthr = _blocks(wlen, block, gather, (st.wl, st.wc, slot, st.wthr))
     return eqx.tree_at(
-        lambda t: (t.l_rel, t.clock, t.slot, t.wi, t.wl, t.wc, t.wlen, t.margin, t.gamma, t.gref, t.lsum),
-        st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum))
+        lambda t: (t.l_rel, t.clock, t.slot, t.wi, t.wl, t.wc, t.wlen, t.margin, t.gamma, t.gref, t.lsum,
+                   t.thr, t.wthr),
+        st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum, thr, wthr))
 
 
-def step(p, st, h, m, homogeneous, *, block, chunk):
+def step(p, law, st, h, m, homogeneous, *, block, chunk):
     """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok)."""
     n = st.gamma.shape[0]
     s = n * m
-    lc = p.lc.astype(jnp.float32)
     tau0 = p.tau0.astype(jnp.float32)
     h32 = h.astype(jnp.float32)
     gd = _rates(p, st, m, homogeneous, h)
@@ -253,6 +279,7 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         # the barrier materialises the read, so that XLA updates wc in place instead of
         # copying the whole array to let fused consumers read the old version (measured)
         ck = jax.lax.optimization_barrier(jax.lax.dynamic_slice(wc, (start,), (block,)))
+        lc = _block(st.wthr, start, block)
         left = ck - _above_time(x0, x1, h32, lc) / tau0
         y = valid & (left <= 0)
         t_y = jnp.minimum(_entry_time(x0, x1, h32, lc) + ck * tau0, h32)
@@ -274,7 +301,7 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
 
     def q_body(c):
         (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
-         dsum, jump, jump_w, key, it) = c
+         dsum, jump, jump_w, key, wthr, it) = c
         key, k_c, k_t = jax.random.split(key, 3)
         done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
@@ -288,6 +315,8 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         drop = jnp.where(yes, wp, wl.shape[0])
         wl = wl.at[drop].set(after - ge32[row], mode="drop")
         wc = wc.at[drop].set(jax.random.exponential(k_c, (chunk,), jnp.float32), mode="drop")
+        if wthr.ndim:  # a fresh threshold for each reborn element
+            wthr = wthr.at[drop].set(law.reborn(jax.random.fold_in(k_c, 1), row), mode="drop")
         decay = jnp.exp(-decay_rate * (h32 - ty))
         rows = kick_rows(row, n)
         kick = kick_sizes(p.w.astype(jnp.float32), l_y).ravel()
@@ -310,13 +339,15 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         trow = tsafe // m
         # outsiders kicked to within the margin of threshold join W
         lt = l_rel[tsafe]
-        near = (lc - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
+        thr_t = _at(st.thr, tsafe)                # outsiders' thresholds: untouched in a step
+        near = (thr_t - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
         new = win & ~member & near
         rank = jnp.cumsum(new, dtype=jnp.int32) - 1
         npos = jnp.where(new, wlen + rank, wl.shape[0])
         wi = wi.at[npos].set(tgt, mode="drop")
         wl = wl.at[npos].set(lt, mode="drop")
         wc = wc.at[npos].set(st.clock[tsafe], mode="drop")  # outsiders' clocks: untouched in a step
+        wthr = _put(wthr, npos, thr_t)
         slot = slot.at[jnp.where(new, tgt, s)].set(npos, mode="drop")
         wlen = wlen + jnp.sum(new, dtype=jnp.int32)
         tslot = jnp.where(new, npos, tslot)
@@ -329,6 +360,7 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         xe = wl[tp] + ge32[trow]
         xn = xe - gd32[trow] * rest               # just after the kick
         xo = xn - kick                            # where it would have been unkicked
+        lc = _at(wthr, tp)
         ck = jax.lax.optimization_barrier(wc[tp]) + _above_time(xo, xo + gd32[trow] * rest, rest, lc) / tau0
         left = ck - _above_time(xn, xe, rest, lc) / tau0
         cy = ev & (left <= 0)
@@ -339,21 +371,21 @@ def step(p, st, h, m, homogeneous, *, block, chunk):
         qty = jax.lax.dynamic_update_slice(qty, t_new[pos], (qlen,))
         qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
         return (done, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
-                dsum, jump, jump_w, key, it + 1)
+                dsum, jump, jump_w, key, wthr, it + 1)
 
     key, sub = jax.random.split(st.key)
     zn = jnp.zeros((n,))
     c = jax.lax.while_loop(q_cond, q_body, (
         jnp.zeros((), jnp.int32), qlen, st.l_rel, st.slot, st.owner, st.wi, st.wl, wc,
-        st.wlen, qpos, qty, zn, zn, zn, sub, jnp.zeros((), jnp.int32)))
-    (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, _) = c
+        st.wlen, qpos, qty, zn, zn, zn, sub, st.wthr, jnp.zeros((), jnp.int32)))
+    (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, wthr, _) = c
     scale = p.G / m
     st = FastState(l_rel, st.clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
-                   st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key)
+                   st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr)
     return st, head >= qlen
 
 
-def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
+def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
           block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000):
     """One run of the fast method; (Sigma, B) saved at the strains ``strain`` (uniform
     from 0; repeats of the last value are padding and take no steps).
@@ -365,7 +397,7 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
     # margins: margin_steps steps of each streamline's own advection (a rebuild lasts at
     # least that long), and never below a tenth of the fastest one's
     dt_save = (strain[1] - strain[0]) / p.gdot
-    st0 = init(p, key, n, m, pad=pad)
+    st0 = init(p, law, key, n, m, pad=pad)
 
     def natural(st):
         # largest h whose implicit rates move no streamline more than dl_max:
@@ -397,7 +429,7 @@ def solve(p, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_m
         st, _ = jax.lax.while_loop(
             lambda q: q[1], lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block), False),
             (st, need))
-        st, ok_i = step(p, st, h, m, homogeneous, block=block, chunk=chunk)
+        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 
     def save(c, k):
