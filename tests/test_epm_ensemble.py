@@ -60,8 +60,8 @@ def test_yields_reset_and_coupling_conserves_total_stress():
 def test_force_balance_to_round_off():
     p = epm.epm_params(1e-3, 0.1, eta=0.05)
     s = _state_with_yields(p)
-    gd = epm._gdot_profile(p, s, False)
-    sig = epm._sigma(p, s)
+    gd = _ensemble._gdot_profile(p, s, False)
+    sig = _ensemble._sigma(p, s)
     total = sig + p.eta * gd
     assert float(jnp.max(total) - jnp.min(total)) < 1e-13
     assert abs(float(jnp.mean(gd)) - 1e-3) < 1e-15

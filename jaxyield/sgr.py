@@ -1,0 +1,334 @@
+"""Soft glassy rheology (SGR, the seed's SI section 2) on the shared streamline ensemble.
+
+Elements carry a trap depth E and a strain l; they yield at rate
+r = tau0^-1 min{1, exp(-(E - k l^2/2)/x)} (k = G = 1), and a yield resets l = 0 and draws a
+fresh E from rho(E) = exp(-E/x_g)/x_g (x_g = 1).  Streamlines, force balance and the
+(-1, +2, -1) coupling are the EPM's (:mod:`jaxyield._ensemble`).  At x = 0 the rate is
+1/tau0 where k l^2/2 > E, i.e. |l| > sqrt(2E/k): the EPM's rule with a threshold per
+element, so athermal SGR runs through the ensemble core with a per-element
+:class:`TrapLaw`.
+
+Preparation protocols (each gives the state at the start of shear; l = 0 everywhere):
+
+* ``age``: fresh (every E from rho) at t = -t_w, aged at temperature x for t_w, sheared at x;
+* ``cool``: equilibrated at x0 (> 1), cooled linearly x(t) = x0 - alpha t to 0, sheared at 0;
+* ``quench``: equilibrated at x0 (> 1), jumped to x = 0, sheared at 0.
+
+Before shear l = 0 and elements are independent, so a protocol only sets the one-element
+law of E.  Equilibrium at x0 is P_eq(E) ~ rho(E) e^{E/x0}, an exponential of rate
+1/x_g - 1/x0 (sampled exactly).  Ageing and cooling evolve the master equation
+dP/dt = -r(E) P + rho(E) Y(t), Y = int r P, on cells in E (:func:`relax_traps`): over each
+time step Y is held constant and the rest is exact (P <- P e^{-r dt} + Y rho (1 - e^{-r dt})/r,
+Y fixed by conservation of mass), which stays accurate for r dt >> 1 and on geometric time
+grids, so ageing to t_w = 1e12 costs a fixed 2048 steps.  The law is then sampled by
+inverse transform on its cells.
+
+Seed of banding (after preparation): E -> E (1 + delta sin(2 pi y)), y = (n + 1/2)/N.
+Banding measure: the std over y of gdot_n / gdot (``banding_std``).
+
+Status of this module: banded runs at x = 0 (``cool``, ``quench``, and ``age`` with
+x = 0), both methods; banded runs at x > 0 are refused with a ValueError until the thermal
+stepper lands.
+"""
+
+from __future__ import annotations
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _ensemble
+from . import _validate as V
+from ._ensemble import YieldLaw
+from ._runtime import as_f64 as _f64
+from ._runtime import check_strain, compiled, require_x64, save_grid, x64
+from .results import Curves, Run, make_curves, trim
+
+PROTOCOLS = ("age", "cool", "quench")
+ANNEALING = {"age": "tw", "cool": "alpha", "quench": "x0"}  # each protocol's annealing parameter
+PROTOCOL_PARAMS = {"age": ("x", "tw"), "cool": ("alpha", "x0"), "quench": ("x0",)}
+DSTRAIN = 0.005     # default save spacing in strain
+CAPACITY = 2049     # default save-grid length (longer windows double it)
+PAPER_DT = 0.05     # the paper's time step [tau0]
+N_CELLS = 2048      # cells of the trap-depth law
+N_TIMES = 2048      # time steps of ageing / cooling
+TAIL = 40.0         # the E grid reaches TAIL mean depths: the mass beyond is e^-40
+
+
+class SGRParams(eqx.Module):
+    """Parameters of one SGR run (array leaves; ``protocol`` static).
+
+    gdot: mean shear rate [1/tau0]; x: noise temperature during shear (``age``; 0 for the
+    athermal protocols); tw: ageing time [tau0] (``age``); alpha: cooling rate [1/tau0]
+    (``cool``); x0: equilibration temperature (``cool``, ``quench``); eta: solvent
+    viscosity [G tau0]; w: coupling strength; delta: seed amplitude of the trap depths;
+    tau0: attempt time; static: protocol, G (= k, the modulus) and xg (the glass
+    temperature, mean depth of rho)."""
+
+    gdot: jax.Array = eqx.field(converter=_f64)
+    x: jax.Array = eqx.field(converter=_f64, default=0.0)
+    tw: jax.Array = eqx.field(converter=_f64, default=0.0)
+    alpha: jax.Array = eqx.field(converter=_f64, default=1.0)
+    x0: jax.Array = eqx.field(converter=_f64, default=5.0)
+    eta: jax.Array = eqx.field(converter=_f64, default=0.05)
+    w: jax.Array = eqx.field(converter=_f64, default=0.05)
+    delta: jax.Array = eqx.field(converter=_f64, default=1e-3)
+    tau0: jax.Array = eqx.field(converter=_f64, default=1.0)
+    protocol: str = eqx.field(static=True, default="quench")
+    G: float = eqx.field(static=True, converter=float, default=1.0)
+    xg: float = eqx.field(static=True, converter=float, default=1.0)
+
+    @property
+    def annealing(self):
+        """The value of this protocol's annealing parameter (tw, alpha or x0)."""
+        return getattr(self, ANNEALING[self.protocol])
+
+
+def sgr_params(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
+               eta=0.05, w=0.05, delta=1e-3, tau0=1.0):
+    """Validated :class:`SGRParams` (ValueError naming any bad argument).  ``annealing``
+    is the protocol's own parameter (age: tw, cool: alpha, quench: x0), an alternative to
+    naming it.  Defaults: age x = 0.3; cool x0 = 5."""
+    protocol = V.choice("protocol", protocol, PROTOCOLS)
+    given = dict(x=x, tw=tw, alpha=alpha, x0=x0)
+    own = ANNEALING[protocol]
+    if annealing is not None:
+        if given[own] is not None:
+            raise ValueError(f"give {own} once (as annealing or as {own}=)")
+        given[own] = annealing
+    allowed = PROTOCOL_PARAMS[protocol]
+    wrong = [k for k, v in given.items() if v is not None and k not in allowed]
+    if wrong:
+        raise ValueError(f"{', '.join(wrong)} does not apply to protocol {protocol} "
+                         f"(its parameters: {', '.join(allowed)})")
+    if given[own] is None:
+        raise ValueError(f"protocol {protocol} needs {own}")
+    kw = {}
+    if protocol == "age":
+        kw["x"] = V.number("x", 0.3 if x is None else x, lo=0, hi=1e3)
+        kw["tw"] = V.number("tw", given["tw"], lo=0, hi=1e300)
+    else:
+        x0 = 5.0 if given["x0"] is None else given["x0"]
+        kw["x0"] = V.number("x0", x0, lo=1.0, lo_open=True, hi=1e6)
+        if protocol == "cool":
+            kw["alpha"] = V.number("alpha", given["alpha"], lo=0, lo_open=True, hi=1e6)
+    return SGRParams(gdot=V.number("gdot", gdot, lo=0, lo_open=True), eta=V.number("eta", eta, lo=0, lo_open=True),
+                     w=V.number("w", w, lo=0, hi=0.5), delta=V.number("delta", delta, lo=0, hi=0.5),
+                     tau0=V.number("tau0", tau0, lo=0, lo_open=True), protocol=protocol, **kw)
+
+
+# --------------------------------------------------------------------------- trap laws
+
+class ExponentialTraps(eqx.Module):
+    """E ~ Exp(rate): rho (rate 1/x_g) and equilibrium at x0 (rate 1/x_g - 1/x0)."""
+
+    rate: jax.Array
+
+    def sample(self, key, shape):
+        return jax.random.exponential(key, shape, dtype=jnp.float64) / self.rate
+
+    def mean(self):
+        return 1.0 / self.rate
+
+
+class TabulatedTraps(eqx.Module):
+    """A law of E given by its cell edges (n+1,) and cell masses (n,) (sum 1); sampled by
+    inverse transform, uniform within a cell."""
+
+    edges: jax.Array
+    mass: jax.Array
+
+    def sample(self, key, shape):
+        cdf = jnp.concatenate([jnp.zeros(1), jnp.cumsum(self.mass)])
+        u = jax.random.uniform(key, shape, dtype=jnp.float64) * cdf[-1]
+        return jnp.interp(u, cdf, self.edges)
+
+    def mean(self):
+        return jnp.sum(self.mass * 0.5 * (self.edges[1:] + self.edges[:-1])) / jnp.sum(self.mass)
+
+
+def trap_edges(e_max, n=N_CELLS):
+    """Cell edges 0 ... e_max, quadratic in the index: fine near E = 0, where thresholds
+    sqrt(2E) and the rates e^{-E/x} change fastest."""
+    return e_max * (jnp.arange(n + 1, dtype=jnp.float64) / n) ** 2
+
+
+def exponential_masses(edges, rate):
+    """Masses of Exp(rate) in the cells (the tail beyond the last edge dropped)."""
+    return jnp.exp(-rate * edges[:-1]) * -jnp.expm1(-rate * (edges[1:] - edges[:-1]))
+
+
+def _phi(z):
+    """(1 - e^{-z}) / z, and 1 at z = 0."""
+    zs = jnp.where(z > 1e-12, z, 1.0)
+    return jnp.where(z > 1e-12, -jnp.expm1(-zs) / zs, 1.0 - 0.5 * z)
+
+
+def relax_traps(mass, edges, dts, xs, tau0=1.0, xg=1.0):
+    """Evolve cell masses of E under hops at l = 0, dP/dt = -r P + rho Y, through steps of
+    length dts (K,) [tau0] at temperatures xs (K,): r = e^{-E/x}/tau0 at each cell's
+    midpoint; over a step Y is constant and the rest exact, Y from conservation of mass."""
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    rho = exponential_masses(edges, 1.0 / xg)
+
+    def step(P, dx):
+        dt, x = dx
+        r = jnp.exp(-mid / jnp.maximum(x, 1e-300)) / tau0
+        z = r * dt
+        lost = jnp.sum(P * -jnp.expm1(-z))          # mass that hops out in the step
+        gain = rho * dt * _phi(z)                    # rho (1 - e^{-r dt}) / r
+        sg = jnp.sum(gain)
+        Y = jnp.where(sg > 0, lost / jnp.where(sg > 0, sg, 1.0), 0.0)
+        return P * jnp.exp(-z) + Y * gain, None
+
+    P, _ = jax.lax.scan(step, mass, (dts, xs))
+    return P
+
+
+def age_times(tw, n=N_TIMES, first=1e-15):
+    """Step lengths (n,) of a geometric time grid 0 < t_1 < ... < t_n = tw, t_1 = first*tw."""
+    k = jnp.arange(n + 1, dtype=jnp.float64)
+    t = tw * jnp.where(k == 0, 0.0, first ** (1.0 - (k - 1) / (n - 1)))
+    return jnp.diff(t)
+
+
+def trap_law(p: SGRParams, n_cells=N_CELLS, n_times=N_TIMES):
+    """The one-element law of E at the start of shear after ``p.protocol``."""
+    xg = p.xg
+    if p.protocol == "quench":
+        return ExponentialTraps(1.0 / xg - 1.0 / p.x0)
+    if p.protocol == "cool":
+        rate0 = 1.0 / xg - 1.0 / p.x0
+        edges = trap_edges(TAIL / rate0, n_cells)
+        t_cool = p.x0 / p.alpha
+        dts = jnp.full((n_times,), 1.0) * (t_cool / n_times)
+        xs = p.x0 - p.alpha * (jnp.arange(n_times) + 0.5) * (t_cool / n_times)
+        return TabulatedTraps(edges, relax_traps(exponential_masses(edges, rate0), edges, dts, xs, p.tau0, xg))
+    edges = trap_edges(TAIL * xg, n_cells)
+    dts = age_times(p.tw, n_times)
+    xs = jnp.full((n_times,), 1.0) * p.x
+    return TabulatedTraps(edges, relax_traps(exponential_masses(edges, 1.0 / xg), edges, dts, xs, p.tau0, xg))
+
+
+class TrapLaw(YieldLaw):
+    """SGR at x = 0 for the ensemble core: l = 0 at the start, E from the protocol's law
+    (seeded as E (1 + delta sin 2 pi y)), threshold sqrt(2E/k) per element; a reborn
+    element draws E from rho."""
+
+    traps: eqx.Module
+    delta: jax.Array
+    k: float = eqx.field(static=True, default=1.0)
+    xg: float = eqx.field(static=True, default=1.0)
+
+    def start(self, key, n, m):
+        E = self.traps.sample(key, (n, m))
+        y = (jnp.arange(n) + 0.5) / n
+        E = E * (1.0 + self.delta * jnp.sin(2 * jnp.pi * y))[:, None]
+        return jnp.zeros((n * m,), jnp.float32), jnp.sqrt(2.0 * E / self.k).astype(jnp.float32).ravel()
+
+    def reborn(self, key, rows):
+        E = self.xg * jax.random.exponential(key, rows.shape, dtype=jnp.float32)
+        return jnp.sqrt(2.0 * E / self.k)
+
+
+def sgr_law(p: SGRParams) -> TrapLaw:
+    return TrapLaw(trap_law(p), p.delta, k=p.G, xg=p.xg)
+
+
+# --------------------------------------------------------------------------- kernels
+
+def _check_athermal(p):
+    try:
+        x = float(p.x)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return
+    if x > 0:
+        raise ValueError(f"banded SGR runs at x > 0 are not implemented yet (got x={x:g}); "
+                         "x = 0 (protocols cool, quench, or age with x=0) runs, and homogeneous=True at any x")
+
+
+def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
+              homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
+    """One banded (or homogeneous-ensemble) SGR run at x = 0; :class:`jaxyield.Curves`
+    saved at ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble
+    core's active-set stepper; options as for the EPM) or "paper" (fixed Dt = ``dt``).
+    Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
+    require_x64("solve_sgr")
+    _check_athermal(p)
+    n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
+    check_strain(strain)
+    strain = jnp.asarray(strain, jnp.float64)
+    law = sgr_law(p)
+    if method == "fast":
+        curves = _ensemble.fast_solver(n, m, homogeneous, tuple(sorted(fast.items())))(p, law, key, strain)
+    else:
+        V.choice("method", method, ("fast", "paper"))
+        if fast:
+            raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
+        _ensemble.check_paper_stability(p, dt)
+        curves, _ = _ensemble.solve_paper(p, law, key, strain, n, m, homogeneous, dt, chunk)
+    return eqx.tree_at(lambda c: c.banding, curves, jnp.sqrt(curves.banding))
+
+
+def default_strain_max(p: SGRParams):
+    """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
+    the start of shear (thresholds sqrt(2E) set where the first yield wave comes)."""
+    with x64():
+        mean = float(trap_law(p).mean())
+    return float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
+
+
+def reported(protocol):
+    """The parameters a run's summary reports (each protocol its own)."""
+    return ("gdot",) + PROTOCOL_PARAMS[protocol] + ("eta", "w", "delta")
+
+
+def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
+            homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
+            seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
+            h_max=10.0, dl_max=0.0025, max_steps=2_000_000, memory_budget=4e9):
+    """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
+    protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
+    own parameter.  Banded: method "fast" (default) or "paper" (Dt = ``dt``), x = 0 only.
+    homogeneous=True: the ensemble with gdot_n = gdot (method "fast" or "paper")."""
+    with x64():
+        p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
+                       delta=delta)
+        _check_athermal(p)
+        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
+        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+        n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
+        method = "fast" if method is None else V.choice("method", method, ("fast", "paper"))
+        strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
+        ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
+        t0 = time.perf_counter()
+        strain, t_real = save_grid(strain_max, ds, CAPACITY)
+        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+        if method == "fast":
+            opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
+                        dl_max=V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1),
+                        max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+            batch = seeds
+        else:
+            opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
+            _ensemble.check_paper_stability(p, opts["dt"])
+            state = 48 * n * m
+            batch = max(1, min(seeds, int(V.number("memory_budget", memory_budget, lo=state) // state)))
+        one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
+                                        homogeneous=homogeneous, **opts)
+        fn = jax.vmap(one, in_axes=(None, 0, None))
+        n_batches = -(-seeds // batch)
+        padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
+        exe, comp = compiled("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
+                             padded[:batch], strain, out=lambda leaves: Curves(*leaves),
+                             compiler_options=_ensemble.FAST_COMPILER_OPTIONS if method == "fast" else None)
+        runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
+                for i in range(n_batches)]
+        curves = trim(jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs), t_real)
+        wall = time.perf_counter() - t0
+        cfg = dict(protocol=p.protocol, homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+        return Run("sgr", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
+                   reported=reported(p.protocol), banding_measure="banding_std")
