@@ -60,10 +60,10 @@ def _parser():
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run one model at one state point")
     models = run.add_subparsers(dest="model", required=True, parser_class=_Parser)
-    for model in _REGISTRY.values():
+    for model in _entry_models():
         mp = models.add_parser(model.name, help=model.description)
         mp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
-        mp.add_argument(_flag(model.annealing), required=True, dest="annealing", help=model.annealing_help)
+        _annealing_args(mp, model, "")
         mp.add_argument("--homogeneous", action="store_true",
                         help="forbid banding (methods: " + ", ".join(model.homogeneous_methods) + ")")
         defaults = ", ".join(f"{k} {v}" for k, v in model.streamlines.items())
@@ -73,11 +73,7 @@ def _parser():
         mp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
         mp.add_argument("--method", default=None,
                         help="banded: " + ", ".join(model.methods) + f" (default {model.methods[0]})")
-        for opt in model.options:
-            if opt.kind == "flag":
-                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
-            else:
-                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+        _option_args(mp, model)
         mp.add_argument("--json", action="store_true", help="print one JSON object")
         mp.add_argument("--out", default=None, help="write curves to FILE (.npz, or .csv)")
         mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
@@ -91,22 +87,17 @@ def _sweep_parsers(sub):
 
     pd = sub.add_parser("phase-diagram", help="S_max, B_max, overshoot over a (gdot x annealing) plane")
     models = pd.add_subparsers(dest="model", required=True, parser_class=_Parser)
-    for model in _REGISTRY.values():
+    for model in _entry_models():
         mp = models.add_parser(model.name, help=model.description)
         mp.add_argument("--gdot", required=True, help="shear rates: a:b:n (log-spaced) or v1,v2,...")
-        mp.add_argument(_flag(model.annealing), required=True, dest="annealing",
-                        help=f"{model.annealing} values: a:b:n (log-spaced) or v1,v2,...; {model.annealing_help}")
+        _annealing_args(mp, model, "values: a:b:n (log-spaced) or v1,v2,...; ")
         mp.add_argument("--seeds", default="1", help="realisations per point (>= 1)")
         mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
         mp.add_argument("--out", required=True, help="results folder (resumable store)")
         mp.add_argument("--method", default=None, help="banded: " + ", ".join(model.methods))
         mp.add_argument("--streamlines", default=None, help="y-resolution (default: the method's)")
         mp.add_argument("--strain-max", default=None, help="one strain window for all points (default: per point)")
-        for opt in model.options:
-            if opt.kind == "flag":
-                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
-            else:
-                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+        _option_args(mp, model)
         where = mp.add_mutually_exclusive_group()
         where.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:port)")
         where.add_argument("--workers", default=None, help="run on a local Dask cluster of K processes")
@@ -123,6 +114,68 @@ def _sweep_parsers(sub):
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
+
+
+def _entry_models():
+    """The models the CLI names (a model's variants are reached through its option)."""
+    from .models import get_model, model_names
+
+    return [get_model(n) for n in model_names()]
+
+
+def _variants(model):
+    return [model.variant(v) for v in model.variants] if model.variant_option else [model]
+
+
+def _annealing_args(mp, model, what):
+    """--<annealing> (required), or for a model with variants --<variant option> and every
+    variant's annealing flag (checked after parsing, :func:`_resolve`)."""
+    if not model.variant_option:
+        mp.add_argument(_flag(model.annealing), required=True, dest="annealing",
+                        help=f"{model.annealing} {what}{model.annealing_help}")
+        return
+    mp.add_argument(_flag(model.variant_option), required=True,
+                    help=f"{model.variant_option}: {', '.join(model.variants)}")
+    for v in _variants(model):
+        if not any(a.dest == v.annealing for a in mp._actions):
+            mp.add_argument(_flag(v.annealing), default=None, dest=v.annealing,
+                            help=f"{v.annealing} {what}{v.annealing_help} ({model.variant_option} {v.name.split('-', 1)[1]})")
+
+
+def _option_args(mp, model):
+    seen = {a.dest for a in mp._actions}
+    for v in _variants(model):
+        for opt in v.options:
+            if opt.name in seen:
+                continue
+            seen.add(opt.name)
+            if opt.kind == "flag":
+                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
+            else:
+                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+
+
+def _resolve(a):
+    """The model a parsed command line addresses, with a.annealing set; for a model with
+    variants, flags that belong to another variant are refused (one line)."""
+    from .models import get_model
+
+    model = get_model(a.model)
+    if not model.variant_option:
+        return model
+    value = getattr(a, model.variant_option)
+    v = model.variant(value)
+    mine = {v.annealing} | {o.name for o in v.options}
+    for other in _variants(model):
+        for name in [other.annealing] + [o.name for o in other.options]:
+            given = getattr(a, name, None)
+            if name not in mine and given not in (None, False):
+                raise ValueError(f"{_flag(name)} does not apply to {model.variant_option} {value} "
+                                 f"(its parameter: {_flag(v.annealing)})")
+    a.annealing = getattr(a, v.annealing)
+    if a.annealing is None:
+        raise ValueError(f"{model.variant_option} {value} needs {_flag(v.annealing)}")
+    return v
 
 
 def _set_devices(a):
@@ -152,11 +205,10 @@ def _as_number(name, v):
 
 def _phase_diagram(a):
     from ._runtime import enable_compilation_cache
-    from .models import get_model
     from .results import Status, dumps
     from .sweep import parse_values, phase_diagram
 
-    model = get_model(a.model)
+    model = _resolve(a)
     n_dev = _set_devices(a)
     gdot = parse_values("gdot", a.gdot)
     values = parse_values(model.annealing, a.annealing)
@@ -324,10 +376,9 @@ def _report(a, res, summary, label):
 
 
 def _run(a):
-    from .models import get_model
     from ._runtime import enable_compilation_cache
 
-    model = get_model(a.model)
+    model = _resolve(a)
     kw = _kwargs(a, model)
     if not a.no_cache:
         enable_compilation_cache(a.cache_dir)

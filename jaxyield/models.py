@@ -74,6 +74,22 @@ class Model:
     overshoot_levels: tuple = ()
     check: Callable = lambda params, method, streamlines, options: None
     annealing_axis: tuple = ("annealing", False)
+    # settings(params) -> {name: float}: the physical parameters a sweep records and passes
+    # back to params() (default: every field but gdot and the annealing one)
+    variant_option: str = ""
+    variants: tuple = ()
+    settings: Callable = None
+
+    def variant(self, value):
+        """The registered model this one stands for at ``variant_option`` = value (SGR:
+        protocol age -> "sgr-age"); a model without variants is itself."""
+        if not self.variant_option:
+            return self
+        if value is None:
+            raise ValueError(f"model {self.name} needs {self.variant_option} (one of {', '.join(self.variants)})")
+        if value not in self.variants:
+            raise ValueError(f"{self.variant_option} must be one of {', '.join(self.variants)} (got {value!r})")
+        return get_model(f"{self.name}-{value}")
 
     def strain(self, params, strain_max=None, dstrain=None):
         """The default save grid for ``params`` (numpy): uniform from 0 past strain_max."""
@@ -93,28 +109,41 @@ def register(model: Model):
     return model
 
 
-def get_model(name) -> Model:
-    """The registered model called ``name`` (ValueError naming the known ones otherwise)."""
+def get_model(name, options=None) -> Model:
+    """The registered model called ``name`` (ValueError naming the known ones otherwise).
+    A model with variants (SGR's protocols) is resolved by popping its variant option
+    from the dict ``options``, when one is given: ``get_model("sgr", {"protocol": "age"})``
+    is the model "sgr-age"."""
     if isinstance(name, Model):
-        return name
-    try:
-        return _REGISTRY[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"model must be one of {', '.join(sorted(_REGISTRY))} (got {name!r})") from None
+        m = name
+    else:
+        try:
+            m = _REGISTRY[name]
+        except (KeyError, TypeError):
+            raise ValueError(f"model must be one of {', '.join(model_names())} (got {name!r})") from None
+    if options is not None and m.variant_option:
+        m = m.variant(options.pop(m.variant_option, None))
+    return m
 
 
 def model_names():
-    return tuple(sorted(_REGISTRY))
+    """The names a user addresses (variants are reached through their parent)."""
+    return tuple(sorted(n for n, m in _REGISTRY.items() if not _is_variant(n)))
+
+
+def _is_variant(name):
+    return any(name == f"{p.name}-{v}" for p in _REGISTRY.values() for v in p.variants)
 
 
 def run(model, gdot, annealing, **kw):
     """Run any registered model at one (gdot, annealing value): ``run("fluidity", 1e-3,
-    1e9, seeds=4)``.  Keyword options are the model's ``run`` options."""
-    return get_model(model).run(gdot, annealing, **kw)
+    1e9, seeds=4)``, ``run("sgr", 1e-3, 1.5, protocol="quench")``.  Keyword options are
+    the model's ``run`` options."""
+    return get_model(model, kw).run(gdot, annealing, **kw)
 
 
 def _register_builtin():
-    from . import epm, fluidity
+    from . import epm, fluidity, sgr
 
     register(Model(
         name="fluidity", description="thermal fluidity model (paper Eqs. 1-2)",
@@ -165,3 +194,62 @@ def _register_builtin():
             Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
             Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
         )))
+
+    _register_sgr(sgr)
+
+
+def _sgr_settings(names, annealing, p):
+    return {n: float(getattr(p, n)) for n in names + ("tau0",) if n != annealing}
+
+
+def _register_sgr(sgr):
+    """SGR: one parent ("sgr", reached with protocol=...) and a model per protocol, each
+    with its own annealing parameter (age: tw, cool: alpha, quench: x0)."""
+    import functools
+
+    common = (
+        Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
+        Option("w", "coupling strength (0 .. 0.5), default 0.05"),
+        Option("delta", "seed amplitude of the trap depths (0 .. 0.5), default 1e-3"),
+        Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
+        Option("dstrain", "save spacing in strain (default 0.005)"),
+        Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
+        Option("h_max", "fast method's longest step [tau0] (default 10)"),
+        Option("dl_max", "fast method's most strain of a streamline per step (default 0.0025)"),
+        Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
+        Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
+    )
+    own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),),
+               cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
+               quench=())
+    helps = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",
+                 x0="equilibration temperature before the quench (> 1)")
+    units = dict(tw="tau0", alpha="1/tau0", x0="x_g")
+    axes = dict(tw=(r"sample age $t_w$ [$\tau_0$]", False), alpha=(r"cooling rate $\alpha$", False),
+                x0=(r"quench temperature $x_0$", False))
+    for protocol in sgr.PROTOCOLS:
+        ann = sgr.ANNEALING[protocol]
+        register(Model(
+            name=f"sgr-{protocol}", description=f"soft glassy rheology, protocol {protocol}",
+            annealing=ann, annealing_help=helps[ann],
+            params=functools.partial(sgr.sgr_params, protocol=protocol), solve=sgr.solve_sgr,
+            solve_homogeneous=sgr.homogeneous_curves, run=functools.partial(sgr.run_sgr, protocol=protocol),
+            methods=("fast", "paper"), homogeneous_methods=("renewal", "fast", "paper"),
+            banding=obs.banding_std, banding_name="banding_std",
+            default_strain_max=sgr.default_strain_max, dstrain=sgr.DSTRAIN,
+            streamlines=dict(fast=20, paper=20), tail=0.3,
+            physical=tuple(o.name for o in own[protocol]) + ("eta", "w", "delta"),
+            annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
+            member_bytes=sgr.member_bytes, cost=lambda p, strain_max: strain_max,
+            compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
+            overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 21)), check=sgr.check_sweep,
+            annealing_axis=axes[ann], options=own[protocol] + common,
+            settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
+    register(Model(
+        name="sgr", description="soft glassy rheology (SI section 2): --protocol age|cool|quench",
+        annealing="protocol parameter", annealing_help="tw (age), alpha (cool) or x0 (quench)",
+        params=sgr.sgr_params, solve=sgr.solve_sgr, solve_homogeneous=sgr.homogeneous_curves,
+        run=sgr.run_sgr, methods=("fast", "paper"), homogeneous_methods=("renewal", "fast", "paper"),
+        banding=obs.banding_std, banding_name="banding_std", default_strain_max=sgr.default_strain_max,
+        dstrain=sgr.DSTRAIN, streamlines=dict(fast=20, paper=20), tail=0.3, physical=("eta", "w", "delta"),
+        variant_option="protocol", variants=sgr.PROTOCOLS))

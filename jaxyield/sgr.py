@@ -42,10 +42,10 @@ import numpy as np
 
 from . import _ensemble
 from . import _validate as V
-from ._ensemble import YieldLaw
+from ._ensemble import FAST_COMPILER_OPTIONS, YieldLaw
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid, x64
-from .results import Curves, Run, make_curves, trim
+from .results import Curves, Run, Status, make_curves, trim
 
 PROTOCOLS = ("age", "cool", "quench")
 ANNEALING = {"age": "tw", "cool": "alpha", "quench": "x0"}  # each protocol's annealing parameter
@@ -133,6 +133,12 @@ class ExponentialTraps(eqx.Module):
     def mean(self):
         return 1.0 / self.rate
 
+    def cells(self, n=N_CELLS):
+        """(edges, masses) of the law on n cells up to TAIL mean depths."""
+        edges = trap_edges(TAIL / self.rate, n)
+        mass = exponential_masses(edges, self.rate)
+        return edges, mass / jnp.sum(mass)
+
 
 class TabulatedTraps(eqx.Module):
     """A law of E given by its cell edges (n+1,) and cell masses (n,) (sum 1); sampled by
@@ -148,6 +154,9 @@ class TabulatedTraps(eqx.Module):
 
     def mean(self):
         return jnp.sum(self.mass * 0.5 * (self.edges[1:] + self.edges[:-1])) / jnp.sum(self.mass)
+
+    def cells(self, n=None):
+        return self.edges, self.mass / jnp.sum(self.mass)
 
 
 def trap_edges(e_max, n=N_CELLS):
@@ -273,6 +282,74 @@ def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, eleme
     return eqx.tree_at(lambda c: c.banding, curves, jnp.sqrt(curves.banding))
 
 
+def _survival(edges, mass, v, gdot, x, tau0, k):
+    """sum_i mass_i exp(-H(E_i, v)) for strains since birth v (uniform from 0, spacing
+    v[1]): H the integrated hazard in strain, tau0^-1 min{1, exp(-(E - k v^2/2)/x)} / gdot.
+    At x = 0 exact, H = (v - sqrt(2E/k))+ / (gdot tau0); at x > 0 by trapezoids in v,
+    carried cell by cell (memory ~ cells, not cells x strains)."""
+    E = 0.5 * (edges[1:] + edges[:-1])
+    g = gdot * tau0
+    hv = v[1] - v[0]
+
+    s_th = jnp.sqrt(2.0 * E / k)
+
+    def hazard(vj):
+        xs = jnp.where(x > 0, x, 1.0)
+        return jnp.exp(jnp.minimum(-(E - 0.5 * k * vj * vj) / xs, 0.0)) / g
+
+    def step(H, vj):
+        H = H + 0.5 * hv * (hazard(vj - hv) + hazard(vj))
+        Ht = jnp.where(x > 0, H, jnp.maximum(vj - s_th, 0.0) / g)
+        return H, jnp.sum(mass * jnp.exp(-Ht))
+
+    _, surv = jax.lax.scan(step, jnp.zeros_like(E), v[1:])
+    return jnp.concatenate([jnp.sum(mass)[None], surv])
+
+
+def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
+    """The deterministic homogeneous SGR curve (no coupling, as the EPM's master
+    equation), on the save grid ``strain`` (uniform from 0, padding allowed):
+    :class:`jaxyield.Curves` with B = 0.  Under steady shear an element's survival
+    depends on its E and its strain since birth, so the stress obeys a renewal equation
+    in strain: births B_k in each interval (reborn at its midpoint, E from rho) and the
+    initial elements (E from the protocol's law, l = 0) yield as their survival
+    functions fall; Sigma = G [S0(u) u + sum_j B_j (u - u_j) S_rho(u - u_j)] + eta gdot.
+    Differentiable in gdot, x and the protocol parameter."""
+    require_x64("homogeneous_curves")
+    strain = jnp.asarray(strain, jnp.float64)
+    L = strain.shape[0]
+    du = strain[1] - strain[0]
+    k = p.G
+    e0, m0 = trap_law(p, n_cells=n_cells).cells(n_cells)
+    er = trap_edges(TAIL * p.xg, n_cells)
+    mr = exponential_masses(er, 1.0 / p.xg)
+    mr = mr / jnp.sum(mr)
+    u = du * jnp.arange(L, dtype=jnp.float64)
+    half = 0.5 * du * jnp.arange(2 * L + 1, dtype=jnp.float64)   # strains at half steps
+    S0 = _survival(e0, m0, u, p.gdot, p.x, p.tau0, k)
+    Sh = _survival(er, mr, half, p.gdot, p.x, p.tau0, k)[1::2]     # S_rho((m + 1/2) du), m = 0 .. L-1
+    q = jnp.concatenate([1.0 - Sh[:1], Sh[:-1] - Sh[1:]])            # yields of a cohort m intervals on
+    wgt = (jnp.arange(L) + 0.5) * du * Sh                            # its strain (u - u_j) S_rho(u - u_j)
+    D0 = jnp.concatenate([jnp.zeros(1), S0[:-1] - S0[1:]])
+    idx = jnp.arange(L)
+
+    def step(B, kk):
+        lag = kk - idx
+        past = (idx >= 1) & (lag >= 1)
+        conv = jnp.sum(jnp.where(past, B * q[jnp.clip(lag, 0, L - 1)], 0.0))
+        Bk = (D0[kk] + conv) / (1.0 - q[0])
+        B = B.at[kk].set(Bk)
+        born = (idx >= 1) & (lag >= 0)
+        sig = S0[kk] * u[kk] + jnp.sum(jnp.where(born, B * wgt[jnp.clip(lag, 0, L - 1)], 0.0))
+        return B, sig
+
+    _, sig = jax.lax.scan(step, jnp.zeros(L), jnp.arange(1, L))
+    sigma = k * jnp.concatenate([jnp.zeros(1), sig]) + p.eta * p.gdot
+    stress = jnp.interp(strain, u, sigma)
+    status = jnp.where(jnp.all(jnp.isfinite(stress)), Status.OK, Status.NONFINITE).astype(jnp.int32)
+    return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(L - 1), status)
+
+
 def default_strain_max(p: SGRParams):
     """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
     the start of shear (thresholds sqrt(2E) set where the first yield wave comes)."""
@@ -286,6 +363,27 @@ def reported(protocol):
     return ("gdot",) + PROTOCOL_PARAMS[protocol] + ("eta", "w", "delta")
 
 
+def member_bytes(method, streamlines, options, capacity):
+    """Memory of a sweep member [bytes] and the part paid once per device: the ensemble
+    core's, plus 4 bytes an element of per-element thresholds."""
+    return _ensemble.member_bytes(method, streamlines, options, capacity, per_element_bytes=4)
+
+
+def check_sweep(p, method, streamlines, options):
+    """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
+    _check_athermal(p)
+    _ensemble.check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
+    if method == "paper":
+        _ensemble.check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
+    else:
+        bad = sorted(set(options) & {"dt", "chunk"})
+        if bad:
+            raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
+
+
+HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
+
+
 def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
             homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
             seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
@@ -293,19 +391,30 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
     own parameter.  Banded: method "fast" (default) or "paper" (Dt = ``dt``), x = 0 only.
-    homogeneous=True: the ensemble with gdot_n = gdot (method "fast" or "paper")."""
+    homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
+    :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper")."""
     with x64():
         p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
                        delta=delta)
-        _check_athermal(p)
         seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
-        method = "fast" if method is None else V.choice("method", method, ("fast", "paper"))
+        allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
+        method = allowed[0] if method is None else V.choice("method", method, allowed)
+        if method != "renewal":
+            _check_athermal(p)
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()
         strain, t_real = save_grid(strain_max, ds, CAPACITY)
+        cfg = dict(protocol=p.protocol, homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+        if method == "renewal":
+            exe, comp = compiled("sgr-renewal", (), homogeneous_curves, p, strain, out=lambda leaves: Curves(*leaves))
+            c = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], exe(p, strain))
+            curves = trim(Curves(c.strain[0], c.stress, c.banding, c.n_steps, c.status), t_real)
+            cfg.update(streamlines=1, elements=0)
+            return Run("sgr", p, curves, config=cfg, wall_s=time.perf_counter() - t0, compile_s=comp, tail=0.3,
+                       reported=reported(p.protocol), banding_measure="banding_std")
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         if method == "fast":
             opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
@@ -324,11 +433,10 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
         exe, comp = compiled("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
                              padded[:batch], strain, out=lambda leaves: Curves(*leaves),
-                             compiler_options=_ensemble.FAST_COMPILER_OPTIONS if method == "fast" else None)
+                             compiler_options=FAST_COMPILER_OPTIONS if method == "fast" else None)
         runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
                 for i in range(n_batches)]
         curves = trim(jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs), t_real)
         wall = time.perf_counter() - t0
-        cfg = dict(protocol=p.protocol, homogeneous=homogeneous, method=method, streamlines=n, elements=m)
         return Run("sgr", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
                    reported=reported(p.protocol), banding_measure="banding_std")

@@ -135,7 +135,8 @@ class Plan:
         # every point's parameters, validated now (one line for a bad value)
         self.params = [[model.params(g, a, **physical) for a in annealing_values] for g in gdot]
         p0 = self.params[0][0]
-        self.physical = {f: float(getattr(p0, f)) for f in _fields(p0) if f not in ("gdot", model.annealing)}
+        self.physical = (model.settings(p0) if model.settings is not None else
+                         {f: float(getattr(p0, f)) for f in _fields(p0) if f not in ("gdot", model.annealing)})
         model.check(p0, method, streamlines, options)
         if strain_max is None:
             self.strain_max = np.array([[round(model.default_strain_max(p), 9) for p in row] for row in self.params])
