@@ -20,11 +20,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python scripts/demo.py --out out
 
+# two worker processes, one test file each at a time (files share compiled kernels)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3

@@ -53,7 +53,14 @@ class YieldLaw(eqx.Module):
     ``start(key, n, m) -> (l0, thr)``: l0 (n*m,) float32 initial strains (flat, index
     n*M + j); thr: a float32 scalar (one threshold for all) or (n*m,) per element.
     ``reborn(key, rows) -> thr`` (only for per-element laws): thresholds (k,) float32 of
-    elements reborn on streamlines ``rows`` (k,)."""
+    elements reborn on streamlines ``rows`` (k,).
+
+    A thermal law (``thermal = True``, SGR at x > 0) stores trap depths in place of the
+    thresholds and gives every element a hazard, ``hazard(l, thr, dt)``: the integrated
+    yield hazard of a step dt at strain l (-log(1 - r dt) for the paper's per-step yield
+    probability r dt); the paper's stepper then runs float64 Exp(1) clocks on it."""
+
+    thermal = False
 
     def start(self, key, n, m):
         raise NotImplementedError
@@ -102,7 +109,10 @@ def paper_init(p, law, key, n, m, dt) -> EnsembleState:
     l0, thr = law.start(k_init, n, m)
     l0 = l0.reshape(n, m)
     thr = thr if thr.ndim == 0 else thr.reshape(n, m)
-    clock = geometric(k_clock, (n, m), dt / p.tau0)
+    if law.thermal:
+        clock = jax.random.exponential(k_clock, (n, m), dtype=jnp.float64)
+    else:
+        clock = geometric(k_clock, (n, m), dt / p.tau0)
     return EnsembleState(l0, clock, jnp.zeros((n,)), jnp.sum(l0, axis=1, dtype=jnp.float64), k_run, thr)
 
 
@@ -203,11 +213,17 @@ def paper_step(p, s: EnsembleState, dt, homogeneous=False, chunk=512, max_chunks
     gd = _gdot_profile(p, s, homogeneous)
     gamma = s.gamma + gd * dt
     l_abs = s.l_rel + gamma[:, None].astype(jnp.float32)
-    above = jnp.abs(l_abs) > s.thr
-    clock = s.clock - above.astype(jnp.int32)
+    if law is not None and law.thermal:
+        clock = s.clock - law.hazard(l_abs, s.thr, dt)
+        yields = clock <= 0
+        new_clock = lambda k, shape: jax.random.exponential(k, shape, dtype=jnp.float64)
+    else:
+        above = jnp.abs(l_abs) > s.thr
+        clock = s.clock - above.astype(jnp.int32)
+        yields = above & (clock <= 0)
+        new_clock = lambda k, shape: geometric(k, shape, dt / p.tau0)
     s = EnsembleState(s.l_rel, clock, gamma, s.lsum, s.key, s.thr)
-    new_clock = lambda k, shape: geometric(k, shape, dt / p.tau0)
-    return _yield_chunks(p, law, s, above & (clock <= 0), new_clock, chunk, max_chunks)
+    return _yield_chunks(p, law, s, yields, new_clock, chunk, max_chunks)
 
 
 def check_paper_stability(p, dt):

@@ -26,9 +26,11 @@ inverse transform on its cells.
 Seed of banding (after preparation): E -> E (1 + delta sin(2 pi y)), y = (n + 1/2)/N.
 Banding measure: the std over y of gdot_n / gdot (``banding_std``).
 
-Status of this module: banded runs at x = 0 (``cool``, ``quench``, and ``age`` with
-x = 0), both methods; banded runs at x > 0 are refused with a ValueError until the thermal
-stepper lands.
+Methods.  The athermal protocols (``cool``, ``quench``) run banded with both methods of the
+ensemble core: per-element thresholds sqrt(2E/k) (:class:`TrapLaw`).  ``age`` (thermal,
+any x >= 0) runs with the paper's scheme, every element yielding with probability r Dt a
+step (:class:`ThermalTrapLaw`); our fast stepper does not run it yet (refused with a
+ValueError naming method='paper').
 """
 
 from __future__ import annotations
@@ -243,30 +245,64 @@ class TrapLaw(YieldLaw):
         return jnp.sqrt(2.0 * E / self.k)
 
 
-def sgr_law(p: SGRParams) -> TrapLaw:
+class ThermalTrapLaw(YieldLaw):
+    """SGR at temperature x >= 0 for the paper's stepper: l = 0 at the start, trap depths E
+    from the protocol's law (seeded as E (1 + delta sin 2 pi y)) stored per element, every
+    element yielding with probability r dt a step, r = min{1, exp(-(E - k l^2/2)/x)}/tau0
+    (at x = 0: 1/tau0 where k l^2/2 > E); a reborn element draws E from rho."""
+
+    traps: eqx.Module
+    delta: jax.Array
+    x: jax.Array
+    tau0: jax.Array
+    k: float = eqx.field(static=True, default=1.0)
+    xg: float = eqx.field(static=True, default=1.0)
+    thermal = True
+
+    def start(self, key, n, m):
+        E = self.traps.sample(key, (n, m))
+        y = (jnp.arange(n) + 0.5) / n
+        E = E * (1.0 + self.delta * jnp.sin(2 * jnp.pi * y))[:, None]
+        return jnp.zeros((n * m,), jnp.float32), E.astype(jnp.float32).ravel()
+
+    def reborn(self, key, rows):
+        return self.xg * jax.random.exponential(key, rows.shape, dtype=jnp.float32)
+
+    def hazard(self, l, E, dt):
+        x = self.x.astype(jnp.float32)
+        excess = 0.5 * self.k * l * l - E                     # k l^2/2 - E
+        xs = jnp.where(x > 0, x, 1.0)
+        r = jnp.where(x > 0, jnp.exp(jnp.minimum(excess / xs, 0.0)), (excess > 0).astype(jnp.float32))
+        pr = jnp.minimum(r * (dt / self.tau0).astype(jnp.float32), 1.0 - 1e-7)
+        return (-jnp.log1p(-pr)).astype(jnp.float64)  # float32 is enough per step; the clock is float64
+
+
+def sgr_law(p: SGRParams):
+    """The ensemble core's law for ``p``: ageing (thermal; any x >= 0) or the athermal
+    protocols (per-element thresholds sqrt(2E/k))."""
+    if p.protocol == "age":
+        return ThermalTrapLaw(trap_law(p), p.delta, p.x, p.tau0, k=p.G, xg=p.xg)
     return TrapLaw(trap_law(p), p.delta, k=p.G, xg=p.xg)
 
 
 # --------------------------------------------------------------------------- kernels
 
-def _check_athermal(p):
-    try:
-        x = float(p.x)
-    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-        return
-    if x > 0:
-        raise ValueError(f"banded SGR runs at x > 0 are not implemented yet (got x={x:g}); "
-                         "x = 0 (protocols cool, quench, or age with x=0) runs, and homogeneous=True at any x")
+def _check_method(p, method):
+    """The fast (active-set) stepper is athermal: protocol age (a thermal law) runs with the
+    paper's scheme until the thermal active set lands."""
+    if method == "fast" and p.protocol == "age":
+        raise ValueError("method='fast' does not run protocol age (thermal, x >= 0) yet; use method='paper'")
 
 
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
               homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
-    """One banded (or homogeneous-ensemble) SGR run at x = 0; :class:`jaxyield.Curves`
-    saved at ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble
-    core's active-set stepper; options as for the EPM) or "paper" (fixed Dt = ``dt``).
+    """One banded (or homogeneous-ensemble) SGR run; :class:`jaxyield.Curves` saved at
+    ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble core's
+    active-set stepper; options as for the EPM; athermal protocols only) or "paper"
+    (fixed Dt = ``dt``; every protocol, any x).
     Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
     require_x64("solve_sgr")
-    _check_athermal(p)
+    _check_method(p, method)
     n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
     check_strain(strain)
     strain = jnp.asarray(strain, jnp.float64)
@@ -371,7 +407,7 @@ def member_bytes(method, streamlines, options, capacity):
 
 def check_sweep(p, method, streamlines, options):
     """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
-    _check_athermal(p)
+    _check_method(p, method)
     _ensemble.check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
     if method == "paper":
         _ensemble.check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
@@ -390,7 +426,8 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             h_max=10.0, dl_max=0.0025, max_steps=2_000_000, memory_budget=4e9):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
-    own parameter.  Banded: method "fast" (default) or "paper" (Dt = ``dt``), x = 0 only.
+    own parameter.  Banded: method "fast" (default for cool and quench) or "paper"
+    (Dt = ``dt``; the default, and for now the only method, for age).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper")."""
     with x64():
@@ -400,9 +437,9 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
         allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
-        method = allowed[0] if method is None else V.choice("method", method, allowed)
-        if method != "renewal":
-            _check_athermal(p)
+        default = allowed[0] if homogeneous or p.protocol != "age" else "paper"
+        method = default if method is None else V.choice("method", method, allowed)
+        _check_method(p, method)
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()
@@ -424,7 +461,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         else:
             opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
             _ensemble.check_paper_stability(p, opts["dt"])
-            state = 48 * n * m
+            state = 56 * n * m
             batch = max(1, min(seeds, int(V.number("memory_budget", memory_budget, lo=state) // state)))
         one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
                                         homogeneous=homogeneous, **opts)

@@ -166,7 +166,7 @@ def _fields(module):
 def make_plan(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, strain_max=None,
               dstrain=None, curves=False, **kw):
     """Validate a sweep's arguments (ValueError naming the bad one) into a :class:`Plan`."""
-    m = get_model(model)
+    m = get_model(model, kw)
     if m.annealing not in kw:
         raise ValueError(f"phase_diagram({m.name!r}, ...) needs the annealing values {m.annealing}=[...]")
     values = _values(m.annealing, kw.pop(m.annealing))

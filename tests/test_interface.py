@@ -36,11 +36,14 @@ def ep_kernel(method):
 
 def test_registry_entries_are_complete_and_run_by_name():
     assert set(jy.model_names()) >= {"fluidity", "epm"}
-    for name in jy.model_names():
-        m = jy.get_model(name)
+    value = dict(ltilde=0.1, tw=1e4, alpha=0.1, x0=2.0)
+    models = [jy.get_model(n) for n in jy.model_names()]
+    models = [v for m in models for v in ([m.variant(x) for x in m.variants] if m.variant_option else [m])]
+    assert {m.name for m in models} >= {"fluidity", "epm", "sgr-age", "sgr-cool", "sgr-quench"}
+    for m in models:
         assert m.methods and m.homogeneous_methods and m.annealing and callable(m.banding)
-        p = m.params(1e-2, 0.1 if m.annealing == "ltilde" else 1e4)
-        assert float(getattr(p, m.annealing)) in (0.1, 1e4)
+        p = m.params(1e-2, value[m.annealing])
+        assert float(getattr(p, m.annealing)) == value[m.annealing]
         assert m.default_strain_max(p) > 0 and m.streamlines[m.methods[0]] >= 1
         grid = m.strain(p)
         assert grid[0] == 0 and np.allclose(np.diff(grid), m.dstrain)

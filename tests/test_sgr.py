@@ -1,0 +1,232 @@
+"""SGR through the shared ensemble core: the EPM as a special case (bitwise), the
+deterministic homogeneous curve against the ensemble and against closed forms, known SGR
+facts, the registry and the CLI.  Sizes are small; the EPM kernel sizes are the suite's
+usual ones (N = 4, M = 500) so compiled code is shared where it can be."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield import _ensemble, epm, sgr
+from jaxyield._runtime import save_grid, x64
+from jaxyield.cli import main
+from jaxyield.results import Curves
+
+N, M = 4, 500
+
+
+class _FixedTraps(_ensemble.YieldLaw):
+    """SGR's per-element law with every E = E0 and l ~ N(0, ltilde^2): the EPM (l_c = sqrt(2 E0))."""
+
+    ltilde: jax.Array
+    lc: jax.Array
+
+    def start(self, key, n, m):
+        l0 = (self.ltilde * jax.random.normal(key, (n * m,), dtype=jnp.float64)).astype(jnp.float32)
+        return l0, jnp.full((n * m,), self.lc, jnp.float32)
+
+    def reborn(self, key, rows):
+        return jnp.full(rows.shape, self.lc, jnp.float32)
+
+
+@pytest.mark.parametrize("method", ["fast", "paper"])
+def test_per_element_thresholds_all_equal_are_the_epm(method):
+    """The per-element-threshold path of the core (what SGR uses) with every threshold
+    sqrt(2E), E = 1, reborn at the same depth, is the EPM's uniform path to the bit."""
+    with x64():
+        p = epm.epm_params(1e-2, 0.1)
+        strain = jnp.asarray(save_grid(2.0, 0.01, 2)[0])
+        key = jax.random.PRNGKey(3)
+        law = _FixedTraps(p.ltilde, p.lc)
+        if method == "fast":
+            run = lambda lw: _ensemble.fast_solver(N, M, False, ())(p, lw, key, strain)
+            ours, ref = (jax.tree_util.tree_map(np.asarray, _ensemble.epm_jit(run)(lw)) for lw in (law, epm.epm_law(p)))
+        else:
+            run = lambda lw: _ensemble.solve_paper(p, lw, key, strain, N, M, False, 0.05, 512)[0]
+            ours, ref = (jax.tree_util.tree_map(np.asarray, jax.jit(run)(lw)) for lw in (law, epm.epm_law(p)))
+        assert np.all(ref.status == 0)
+        np.testing.assert_array_equal(ours.stress, ref.stress)
+        np.testing.assert_array_equal(ours.banding, ref.banding)
+        assert ref.stress.max() > 1.1  # past the peak: yields, rebirths and kicks exercised
+
+
+def test_reborn_thresholds_follow_rho():
+    """A reborn element's threshold is sqrt(2E), E ~ rho = Exp(1): KS test at 1e-3."""
+    law = sgr.TrapLaw(sgr.ExponentialTraps(jnp.asarray(0.5)), jnp.asarray(0.0))
+    with x64():
+        thr = np.sort(np.asarray(law.reborn(jax.random.PRNGKey(0), jnp.zeros(20000, jnp.int32)), float))
+    E = thr**2 / 2
+    cdf = 1 - np.exp(-E)
+    n = E.size
+    d = max(np.max(np.arange(1, n + 1) / n - cdf), np.max(cdf - np.arange(n) / n))
+    assert d < 1.95 / np.sqrt(n)
+
+
+@pytest.fixture(scope="module")
+def hom_fn():
+    return jax.jit(sgr.homogeneous_curves, static_argnums=2)
+
+
+def test_deterministic_curve_matches_homogeneous_ensemble(hom_fn):
+    """The renewal curve against the homogeneous ensemble (w = 0: no kicks, the same
+    convention as the EPM's master equation), within 4 standard errors of the seed mean
+    plus the renewal's cell discretisation (measured: 2e-4 from 2048 to 8192 cells)."""
+    with x64():
+        p = sgr.sgr_params(1e-2, 1.5, protocol="quench", w=0.0)
+        strain = jnp.asarray(save_grid(4.0, 0.005, 2)[0])
+        det = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
+    r = jy.run("sgr", 1e-2, 1.5, protocol="quench", homogeneous=True, method="fast", streamlines=N,
+               elements=5000, seeds=6, w=0.0, strain_max=4.0)
+    assert r.ok.all()
+    mean, se = r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(r.n_seeds)
+    d = np.interp(r.strain, np.asarray(strain), det) - mean
+    at = r.strain > 0.3  # before, every element has l = strain exactly: nothing to sample
+    assert np.all(np.abs(d[at]) < 4 * se[at] + 5e-4), np.max(np.abs(d[at]) / (se[at] + 1e-4))
+    assert det.max() > 1.25 and abs(det.max() - mean.max()) < 0.01
+
+
+def test_athermal_steady_stress_matches_closed_form(hom_fn):
+    """At x = 0 a reborn element lives for strain sqrt(2E) + Exp(gdot tau0) (E ~ Exp(1)),
+    so the steady sigma = <T^2>/(2<T>) in strain: a quadrature independent of the renewal."""
+    g = 1e-2
+    s = np.linspace(0, 12, 400001)
+    w = s * np.exp(-s**2 / 2) * (s[1] - s[0])
+    ET, ET2 = (w * s).sum() + g, (w * (s**2 + 2 * s * g + 2 * g * g)).sum()
+    with x64():
+        p = sgr.sgr_params(g, 3.0, protocol="quench")
+        strain = jnp.asarray(save_grid(12.0, 0.005, 2)[0])
+        end = float(hom_fn(p, strain, sgr.N_CELLS).stress[-1])
+    assert abs(end - (ET2 / (2 * ET) + 0.05 * g)) < 2e-5
+
+
+def test_known_sgr_facts_yield_stress_and_newtonian_flow(hom_fn):
+    """x < 1: a yield stress (the steady stress barely falls from gdot = 1e-2 to 1e-3);
+    x = 3 > 2: Newtonian at small gdot, sigma = gdot <tau^2>/<tau> = 2 gdot (rho-averages
+    of tau = e^{E/x}: 1/(1 - 2/x) and 1/(1 - 1/x)), plus the solvent eta gdot."""
+    with x64():
+        strain = jnp.asarray(save_grid(10.0, 0.005, 2)[0])
+        end = lambda g, x: float(hom_fn(sgr.sgr_params(g, 1e6, protocol="age", x=x), strain, sgr.N_CELLS).stress[-1])
+        glass = [end(g, 0.3) - 0.05 * g for g in (1e-2, 1e-3)]
+        assert glass[1] > 0.8 * glass[0] > 0.3
+        g = 1e-4
+        strain = jnp.asarray(save_grid(0.01, 0.00001, 2)[0])
+        newt = float(hom_fn(sgr.sgr_params(g, 0.0, protocol="age", x=3.0), strain, sgr.N_CELLS).stress[-1])
+    assert abs(newt - 0.05 * g - 2 * g) < 0.02 * 2 * g
+
+
+def test_homogeneous_curve_is_differentiable(hom_fn):
+    """d(peak)/d(x0) by autodiff against a central difference (the fits will use it)."""
+    with x64():
+        strain = jnp.asarray(save_grid(6.0, 0.005, 2)[0])
+
+        def peak(x0):
+            p = sgr.SGRParams(gdot=1e-2, x0=x0, protocol="quench")
+            return jnp.max(sgr.homogeneous_curves(p, strain).stress)
+
+        g = float(jax.grad(peak)(2.0))
+        fd = (float(peak(2.0 + 1e-4)) - float(peak(2.0 - 1e-4))) / 2e-4
+    assert g < 0 and abs(g - fd) < 2e-3 * abs(fd)
+
+
+def test_registry_and_phase_diagram_need_no_branch_per_model():
+    m = jy.get_model("sgr", {"protocol": "cool"})
+    assert m.name == "sgr-cool" and m.annealing == "alpha"
+    assert "sgr" in jy.model_names() and "sgr-cool" not in jy.model_names()
+    ds = jy.phase_diagram("sgr", [1e-2], alpha=[1e-2, 1.0], protocol="cool", seeds=1, streamlines=N,
+                          elements=M, strain_max=4.0, progress=False)
+    assert ds.S_max.dims == ("gdot", "alpha", "seed") and int(ds.n_failed.sum()) == 0
+    # better annealed (slower cooling): the larger homogeneous overshoot
+    assert float(ds.overshoot_hom[0, 0]) > float(ds.overshoot_hom[0, 1]) > 0
+
+
+def test_vmap_equals_loop_and_same_key_same_result():
+    with x64():
+        strain = jnp.asarray(save_grid(2.5, 0.01, 2)[0])
+        ps = [sgr.sgr_params(1e-2, x0, protocol="quench") for x0 in (1.5, 3.0)]
+        keys = jax.random.split(jax.random.PRNGKey(1), 2)
+        one = lambda p, k: sgr.solve_sgr(p, k, strain, streamlines=N, elements=M)
+        batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
+        many = _ensemble.epm_jit(jax.vmap(one))(batch, keys)
+        for i, p in enumerate(ps):
+            single = _ensemble.epm_jit(one)(p, keys[i])
+            np.testing.assert_array_equal(np.asarray(single.stress), np.asarray(many.stress[i]))
+        again = _ensemble.epm_jit(one)(ps[0], keys[0])
+        np.testing.assert_array_equal(np.asarray(again.stress), np.asarray(many.stress[0]))
+
+
+@pytest.mark.parametrize("args, text", [
+    (["--protocol", "quench", "--x0", "1.5", "--alpha", "0.1"], "--alpha does not apply to protocol quench"),
+    (["--protocol", "cool", "--alpha", "0"], "alpha must be in"),
+    (["--protocol", "quench", "--x0", "1"], "x0 must be in"),
+    (["--protocol", "age", "--tw", "-1"], "tw must be in"),
+    (["--protocol", "age", "--tw", "10", "--x", "-0.1"], "x must be in"),
+    (["--protocol", "melt", "--x0", "2"], "protocol must be one of"),
+    (["--protocol", "age"], "protocol age needs --tw"),
+    (["--protocol", "age", "--tw", "10", "--method", "fast"], "does not run protocol age"),
+])
+def test_cli_bad_input_one_line_exit_2(args, text, capsys):
+    assert main(["run", "sgr", "--gdot", "1e-2", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and text in err[0]
+
+
+def test_cli_json_keys(capsys):
+    assert main(["run", "sgr", "--protocol", "cool", "--gdot", "1e-2", "--alpha", "0.1", "--homogeneous", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["protocol"] == "cool" and d["alpha"] == 0.1 and d["x0"] == 5.0 and d["method"] == "renewal"
+    assert "tw" not in d and d["overshoot"] > 0 and d["n_failed"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("protocol, value", [("quench", 1.5), ("cool", 1e-2)])
+def test_fast_against_paper_in_distribution(protocol, value):
+    """Ours against the paper's scheme (Dt = 0.05) at one point per athermal protocol:
+    the seed means of the peak stress, its strain and S_max agree within 4 combined
+    standard errors (the paper's B saturates in a brittle drop, see DESIGN: not compared)."""
+    kw = dict(protocol=protocol, streamlines=8, elements=4000, seeds=8, strain_max=4.0)
+    fast = jy.run("sgr", 1e-2, value, method="fast", **kw)
+    paper = jy.run("sgr", 1e-2, value, method="paper", **kw)
+    assert fast.ok.all() and paper.ok.all()
+    of, op = fast.observables(), paper.observables()
+    for name in ("peak_stress", "strain_at_peak", "S_max"):
+        a, b = of[name], op[name]
+        se = np.sqrt(a.var(ddof=1) / a.size + b.var(ddof=1) / b.size)
+        assert abs(a.mean() - b.mean()) < 4 * se + 1e-3 * abs(b.mean()), (name, a.mean(), b.mean(), se)
+
+
+def _thermal_against_renewal(x, dt, elements, seeds, slack, gdot=1e-2):
+    """The paper scheme's homogeneous thermal ensemble (w = 0) against the renewal curve.
+    slack: the paper scheme's O(Dt) bias (a yield probability r Dt a step is a rate
+    -log(1 - r Dt)/Dt, 2.6% fast at Dt = 0.05 where r = 1) plus the renewal's cells."""
+    r = jy.run("sgr", gdot, 1e3, protocol="age", x=x, homogeneous=True, method="paper", dt=dt, streamlines=4,
+               elements=elements, seeds=seeds, w=0.0, strain_max=2.5)
+    assert r.ok.all()
+    with x64():
+        p = sgr.sgr_params(gdot, 1e3, protocol="age", x=x)
+        det = np.asarray(jax.jit(sgr.homogeneous_curves)(p, jnp.asarray(r.strain)).stress)
+    mean, se = r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds)
+    at = r.strain > 0.3
+    d = np.abs(det - mean)[at]
+    assert np.all(d < 4 * se[at] + slack), np.max(d - 4 * se[at])
+    return det
+
+
+def test_thermal_paper_scheme_against_renewal_and_x_to_zero():
+    """Ageing at x = 0.3 sheared at x = 0.3: ensemble against the deterministic curve; and
+    x = 1e-3 against x = 0 in the deterministic curve (the athermal limit is continuous)."""
+    det = _thermal_against_renewal(0.3, 0.05, 2000, 4, 6e-3, gdot=3e-2)
+    assert det.max() > 1.15  # an overshoot: aged
+    with x64():
+        strain = jnp.asarray(save_grid(4.0, 0.005, 2)[0])
+        hom = jax.jit(sgr.homogeneous_curves)
+        curve = lambda x: np.asarray(hom(sgr.sgr_params(1e-2, 1e3, protocol="age", x=x), strain).stress)
+        assert np.max(np.abs(curve(1e-3) - curve(0.0))) < 1e-3
+
+
+@pytest.mark.slow
+def test_thermal_paper_scheme_converges_to_renewal_as_dt_falls():
+    _thermal_against_renewal(0.3, 0.0125, 5000, 6, 1.5e-3)
