@@ -45,6 +45,8 @@ from .fluidity import (  # noqa: E402
 from .models import Model, get_model, model_names, register, run  # noqa: E402
 from .models import _register_builtin as _reg  # noqa: E402
 from .results import Curves, Run, Status  # noqa: E402
+from . import sgr  # noqa: E402
+from .sgr import SGRParams, run_sgr, sgr_params, solve_sgr  # noqa: E402
 from .sweep import crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
 
 _reg()
@@ -57,4 +59,5 @@ __all__ = [
     "FluidityParams", "FluidityResult", "default_strain_max", "fluidity_params",
     "homogeneous_curves", "homogeneous_exact", "homogeneous_tau_exact", "observables",
     "run_fluidity", "solve_banded", "use_host_devices", "solve_homogeneous", "steady_stress_exact", "strain_grid",
+    "SGRParams", "run_sgr", "sgr", "sgr_params", "solve_sgr",
 ]

@@ -267,18 +267,11 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
                 check_paper_stability(p, opts["dt"])
             one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
                                             homogeneous=homogeneous, **opts)
-            fn = jax.vmap(one, in_axes=(None, 0, None))
             state = (36 if core == "fast" else 40) * n * m
             budget = V.number("memory_budget", memory_budget, lo=state)
             batch = seeds if core == "fast" else batch_size(seeds, state, budget)
-            n_batches = -(-seeds // batch)
-            padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
-            exe, comp = compiled("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
-                                 padded[:batch], strain, out=lambda leaves: Curves(*leaves),
-                                 compiler_options=FAST_COMPILER_OPTIONS if core == "fast" else None)
-            runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
-                    for i in range(n_batches)]
-            curves = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs)
+            curves, comp = _ensemble.run_seeds("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())),
+                                               one, p, keys, strain, batch, core == "fast")
             curves = trim(curves, t_real)
             cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
         wall = time.perf_counter() - t0

@@ -102,6 +102,15 @@ class Model:
 
 _REGISTRY: dict = {}
 
+# the settings of the streamline-ensemble steppers (EPM and SGR)
+_ENSEMBLE_STEPPER_OPTIONS = (
+    Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
+    Option("h_max", "fast method's longest step [tau0] (default 10)"),
+    Option("dl_max", "fast method's most strain of a streamline per step (default 0.0025)"),
+    Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
+    Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
+)
+
 
 def register(model: Model):
     """Add (or replace) a model in the registry; returns it."""
@@ -188,12 +197,7 @@ def _register_builtin():
             Option("w", "coupling strength (0 .. 0.5), default 0.05"),
             Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
             Option("dstrain", "save spacing in strain (default 0.005; master equation: its own grid)"),
-            Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
-            Option("h_max", "fast method's longest step [tau0] (default 10)"),
-            Option("dl_max", "fast method's most strain of a streamline per step (default 0.0025)"),
-            Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
-            Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
-        )))
+        ) + _ENSEMBLE_STEPPER_OPTIONS))
 
     _register_sgr(sgr)
 
@@ -213,12 +217,7 @@ def _register_sgr(sgr):
         Option("delta", "seed amplitude of the trap depths (0 .. 0.5), default 1e-3"),
         Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
         Option("dstrain", "save spacing in strain (default 0.005)"),
-        Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
-        Option("h_max", "fast method's longest step [tau0] (default 10)"),
-        Option("dl_max", "fast method's most strain of a streamline per step (default 0.0025)"),
-        Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
-        Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
-    )
+    ) + _ENSEMBLE_STEPPER_OPTIONS
     own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),),
                cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
                quench=())

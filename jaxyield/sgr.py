@@ -465,15 +465,9 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             batch = max(1, min(seeds, int(V.number("memory_budget", memory_budget, lo=state) // state)))
         one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
                                         homogeneous=homogeneous, **opts)
-        fn = jax.vmap(one, in_axes=(None, 0, None))
-        n_batches = -(-seeds // batch)
-        padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
-        exe, comp = compiled("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())), fn, p,
-                             padded[:batch], strain, out=lambda leaves: Curves(*leaves),
-                             compiler_options=FAST_COMPILER_OPTIONS if method == "fast" else None)
-        runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
-                for i in range(n_batches)]
-        curves = trim(jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs), t_real)
+        curves, comp = _ensemble.run_seeds("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())),
+                                           one, p, keys, strain, batch, method == "fast")
+        curves = trim(curves, t_real)
         wall = time.perf_counter() - t0
         return Run("sgr", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
                    reported=reported(p.protocol), banding_measure="banding_std")

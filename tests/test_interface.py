@@ -132,7 +132,10 @@ def test_nonfinite_state_sets_status_in_every_method():
         bad_fl = jy.FluidityParams(gdot=1e-2, tw=1e6, delta=jnp.inf)
         c = fl_kernel("paper")(bad_fl, key, FL_GRID)
         assert int(c.status) == jy.Status.NONFINITE
-        c = fl_kernel("fast")(bad_fl, key, FL_GRID)
+        # the adaptive solver rejects every step of a non-finite state until its step cap
+        # (a small cap here: the default 200000 takes ~20 s to exhaust)
+        fast = jax.jit(lambda q, k, s: jy.solve_banded(q, k, s, streamlines=6, max_steps=2000))
+        c = fast(bad_fl, key, FL_GRID)
         assert int(c.status) in (jy.Status.NONFINITE, jy.Status.SOLVER_FAILED, jy.Status.MAX_STEPS)
         bad_ep = jy.EPMParams(gdot=1e-2, ltilde=jnp.nan)
         for method in ("fast", "paper"):
