@@ -230,3 +230,28 @@ def test_thermal_paper_scheme_against_renewal_and_x_to_zero():
 @pytest.mark.slow
 def test_thermal_paper_scheme_converges_to_renewal_as_dt_falls():
     _thermal_against_renewal(0.3, 0.0125, 5000, 6, 1.5e-3)
+
+
+def test_hard_cases_laws_and_curves(hom_fn):
+    """x0 = 1.01 (a broad equilibrium law, mean depth 101), t_w = 1e12, alpha = 1e-4: the
+    laws stay normalised and converged in their time steps, and the deterministic curve
+    peaks inside the default window; eta = 0.01 is refused by the paper scheme at its
+    default Dt = 0.05 (one line naming the limit) and runs with ours."""
+    with x64():
+        for p in (sgr.sgr_params(1e-3, 1e12, protocol="age", x=0.3), sgr.sgr_params(1e-3, 1e-4, protocol="cool")):
+            law, fine = sgr.trap_law(p), sgr.trap_law(p, n_times=2 * sgr.N_TIMES)
+            assert abs(float(jnp.sum(law.mass)) - 1) < 1e-10 and bool(jnp.all(law.mass >= 0))
+            assert abs(float(law.mean()) / float(fine.mean()) - 1) < 1e-3
+        # ageing's asymptote <E> = x ln t_w + x (euler_gamma + pi cot(pi x)) holds at 1e12
+        age = float(sgr.trap_law(sgr.sgr_params(1e-3, 1e12, protocol="age", x=0.3)).mean())
+        assert abs(age - 0.3 * (np.log(1e12) + np.euler_gamma + np.pi / np.tan(0.3 * np.pi))) < 5e-3
+        p = sgr.sgr_params(1e-2, 1.01, protocol="quench")
+        window = sgr.default_strain_max(p)
+        strain = jnp.asarray(save_grid(window, 0.01, 2)[0])
+        stress = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
+    assert np.all(np.isfinite(stress)) and 25 < window < 40
+    assert 0.2 * window < strain[np.argmax(stress)] < 0.8 * window  # peak and drop inside
+    with pytest.raises(ValueError, match=r"dt must be < 2 eta/G = 0\.02"):
+        jy.run("sgr", 1e-2, 1.5, protocol="quench", eta=0.01, method="paper", streamlines=N, elements=M)
+    r = jy.run("sgr", 1e-2, 1.5, protocol="quench", eta=0.01, streamlines=N, elements=M, strain_max=3.0)
+    assert r.ok.all() and np.all(np.isfinite(r.stress))
