@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm bench-phase figures figures-epm clean
+.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr figures figures-epm figures-sgr clean
 
 venv: $(STAMP)
 
@@ -48,6 +48,17 @@ figures: $(STAMP)
 figures-epm: $(STAMP)
 	$(BIN)/python scripts/fig4_epm.py --out out --quiet
 	$(BIN)/python scripts/fig5_epm.py --out out --quiet
+
+# SGR: SI Figs. 2 and 3 (athermal, our fast stepper) and SI Fig. 1 (ageing, the paper's
+# scheme at M = 8000: ours does not run x > 0 yet)
+figures-sgr: $(STAMP)
+	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
+	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet
+	$(BIN)/python scripts/fig_sgr.py --protocol age --elements 8000 --out out --quiet
+
+# SGR speed against error: the paper's scheme against ours, one case per protocol
+bench-sgr: $(STAMP)
+	$(BIN)/python scripts/bench_sgr.py --out out
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
