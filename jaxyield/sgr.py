@@ -390,8 +390,11 @@ def default_strain_max(p: SGRParams):
     """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
     the start of shear (thresholds sqrt(2E) set where the first yield wave comes)."""
     with x64():
-        mean = float(trap_law(p).mean())
+        mean = float(_law_mean(p))
     return float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
+
+
+_law_mean = jax.jit(lambda p: trap_law(p).mean())  # compiled once per protocol
 
 
 def reported(protocol):

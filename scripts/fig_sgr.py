@@ -71,7 +71,7 @@ def draw(path, protocol, panels, ab, cd, caption):
     values = ab[ann].values if ab is not None else []
     for ax, tag in zip(axes, panels):
         if tag == "a":
-            curves(ax, [(ab, GDOT_AB, a) for a in values], [f"{label}$={a:g}$" for a in values], "viridis")
+            curves(ax, [(ab, GDOT_AB, a) for a in values], [f"{label}$={a:.3g}$" for a in values], "viridis")
             plotting.style_stress_axes(ax, rf"(a) $\bar{{\dot\gamma}}=\sqrt{{2}}\times 10^{{-3}}$")
             ax.legend(fontsize=6, ncol=2)
         elif tag == "b":
