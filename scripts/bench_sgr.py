@@ -8,9 +8,9 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   paper scheme (Dt = 0.05, the reference), a second paper ensemble on independent seeds
   (the noise floor), and ours at three accuracy settings (dl_max, h_max) = (1e-2, 10)
   coarse, (2.5e-3, 10) default, (5e-4, 1) fine;
-* age, t_w = 1e4 at x = 0.3 (thermal; window 3.0, the peak is at ~1.8): the paper scheme
-  only.  Our fast stepper is athermal and refuses protocol age: row "ours: not yet
-  (thermal fast stepper pending)".
+* age, t_w = 1e4 at x = 0.3 (thermal; the peak is at ~1.8): the paper scheme only.  Our
+  fast stepper is athermal and refuses protocol age: row "ours: not yet (thermal fast
+  stepper pending)".
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -26,23 +26,26 @@ paper scheme in units of the paper's seed std (ddof 1):
     dSig   = RMS over the saved strains (γ > 0) of |Δ mean Σ(γ)| / s(γ), s(γ) the paper's
              seed std of Σ smoothed (RMS over ±0.05 in strain) and floored at G gdot Dt
              (the stress the paper's scheme loads in one step, its resolution; in the
-             elastic loading all seeds agree and the pointwise std is ~0); the max over
-             strain of the same ratio, and where, in the JSON and the last column.
+             elastic loading all seeds agree and the pointwise std is ~0); column
+             "dSig max (at γ)": the max over strain of the same ratio, and where.
 
 Sampling noise alone gives dS, dB, ... ~ sqrt(2/K) (0.5 at K = 8): the row "paper,
 independent seeds" measures that floor.  Caution with B: in a brittle drop the paper's B
 readout at Dt = 0.05 saturates (the most one step's yields can give, ~218 in the design
-notes), so its B_max is a bound, not a reference; the peak and drop strains are the robust
-comparisons.
+notes), so there its B_max is a bound, not a reference (the findings say whether the
+paper's B_max came near it); the peak and drop strains are the robust comparisons.
 
 At M = --big-elements (default 80000) the paper's cost is estimated: one seed over
 SHORT_STEPS steps from the initial state (after a warm call), scaled to the window's step
-count (few yields there: a lower bound; the same estimate at M = --elements, against the
-measured full run, is given as a calibration), and ours is measured for one seed at the
-default setting (no errors: no reference at that size).
+count (few yields there: a lower bound), and that lower bound times the ratio measured /
+estimated of the paper's full run at M = --elements ("yield-corrected", assuming the
+yields' share of the cost carries over); ours is measured for one seed at the default
+setting; the paper's full run is measured too for one seed (unless --no-big-paper, or its
+estimate exceeds --big-budget), which checks the estimate (no errors there: one seed each).
 
     python scripts/bench_sgr.py [--quick] [--seeds K] [--elements M] [--out DIR] [--repeats R]
-                                [--big-elements M] [--strain-max S] [--no-floor]
+                                [--big-elements M] [--big-budget S] [--strain-max S]
+                                [--no-floor] [--no-age] [--no-big-paper]
 """
 
 from __future__ import annotations
@@ -72,7 +75,7 @@ CASES = [  # (protocol, annealing value, label, extra run options, window)
     ("quench", 1.5, "quench x0=1.5", {}, 4.0),
     ("cool", 1e-2, "cool alpha=1e-2 (x0=5)", {}, 4.0),
 ]
-AGE = ("age", 1e4, "age tw=1e4 x=0.3", {"x": 0.3}, 3.0)
+AGE = ("age", 1e4, "age tw=1e4 x=0.3", {"x": 0.3}, 4.0)
 FAST = [("coarse", 1e-2, 10.0), ("default", 2.5e-3, 10.0), ("fine", 5e-4, 1.0)]
 SEED_PAPER, SEED_FLOOR, SEED_OURS = 0, 1, 2   # jy.run's seed: keys split from PRNGKey(seed)
 SHORT_STEPS = 200
@@ -98,7 +101,7 @@ def run(case, method, m, k, seed, window, **opts):
 def paper_steps(window):
     """The paper scheme's step count for a window (its step is dstrain/gdot over the
     nearest whole number of Dt, as in _ensemble.solve_paper)."""
-    per_save = max(1, int(round(DSTRAIN / (GDOT * DT))))
+    per_save = max(1, round(DSTRAIN / (GDOT * DT)))
     return per_save * int(np.ceil(window / DSTRAIN - 1e-9))
 
 
@@ -140,7 +143,7 @@ def errors(st, ref):
     out = {name: ratio(abs(st[key] - ref[key]), ref[key + "_std"]) for name, key in ERR_KEYS}
     strain = ref["strain"]
     n = min(st["curve"].size, ref["curve"].size)
-    s = np.maximum(smoothed_std(ref["curve_std"], int(round(SMOOTH / DSTRAIN))), G * GDOT * DT)[1:n]
+    s = np.maximum(smoothed_std(ref["curve_std"], round(SMOOTH / DSTRAIN)), G * GDOT * DT)[1:n]
     e = np.abs(st["curve"][:n] - ref["curve"][:n])[1:] / s
     i = int(np.argmax(e))
     out.update(dSig=float(np.sqrt(np.mean(e**2))), dSig_max=float(e[i]), dSig_max_at=float(strain[1 + i]))
@@ -181,8 +184,8 @@ def paper_estimate(case, m, k, short_steps, repeats):
     return t.median / (k * steps), [w / k for w in t.walls]
 
 
-def athermal_block(case, m, k, repeats, floor, big, short_steps, big_budget):
-    protocol, value, label, _, window = case
+def athermal_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure_paper):
+    label, window = case[2], case[4]
     tag = f"{label} M={m}"
     ps = paper_steps(window)
     rows = []
@@ -204,7 +207,8 @@ def athermal_block(case, m, k, repeats, floor, big, short_steps, big_budget):
     default_wall = None
     for name, dl, hm in FAST:
         log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}), {k} seeds")
-        rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm), repeats)
+        fn = lambda dl=dl, hm=hm: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm)
+        rf, w, ws = timed_batch(fn, repeats)
         st = stats(rf)
         rows.append(row(case, m, window, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
                         compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k)))
@@ -212,7 +216,8 @@ def athermal_block(case, m, k, repeats, floor, big, short_steps, big_budget):
         if name == "default":
             default_wall = w / k
     if big:
-        rows += big_block(case, big, repeats, short_steps, default_wall * big / m, big_budget, calib)
+        rows += big_block(case, big, repeats, short_steps, default_wall * big / m, big_budget, (calib, m),
+                          measure_paper)
     return rows
 
 
@@ -227,9 +232,12 @@ def calibrate(case, m, k, short_steps, repeats, paper_wall, paper_row, tag):
     return paper_wall / est
 
 
-def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib):
-    """The paper's cost at M = mb estimated from a short window; ours measured (1 seed)."""
-    protocol, value, label, _, window = case
+def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, measure_paper=False):
+    """The paper's cost at M = mb estimated from a short window (a lower bound, and that
+    times calib = (measured/estimated at the error rows' size, that size)); with
+    measure_paper, the paper's full run (1 seed) too where its estimate is within
+    big_budget; ours measured (1 seed) unless predicted above big_budget."""
+    protocol, label, window = case[0], case[2], case[4]
     tag = f"{label} M={mb}"
     ps = paper_steps(window)
     log(f"{tag}: paper scheme over {short_steps} steps, 1 seed (estimate)")
@@ -238,15 +246,27 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib):
     rows = [row(case, mb, window, "paper (estimated, lower bound)", f"Dt {DT:g}", est, steps=float(ps),
                 timing=f"estimated: {1e3 * per_step:.3g} ms/step x {ps} steps", ms_per_step=1e3 * per_step,
                 short_walls=walls)]
-    est_hi = est * calib if calib is not None and calib > 1 else None
+    factor, m_cal = calib
+    est_hi = est * factor if factor > 1 else None
     if est_hi is not None:
         rows.append(row(case, mb, window, "paper (estimated, yield-corrected)", f"Dt {DT:g}", est_hi,
-                        steps=float(ps), timing=f"lower bound x {calib:.3g} (measured/estimated at M={case_m(rows)})",
-                        calibration=calib))
+                        steps=float(ps), timing=f"lower bound x {factor:.3g} (measured/estimated at M={m_cal})",
+                        calibration=factor))
     log(f"{tag}: paper estimated {est:.3g} s/run ({1e3 * per_step:.3g} ms/step)"
         + ("" if est_hi is None else f", yield-corrected {est_hi:.3g} s/run"))
     if protocol == "age":
         return rows
+    paper_wall = None
+    if measure_paper:
+        if (est_hi or est) > big_budget:
+            log(f"{tag}: paper full run skipped (estimated {est_hi or est:.0f} s > {big_budget:.0f} s)")
+        else:
+            log(f"{tag}: paper scheme, full window, 1 seed")
+            r = run(case, "paper", mb, 1, SEED_PAPER, window)  # the estimate's kernel: compiled already
+            paper_wall = warm(r)
+            rows.append(row(case, mb, window, "paper (measured, 1 seed)", f"Dt {DT:g}", paper_wall, stats(r),
+                            compile_s=r.compile_s, lower_bound_over_measured=est / paper_wall))
+            log(f"{tag}: paper: {paper_wall:.3g} s/run; estimate (lower bound) / measured = {est / paper_wall:.3g}")
     name, dl, hm = FAST[1]
     if predicted is not None and predicted > big_budget:
         log(f"{tag}: ours skipped (predicted {predicted:.0f} s > {big_budget:.0f} s)")
@@ -256,14 +276,14 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib):
     log(f"{tag}: ours, {name}, 1 seed")
     rf, w, ws = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, dl_max=dl, h_max=hm), 1)
     rows.append(row(case, mb, window, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w, stats(rf),
-                    timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(est, w),
-                    ratio_hi=ratio(est_hi, w)))
+                    timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
+                    ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
     return rows
 
 
 def age_block(case, m, k, big, short_steps, repeats):
-    protocol, value, label, _, window = case
+    label, window = case[2], case[4]
     ps = paper_steps(window)
     log(f"{label} M={m}: paper scheme (thermal), {k} seeds, {ps} steps a run")
     r = run(case, "paper", m, k, SEED_PAPER, window)
@@ -273,12 +293,24 @@ def age_block(case, m, k, big, short_steps, repeats):
             row(case, m, window, "ours: not yet (thermal fast stepper pending)", "–", None,
                 timing="not run (method='fast' refuses protocol age)")]
     if big:
-        rows += big_block(case, big, repeats, short_steps, None, None)
+        calib = calibrate(case, m, k, short_steps, repeats, warm(r) / k, rows[0], f"{label} M={m}")
+        rows += big_block(case, big, repeats, short_steps, None, None, (calib, m))
     return rows
 
 
 def pm(r, key, spec=".3g"):
-    return f"{fmt(r[key], spec)} ± {fmt(r.get(key + '_std'), '.2g')}" if key in r else "–"
+    if key not in r:
+        return "–"
+    if r.get("K", 2) < 2:
+        return fmt(r[key], spec)
+    return f"{fmt(r[key], spec)} ± {fmt(r.get(key + '_std'), '.2g')}"
+
+
+def ratio_cell(r):
+    if "ratio_est_lo" not in r:
+        return fmt(r.get("ratio"))
+    est = fmt(r["ratio_est_lo"]) + ("" if r.get("ratio_est_hi") is None else f" – {fmt(r['ratio_est_hi'])}")
+    return f"{fmt(r.get('ratio'))} (est. {est})"
 
 
 def e(key):
@@ -291,7 +323,7 @@ COLUMNS = [
     ("steps", lambda r: f"{r['steps']:.0f}" if "steps" in r else "–"),
     ("wall s/run", lambda r: fmt(r["wall"])), ("timing", lambda r: r["timing"]),
     ("equiv. element-updates/s", lambda r: fmt(r["upd"], ".2e")),
-    ("paper/ours wall", lambda r: fmt(r.get("ratio"))),
+    ("paper/ours wall", ratio_cell),
     ("S_max", lambda r: pm(r, "S")), ("log10 B_max", lambda r: pm(r, "logB")),
     ("γ_peak", lambda r: pm(r, "gpk")), ("γ_drop", lambda r: pm(r, "gdrop")),
     ("dS", e("dS")), ("dB", e("dB")), ("dΣpk", e("dPk")), ("dγpk", e("dGpk")), ("dγdrop", e("dGdrop")),
@@ -317,8 +349,10 @@ def findings(rows):
         cases.setdefault((r["case"], r["M"]), []).append(r)
     for (case, m), rs in cases.items():
         fl = next((r for r in rs if r["method"] == "paper, independent seeds"), None)
-        if fl is None:
+        ref = next((r for r in rs if r["method"] == "paper"), None)
+        if fl is None or ref is None:
             continue
+        keymap = dict(ERR_KEYS)
         for r in rs:
             if not r["method"].startswith("ours") or "dS" not in r:
                 continue
@@ -326,22 +360,39 @@ def findings(rows):
             for name, _ in ERR_KEYS + [("dSig", None)]:
                 v, f = r.get(name), fl.get(name)
                 if v is not None and np.isfinite(v) and v > max(2.0, 2.0 * (f or 0.0)):
-                    bad.append(f"{name} {v:.2g} (floor {fmt(f, '.2g')})")
+                    msg = f"{name} {v:.2g} (floor {fmt(f, '.2g')}"
+                    if name in keymap:  # against the std pooled over both paper ensembles (2K seeds)
+                        key = keymap[name]
+                        both = np.concatenate([np.asarray(ref[key + "_seeds"]), np.asarray(fl[key + "_seeds"])])
+                        pooled = both.std(ddof=1)
+                        msg += (f"; Δ = {r[key] - ref[key]:+.3g}, paper std {ref[key + '_std']:.2g} (reference) / "
+                                f"{fl[key + '_std']:.2g} (independent): against the pooled {pooled:.2g}, "
+                                f"{abs(r[key] - ref[key]) / pooled:.2g}")
+                    bad.append(msg + ")")
             if bad:
                 out.append(f"{case} M={m} {r['method']}: beyond 2x the noise floor (and > 2): " + ", ".join(bad) + ".")
     return out
 
 
+def _load():
+    try:
+        return "/".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        return "–"
+
+
 def write(out_dir, cmd, rows, total, cfg, final):
     k = cfg["seeds"]
     cal = [f"{r['case']}: {r['estimate_over_measured']:.2f}" for r in rows if "estimate_over_measured" in r]
+    cal_big = [f"{r['case']}: {r['lower_bound_over_measured']:.2f}" for r in rows if "lower_bound_over_measured" in r]
     notes = [
         "# SGR benchmark: paper scheme (Dt = 0.05) against ours (method=\"fast\")"
         + ("" if final else " (PARTIAL: run still going or interrupted)"), "",
         f"`{cmd.strip()}` — gdot = {GDOT:g}, N = {N}, M = {cfg['elements']}, K = {k} seeds per method and row "
         f"(paper seed {SEED_PAPER}, independent {SEED_FLOOR}, ours {SEED_OURS}), strain saved every {DSTRAIN}; "
         f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, jax {jax.__version__}, "
-        f"{time.strftime('%Y-%m-%d %H:%M')}; total wall {total / 60:.1f} min.", "",
+        f"{time.strftime('%Y-%m-%d %H:%M')}; total wall {total / 60:.1f} min; load average at start "
+        f"{cfg['load_start']} and now {_load()} (1/5/15 min; other work on the machine slows the timings).", "",
         "wall s/run: warm (Run.wall_s - Run.compile_s: compilation excluded); a K-seed batch / K; paper: median "
         "of the reference and the independent-seed ensemble; ours: median of up to "
         f"{cfg['repeats']} warm batches (a batch over {LONG_BATCH_S:g} s timed once).  equiv. element-updates/s = "
@@ -356,9 +407,14 @@ def write(out_dir, cmd, rows, total, cfg, final):
         f"step's yields can give, ~{B_SATURATION:g} in the design notes), so dB compares against a bound, not a "
         "converged reference; the peak and drop strains (dγpk, dγdrop) are the robust comparisons.", "",
         f"M = {cfg['big']}: paper estimated from {cfg['short_steps']} steps (1 seed, from the initial state, after a "
-        "warm call) x the window's steps: a lower bound.  The same estimate at M = "
-        f"{cfg['elements']} over the measured full run: {', '.join(cal) if cal else '–'}.  Ours there: 1 seed "
-        "measured at the default setting (no errors: no reference at that size).", "",
+        "warm call) x the window's steps: a lower bound (the paper's step costs more once elements yield: its "
+        "yields are processed in chunks).  The same estimate at M = "
+        f"{cfg['elements']} (K seeds, the error rows' kernel) over the measured full run: "
+        f"{', '.join(cal) if cal else '–'}; 'yield-corrected' = the lower bound / that (assumes the yields' share "
+        "of the cost carries over from the small size; both chunk count and dense update grow with M).  "
+        "'paper (measured, 1 seed)': the paper's full run there (unless --no-big-paper or its estimate is over "
+        f"--big-budget); lower bound / measured there: {', '.join(cal_big) if cal_big else '–'}.  paper/ours there: measured (est. lower bound – yield-corrected).  Ours there: 1 seed "
+        "measured at the default setting (no errors: one seed each, no seed std at that size).", "",
         "age (thermal): paper scheme only; ours: not yet (thermal fast stepper pending).", "",
     ]
     found = findings(rows)
@@ -382,6 +438,8 @@ def main(argv=None):
     ap.add_argument("--strain-max", type=float, default=None, help="window of every case")
     ap.add_argument("--no-floor", action="store_true", help="skip the paper's independent-seed ensembles")
     ap.add_argument("--no-age", action="store_true", help="skip the age case")
+    ap.add_argument("--no-big-paper", action="store_true",
+                    help="at --big-elements, only estimate the paper's cost (no full 1-seed run)")
     ap.add_argument("--out", default="out", help="folder of bench_sgr.json (and bench_sgr.md)")
     a = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -396,11 +454,12 @@ def main(argv=None):
     cases = [c[:4] + (windows[c[0]],) for c in CASES]
     age = AGE[:4] + (windows["age"],)
     cfg = dict(gdot=GDOT, streamlines=N, elements=m, seeds=k, repeats=repeats, big=big, short_steps=short,
-               windows=windows, dt=DT, dstrain=DSTRAIN, fast_settings=FAST, quick=a.quick)
+               windows=windows, dt=DT, dstrain=DSTRAIN, fast_settings=FAST, quick=a.quick, load_start=_load())
     cmd = "python scripts/bench_sgr.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     for case in cases:
-        rows += athermal_block(case, m, k, repeats, not a.no_floor, big, short, a.big_budget)
+        rows += athermal_block(case, m, k, repeats, not a.no_floor, big, short, a.big_budget,
+                               not a.no_big_paper)
         write(a.out, cmd, rows, time.perf_counter() - t_start, cfg, final=False)
     if not a.no_age:
         rows += age_block(age, m, k, big, short, repeats)
