@@ -17,6 +17,31 @@ def tw_colors(n, cmap="viridis"):
     return [plt.get_cmap(cmap)(x) for x in np.linspace(0.0, 0.9, max(n, 1))]
 
 
+def panel_figure(panels):
+    """A figure for panel letters ``panels`` (e.g. ["a", "b", "d"]), two a row (one if only
+    one): returns (fig, list of axes, one per panel; spare axes hidden)."""
+    import matplotlib.pyplot as plt
+
+    ncols = 1 if len(panels) == 1 else 2
+    nrows = -(-len(panels) // 2)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.5 * ncols, 4.3 * nrows + 0.5), squeeze=False)
+    axes = list(axes.ravel())
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    return fig, axes[:len(panels)]
+
+
+def save_panel_figure(fig, path, caption):
+    """Footer (line styles, then ``caption``), tight layout, written to ``path`` at 130 dpi."""
+    import matplotlib.pyplot as plt
+
+    fig.text(0.01, 0.005, "dashed: homogeneous, solid: banding allowed (seed 0).  " + caption,
+             fontsize=6.5, ha="left", va="bottom", wrap=True)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def plot_curves(ax, strain, stress_hom, stress_banded, label=None, color="k", lw=1.2):
     """One stress-strain pair: homogeneous dashed, banded solid, in the same colour.
 

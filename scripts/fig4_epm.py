@@ -55,15 +55,9 @@ def draw(path, panels, ab, cd, ltildes, gdots, caption):
     import matplotlib
 
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
-    import matplotlib.pyplot as plt
     import matplotlib.ticker as mticker
 
-    ncols = 1 if len(panels) == 1 else 2
-    nrows = -(-len(panels) // 2)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.5 * ncols, 4.3 * nrows + 0.5), squeeze=False)
-    axes = list(axes.ravel())
-    for ax in axes[len(panels):]:
-        ax.set_visible(False)
+    fig, axes = plotting.panel_figure(panels)
     for ax, tag in zip(axes, panels):
         if tag == "a":
             draw_curves(ax, ab, [(GDOT_AB, l) for l in ltildes], [rf"$\tilde l={l:g}$" for l in ltildes], "viridis")
@@ -93,11 +87,7 @@ def draw(path, panels, ab, cd, ltildes, gdots, caption):
             draw_curves(ax, cd, [(g, l) for g in gdots], labels, "plasma")
             plotting.style_stress_axes(ax, rf"({tag}) $\tilde l={l:g}$")
             ax.legend(fontsize=6, ncol=2)
-    fig.text(0.01, 0.005, "dashed: homogeneous, solid: banding allowed (seed 0).  " + caption,
-             fontsize=6.5, ha="left", va="bottom", wrap=True)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    plotting.save_panel_figure(fig, path, caption)
 
 
 def main(argv=None):

@@ -51,16 +51,10 @@ def draw(path, protocol, panels, ab, cd, caption):
     import matplotlib
 
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
-    import matplotlib.pyplot as plt
 
     ann = jy.sgr.ANNEALING[protocol]
     label = CAPTION[protocol]["label"]
-    ncols = 1 if len(panels) == 1 else 2
-    nrows = -(-len(panels) // 2)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.5 * ncols, 4.3 * nrows + 0.5), squeeze=False)
-    axes = list(axes.ravel())
-    for ax in axes[len(panels):]:
-        ax.set_visible(False)
+    fig, axes = plotting.panel_figure(panels)
 
     def curves(ax, cells, labels, cmap):
         for (ds, g, a), lab, col in zip(cells, labels, plotting.tw_colors(len(cells), cmap)):
@@ -90,11 +84,7 @@ def draw(path, protocol, panels, ab, cd, caption):
                      else f"{label}$={CAPTION[protocol][tag]:g}$")
             plotting.style_stress_axes(ax, f"({tag}) {fixed}")
             ax.legend(fontsize=6, ncol=2)
-    fig.text(0.01, 0.005, "dashed: homogeneous, solid: banding allowed (seed 0).  " + caption,
-             fontsize=6.5, ha="left", va="bottom", wrap=True)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    plotting.save_panel_figure(fig, path, caption)
 
 
 def main(argv=None):
