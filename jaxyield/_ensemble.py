@@ -66,10 +66,10 @@ class YieldLaw(eqx.Module):
     thermal = False
 
     def start(self, key, n, m):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must define start(key, n, m) (the interface)")
 
     def reborn(self, key, rows):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} has uniform thresholds: no rebirth draw (the interface)")
 
 
 class GaussianStart(YieldLaw):

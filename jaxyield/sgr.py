@@ -224,6 +224,14 @@ def trap_law(p: SGRParams, n_cells=N_CELLS, n_times=N_TIMES):
     return TabulatedTraps(edges, relax_traps(exponential_masses(edges, 1.0 / xg), edges, dts, xs, p.tau0, xg))
 
 
+def seeded_depths(traps, delta, key, n, m):
+    """Trap depths (n, m) float64 drawn from ``traps`` and seeded for banding,
+    E (1 + delta sin 2 pi y) with y = (n + 1/2)/N."""
+    E = traps.sample(key, (n, m))
+    y = (jnp.arange(n) + 0.5) / n
+    return E * (1.0 + delta * jnp.sin(2 * jnp.pi * y))[:, None]
+
+
 class TrapLaw(YieldLaw):
     """SGR at x = 0 for the ensemble core: l = 0 at the start, E from the protocol's law
     (seeded as E (1 + delta sin 2 pi y)), threshold sqrt(2E/k) per element; a reborn
@@ -235,9 +243,7 @@ class TrapLaw(YieldLaw):
     xg: float = eqx.field(static=True, default=1.0)
 
     def start(self, key, n, m):
-        E = self.traps.sample(key, (n, m))
-        y = (jnp.arange(n) + 0.5) / n
-        E = E * (1.0 + self.delta * jnp.sin(2 * jnp.pi * y))[:, None]
+        E = seeded_depths(self.traps, self.delta, key, n, m)
         return jnp.zeros((n * m,), jnp.float32), jnp.sqrt(2.0 * E / self.k).astype(jnp.float32).ravel()
 
     def reborn(self, key, rows):
@@ -260,9 +266,7 @@ class ThermalTrapLaw(YieldLaw):
     thermal = True
 
     def start(self, key, n, m):
-        E = self.traps.sample(key, (n, m))
-        y = (jnp.arange(n) + 0.5) / n
-        E = E * (1.0 + self.delta * jnp.sin(2 * jnp.pi * y))[:, None]
+        E = seeded_depths(self.traps, self.delta, key, n, m)
         return jnp.zeros((n * m,), jnp.float32), E.astype(jnp.float32).ravel()
 
     def reborn(self, key, rows):
