@@ -63,7 +63,10 @@ class FastState(eqx.Module):
     margin of the list; the yield queue qpos (W positions) / qty (instants in the step);
     h_prev and the last step's stress jumps per streamline, plain and decayed.  thr / wthr:
     the yield thresholds of the elements / of the W entries (float32), or one scalar for
-    all (a uniform law: then nothing per element is stored)."""
+    all (a uniform law: then nothing per element is stored); a thermal law stores trap
+    depths E there.  t_left: time to the thermal horizon [tau0] (inf for athermal laws);
+    wq: for a thermal law, the instant in the step a W entry is queued to yield at (a
+    queue entry whose instant no longer matches was cancelled by a kick)."""
 
     l_rel: jax.Array
     clock: jax.Array
@@ -85,6 +88,8 @@ class FastState(eqx.Module):
     key: jax.Array
     thr: jax.Array
     wthr: jax.Array
+    t_left: jax.Array
+    wq: jax.Array
 
 
 def _at(a, i):
@@ -115,6 +120,43 @@ def _entry_time(x0, x1, dur, lc):
     sd = jnp.where(d == 0, 1.0, d)
     f = jnp.where(d > 0, (lc - x0) / sd, jnp.where(d < 0, (x0 + lc) / (-sd), 1.0))
     return dur * jnp.where(jnp.abs(x0) > lc, 0.0, jnp.clip(f, 0.0, 1.0))
+
+
+def _mean_exp(a, b):
+    """(e^b - e^a)/(b - a): the mean of exp over an exponent linear from a to b."""
+    d = jnp.abs(b - a)
+    return jnp.exp(jnp.maximum(a, b)) * jnp.where(d > 1e-4, -jnp.expm1(-d) / jnp.maximum(d, 1e-4), 1.0 - 0.5 * d)
+
+
+def _thermal_hazard(law, x0, x1, dur, E):
+    """tau0 x the integrated hazard of a thermal law along the linear path x0 -> x1 (taking
+    ``dur``): time at |l| >= threshold counts fully, the rest with its log rate taken linear
+    in time between the ends (exact to k dl^2/(8x) in the exponent, dl the path's length)."""
+    up = _above_time(x0, x1, dur, law.threshold(E))
+    return up + (dur - up) * _mean_exp(law.log_rate(x0, E), law.log_rate(x1, E))
+
+
+def _grow_time(c, dur, a, b):
+    """First t in [0, dur] with int_0^t exp(a + (b - a) s/dur) ds = c (dur if never)."""
+    z = c * jnp.exp(-a)
+    sl = (b - a) / jnp.maximum(dur, 1e-30)
+    q = sl * z
+    t = jnp.where(jnp.abs(q) < 1e-4, z * (1.0 - 0.5 * q),
+                  jnp.log1p(jnp.maximum(q, -1.0)) / jnp.where(sl == 0, 1.0, sl))
+    return jnp.where(jnp.isfinite(t) & (q > -1.0), jnp.clip(t, 0.0, dur), dur)
+
+
+def _thermal_hit(law, x0, x1, dur, E, c):
+    """The instant in [0, dur] at which the hazard along the path (see _thermal_hazard)
+    reaches c [time] (about dur or later if it does not): the path's pieces at and below
+    the threshold taken in time order."""
+    a, b = law.log_rate(x0, E), law.log_rate(x1, E)
+    up = _above_time(x0, x1, dur, law.threshold(E))
+    low = dur - up
+    low_hazard = low * _mean_exp(a, b)
+    from_up = jnp.where(c <= up, c, up + _grow_time(c - up, low, 0.0, b))
+    from_low = jnp.where(c <= low_hazard, _grow_time(c, low, a, b), low + (c - low_hazard))
+    return jnp.where(a >= 0, from_up, from_low)
 
 
 def _rates(p, st, m, homogeneous, h):
@@ -156,7 +198,8 @@ def init(p, law, key, n, m, *, pad):
         wlen=jnp.zeros((), jnp.int32), margin=jnp.zeros((n,)), gamma=jnp.zeros((n,)),
         gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
         qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
-        jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run, thr=thr, wthr=wthr)
+        jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run, thr=thr, wthr=wthr,
+        t_left=jnp.full((), jnp.inf), wq=zc())
 
 
 def _compact_words(near, count_cap, block):
@@ -199,22 +242,36 @@ def _blocks(count, block, fn, carry):
     return jax.lax.while_loop(lambda c: c[0] * block < count, body, (jnp.zeros((), jnp.int32), carry))[1]
 
 
-def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
+def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, law=None, t_h=None):
     """Rebuild the watch list: write W back to the element arrays, fold gamma into l_rel
     when it has grown past ``fold_at`` (float32 resolution), pick each streamline's margin,
     then gather the new list.  m_floor (N,): the least margin of each streamline (a few
     steps of its own advection, so that a band's fast streamlines get a wide margin and
     the others a narrow one); margins are widened towards m_ceil, in proportion, while the
     list stays below about w_target elements (densities from the counts within m_ceil,
-    taken locally flat).  One or two passes over all elements plus work ~ the list."""
+    taken locally flat).  One or two passes over all elements plus work ~ the list.
+
+    A thermal law (every element has a rate) keeps off the list the elements whose hazard
+    cannot reach their clock within the horizon ``t_h`` [tau0]: the hazard bound there is
+    t_h r(|l| + margin, E), and an element with a clock above it provably does not yield
+    before the next rebuild (one is forced when t_h has passed, by the solver).  Its clock
+    minus the bound is again Exp(1) and independent of everything else, so it is stored as
+    the element's fresh clock for the next rebuild; the clocks of the list, whose history
+    conditions them, are redrawn at write-back (the process is memoryless)."""
     n = st.gamma.shape[0]
     s = n * m
+    thermal = law is not None and law.thermal
+    key, k_wb = jax.random.split(st.key)
 
     def write_back(start, valid, c):
         l_rel, clock, slot, thr = c
         i = jnp.where(valid, jax.lax.dynamic_slice(st.wi, (start,), (block,)), s)
         l_rel = l_rel.at[i].set(jax.lax.dynamic_slice(st.wl, (start,), (block,)), mode="drop")
-        clock = clock.at[i].set(jax.lax.dynamic_slice(st.wc, (start,), (block,)), mode="drop")
+        if thermal:
+            fresh = jax.random.exponential(jax.random.fold_in(k_wb, start), (block,), jnp.float32)
+            clock = clock.at[i].set(fresh, mode="drop")
+        else:
+            clock = clock.at[i].set(jax.lax.dynamic_slice(st.wc, (start,), (block,)), mode="drop")
         thr = _put(thr, i, _block(st.wthr, start, block))
         return l_rel, clock, slot.at[i].set(-1, mode="drop"), thr
 
@@ -232,12 +289,21 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
         lambda c: c[-1], fold, (l_rel, st.gamma, st.gref, st.lsum, need))
     g32 = gamma.astype(jnp.float32)
     thr_nm = thr if thr.ndim == 0 else thr.reshape(n, m)
-    dist = (thr_nm - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
-    rho = jnp.sum((dist < m_ceil).reshape(n, m), axis=1, dtype=jnp.int32) / m_ceil
     m_floor = jnp.broadcast_to(jnp.minimum(m_floor, m_ceil), (n,))
-    grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
-    margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
-    near = dist < jnp.repeat(margin.astype(jnp.float32), m)
+    if thermal:
+        margin = m_floor
+        l_far = jnp.abs(l_rel.reshape(n, m) + g32[:, None]) + margin.astype(jnp.float32)[:, None]
+        bound = ((t_h / p.tau0).astype(jnp.float32) * jnp.exp(law.log_rate(l_far, thr_nm))).ravel()
+        near = clock <= bound
+        clock = jnp.where(near, clock, clock - bound)
+        t_left = jnp.asarray(t_h, jnp.float64)
+    else:
+        dist = (thr_nm - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
+        rho = jnp.sum((dist < m_ceil).reshape(n, m), axis=1, dtype=jnp.int32) / m_ceil
+        grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
+        margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
+        near = dist < jnp.repeat(margin.astype(jnp.float32), m)
+        t_left = st.t_left
     wi, wlen = _compact_words(near, st.wi.shape[0], block)
 
     def gather(start, valid, c):
@@ -253,8 +319,9 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25):
     wl, wc, slot, wthr = _blocks(wlen, block, gather, (st.wl, st.wc, slot, st.wthr))
     return eqx.tree_at(
         lambda t: (t.l_rel, t.clock, t.slot, t.wi, t.wl, t.wc, t.wlen, t.margin, t.gamma, t.gref, t.lsum,
-                   t.thr, t.wthr),
-        st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum, thr, wthr))
+                   t.thr, t.wthr, t.t_left, t.key),
+        st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum, thr, wthr, t_left,
+             key if thermal else st.key))
 
 
 def step(p, law, st, h, m, homogeneous, *, block, chunk):
@@ -268,10 +335,16 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
     ge32, gd32 = g_end.astype(jnp.float32), gd.astype(jnp.float32)
     gref32 = st.gref.astype(jnp.float32)
     decay_rate = (p.G / p.eta).astype(jnp.float32)
+    thermal = law.thermal
+    if thermal:  # hazards along linear paths, and the instant a clock runs out
+        hazard = lambda x0, x1, dur, e: _thermal_hazard(law, x0, x1, dur, e)
+        hit = lambda x0, x1, dur, e, c: _thermal_hit(law, x0, x1, dur, e, c)
+    else:
+        hazard = _above_time
 
     # ---- phase 1: every W element along its unkicked path over [0, h]
     def phase1(start, valid, c):
-        wc, qpos, qty, qlen = c
+        wc, qpos, qty, qlen, wq = c
         i = jax.lax.dynamic_slice(st.wi, (start,), (block,))
         row = jnp.minimum(i, s - 1) // m
         x1 = jax.lax.dynamic_slice(st.wl, (start,), (block,)) + ge32[row]
@@ -280,16 +353,22 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         # copying the whole array to let fused consumers read the old version (measured)
         ck = jax.lax.optimization_barrier(jax.lax.dynamic_slice(wc, (start,), (block,)))
         lc = _block(st.wthr, start, block)
-        left = ck - _above_time(x0, x1, h32, lc) / tau0
+        left = ck - hazard(x0, x1, h32, lc) / tau0
         y = valid & (left <= 0)
-        t_y = jnp.minimum(_entry_time(x0, x1, h32, lc) + ck * tau0, h32)
+        if thermal:
+            t_y = jnp.minimum(hit(x0, x1, h32, lc, ck * tau0), h32)
+        else:
+            t_y = jnp.minimum(_entry_time(x0, x1, h32, lc) + ck * tau0, h32)
         wc = jax.lax.dynamic_update_slice(wc, jnp.where(y, BIG, jnp.where(valid, left, ck)), (start,))
+        if thermal:
+            wq = jax.lax.dynamic_update_slice(wq, jnp.where(y, t_y, 0.0), (start,))
         pos = jnp.nonzero(y, size=block, fill_value=block - 1)[0]
         qpos = jax.lax.dynamic_update_slice(qpos, start + pos.astype(jnp.int32), (qlen,))
         qty = jax.lax.dynamic_update_slice(qty, t_y[pos], (qlen,))
-        return wc, qpos, qty, qlen + jnp.sum(y, dtype=jnp.int32)
+        return wc, qpos, qty, qlen + jnp.sum(y, dtype=jnp.int32), wq
 
-    wc, qpos, qty, qlen = _blocks(st.wlen, block, phase1, (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32)))
+    wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
+                                      (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32), st.wq))
 
     # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
     max_chunks = 4 * (s // chunk) + 16
@@ -300,23 +379,41 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         return (c[0] < c[1]) & (c[-1] < max_chunks)
 
     def q_body(c):
-        (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
-         dsum, jump, jump_w, key, wthr, it) = c
+        (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
+         dsum, jump, jump_w, key, wthr, wq, it) = c
         key, k_c, k_t = jax.random.split(key, 3)
         done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
         ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
         yes = (head + jnp.arange(chunk)) < qlen
         wp = jnp.where(yes, wp, 0)
+        if thermal:  # skip entries cancelled by a kick (see below)
+            yes = yes & (wc[wp] >= 0.5 * BIG) & (wq[wp] == ty)
+            wp = jnp.where(yes, wp, 0)
         row = jnp.minimum(wi[wp], s - 1) // m
         after = gd32[row] * (h32 - ty)            # reborn at t_y, advected to the step end
         l_y = jnp.where(yes, wl[wp] + ge32[row] - after, 0.0)  # strain released
         l_y = jax.lax.optimization_barrier(l_y)   # read before wl is written (see phase 1)
         drop = jnp.where(yes, wp, wl.shape[0])
         wl = wl.at[drop].set(after - ge32[row], mode="drop")
-        wc = wc.at[drop].set(jax.random.exponential(k_c, (chunk,), jnp.float32), mode="drop")
+        fresh = jax.random.exponential(k_c, (chunk,), jnp.float32)
         if wthr.ndim:  # a fresh threshold for each reborn element
-            wthr = wthr.at[drop].set(law.reborn(jax.random.fold_in(k_c, 1), row), mode="drop")
+            e_new = law.reborn(jax.random.fold_in(k_c, 1), row)
+            wthr = wthr.at[drop].set(e_new, mode="drop")
+        if thermal:
+            # a reborn element (l = 0 at t_y) may yield again before the step ends
+            rest_r = h32 - ty
+            left_r = fresh - hazard(jnp.zeros_like(after), after, rest_r, e_new) / tau0
+            ry = yes & (left_r <= 0)
+            t_r = jnp.minimum(ty + hit(jnp.zeros_like(after), after, rest_r, e_new, fresh * tau0), h32)
+            wc = wc.at[drop].set(jnp.where(ry, BIG, left_r), mode="drop")
+            wq = wq.at[drop].set(jnp.where(ry, t_r, ty), mode="drop")
+            pos = jnp.nonzero(ry, size=chunk, fill_value=chunk - 1)[0]
+            qpos = jax.lax.dynamic_update_slice(qpos, wp[pos], (qlen,))
+            qty = jax.lax.dynamic_update_slice(qty, t_r[pos], (qlen,))
+            qlen = qlen + jnp.sum(ry, dtype=jnp.int32)
+        else:
+            wc = wc.at[drop].set(fresh, mode="drop")
         decay = jnp.exp(-decay_rate * (h32 - ty))
         rows = kick_rows(row, n)
         kick = kick_sizes(p.w.astype(jnp.float32), l_y).ravel()
@@ -337,16 +434,28 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         owner = owner.at[tgt].set(ids, mode="drop")
         win = (tgt < s) & (owner[tsafe] == ids)
         trow = tsafe // m
-        # outsiders kicked to within the margin of threshold join W
         lt = l_rel[tsafe]
         thr_t = _at(st.thr, tsafe)                # outsiders' thresholds: untouched in a step
-        near = (thr_t - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
+        tyt = jnp.repeat(ty, 3)
+        if thermal:
+            # a kicked outsider joins W if its clock is within the hazard bound over the
+            # rest of the horizon at its new strain; else that bound is spent from its clock
+            l_far = jnp.abs(lt + gref32[trow]) + st.margin.astype(jnp.float32)[trow]
+            rest_h = jnp.maximum(st.t_left.astype(jnp.float32) - tyt, 0.0)
+            bound = rest_h / tau0 * jnp.exp(law.log_rate(l_far, thr_t))
+            near = clock[tsafe] <= bound
+            clock = clock.at[jnp.where(win & ~member & ~near, tgt, s)].add(-bound, mode="drop")
+        else:
+            # outsiders kicked to within the margin of threshold join W
+            near = (thr_t - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
         new = win & ~member & near
         rank = jnp.cumsum(new, dtype=jnp.int32) - 1
         npos = jnp.where(new, wlen + rank, wl.shape[0])
         wi = wi.at[npos].set(tgt, mode="drop")
         wl = wl.at[npos].set(lt, mode="drop")
-        wc = wc.at[npos].set(st.clock[tsafe], mode="drop")  # outsiders' clocks: untouched in a step
+        wc = wc.at[npos].set(clock[tsafe], mode="drop")  # athermal: outsiders' clocks untouched in a step
+        if thermal:
+            wq = wq.at[npos].set(0.0, mode="drop")
         wthr = _put(wthr, npos, thr_t)
         slot = slot.at[jnp.where(new, tgt, s)].set(npos, mode="drop")
         wlen = wlen + jnp.sum(new, dtype=jnp.int32)
@@ -355,33 +464,52 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         # cascade: each kicked W element's clock re-accounted over [t_y, h]
         ev = win & (tslot >= 0)
         tp = jnp.where(ev, tslot, 0)
-        tyt = jnp.repeat(ty, 3)
         rest = h32 - tyt
         xe = wl[tp] + ge32[trow]
         xn = xe - gd32[trow] * rest               # just after the kick
         xo = xn - kick                            # where it would have been unkicked
         lc = _at(wthr, tp)
-        ck = jax.lax.optimization_barrier(wc[tp]) + _above_time(xo, xo + gd32[trow] * rest, rest, lc) / tau0
-        left = ck - _above_time(xn, xe, rest, lc) / tau0
+        if thermal:
+            # a kicked element's clock restarts at the kick: fresh for W members (their
+            # old clocks, conditioned by the bound of the unkicked path, would not do);
+            # a joining outsider's was decided against the new bound just above.  A
+            # member already queued to yield in this step keeps its yield.
+            # A member queued to yield after the kick has that yield cancelled (its queue
+            # entry no longer matches wq) and is decided afresh.  Left as they are: one
+            # queued to yield before the kick, and one reborn after it (wq: its birth).
+            fresh_k = jax.random.exponential(jax.random.fold_in(k_c, 2), (k3,), jnp.float32)
+            ck = jax.lax.optimization_barrier(wc[tp])
+            stay = ~new & (((ck >= 0.5 * BIG) & (wq[tp] <= tyt)) | ((ck < 0.5 * BIG) & (wq[tp] > tyt)))
+            ev = ev & ~stay
+            ck = jnp.where(new, ck, fresh_k)
+        else:
+            ck = jax.lax.optimization_barrier(wc[tp]) + hazard(xo, xo + gd32[trow] * rest, rest, lc) / tau0
+        left = ck - hazard(xn, xe, rest, lc) / tau0
         cy = ev & (left <= 0)
-        t_new = jnp.minimum(tyt + _entry_time(xn, xe, rest, lc) + ck * tau0, h32)
+        if thermal:
+            t_new = jnp.minimum(tyt + hit(xn, xe, rest, lc, ck * tau0), h32)
+        else:
+            t_new = jnp.minimum(tyt + _entry_time(xn, xe, rest, lc) + ck * tau0, h32)
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
+        if thermal:
+            wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
         pos = jnp.nonzero(cy, size=k3, fill_value=k3 - 1)[0]
         qpos = jax.lax.dynamic_update_slice(qpos, tp[pos], (qlen,))
         qty = jax.lax.dynamic_update_slice(qty, t_new[pos], (qlen,))
         qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
-        return (done, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty,
-                dsum, jump, jump_w, key, wthr, it + 1)
+        return (done, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
+                dsum, jump, jump_w, key, wthr, wq, it + 1)
 
     key, sub = jax.random.split(st.key)
     zn = jnp.zeros((n,))
     c = jax.lax.while_loop(q_cond, q_body, (
-        jnp.zeros((), jnp.int32), qlen, st.l_rel, st.slot, st.owner, st.wi, st.wl, wc,
-        st.wlen, qpos, qty, zn, zn, zn, sub, st.wthr, jnp.zeros((), jnp.int32)))
-    (head, qlen, l_rel, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, wthr, _) = c
+        jnp.zeros((), jnp.int32), qlen, st.l_rel, st.clock, st.slot, st.owner, st.wi, st.wl, wc,
+        st.wlen, qpos, qty, zn, zn, zn, sub, st.wthr, wq, jnp.zeros((), jnp.int32)))
+    (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, wthr, wq, _) = c
     scale = p.G / m
-    st = FastState(l_rel, st.clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
-                   st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr)
+    st = FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
+                   st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
+                   st.t_left - h, wq)
     return st, head >= qlen
 
 
@@ -423,11 +551,12 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         k = jnp.ceil((t_end - t) / h_nat * (1 - 1e-9))
         h = (t_end - t) / jnp.maximum(k, 1.0)     # equal steps that land on the save time
         gd = _rates(p, st, m, homogeneous, h)
-        need = jnp.any(jnp.abs(st.gamma + gd * h - st.gref) >= st.margin)
+        need = jnp.any(jnp.abs(st.gamma + gd * h - st.gref) >= st.margin) | (h > st.t_left)
         adv = jnp.abs(gd) * h
         m_floor = margin_steps * jnp.maximum(adv, 0.1 * jnp.max(adv))
         st, _ = jax.lax.while_loop(
-            lambda q: q[1], lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block), False),
+            lambda q: q[1],
+            lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h), False),
             (st, need))
         st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end

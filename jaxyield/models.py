@@ -202,6 +202,12 @@ def _register_builtin():
     _register_sgr(sgr)
 
 
+# SGR's homogeneous overshoot hardly depends on gdot and spans 0.06 (quench x0 = 10) to 1.43
+# (x0 = 1.1), and 0.33 (cooling at alpha = 10^-0.5) to 1.34 (1e-3): steps of 0.1 up to 0.4,
+# then 0.2, so both planes get 5-9 readable contours
+SGR_OVERSHOOT_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4)
+
+
 def _sgr_settings(names, annealing, p):
     return {n: float(getattr(p, n)) for n in names + ("tau0",) if n != annealing}
 
@@ -233,8 +239,8 @@ def _register_sgr(sgr):
             annealing=ann, annealing_help=helps[ann],
             params=functools.partial(sgr.sgr_params, protocol=protocol), solve=sgr.solve_sgr,
             solve_homogeneous=sgr.homogeneous_curves, run=functools.partial(sgr.run_sgr, protocol=protocol),
-            methods=("paper",) if protocol == "age" else ("fast", "paper"),
-            homogeneous_methods=("renewal", "paper") if protocol == "age" else ("renewal", "fast", "paper"),
+            methods=("paper", "fast") if protocol == "age" else ("fast", "paper"),
+            homogeneous_methods=("renewal", "paper", "fast") if protocol == "age" else ("renewal", "fast", "paper"),
             banding=obs.banding_std, banding_name="banding_std",
             default_strain_max=sgr.default_strain_max, dstrain=sgr.DSTRAIN,
             streamlines=dict(fast=20, paper=20), tail=0.3,
@@ -242,7 +248,7 @@ def _register_sgr(sgr):
             annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
             member_bytes=sgr.member_bytes, cost=lambda p, strain_max: strain_max,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
-            overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 21)), check=sgr.check_sweep,
+            overshoot_levels=SGR_OVERSHOOT_LEVELS, check=sgr.check_sweep,
             annealing_axis=axes[ann], options=own[protocol] + common,
             settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
     register(Model(

@@ -28,9 +28,11 @@ Banding measure: the std over y of gdot_n / gdot (``banding_std``).
 
 Methods.  The athermal protocols (``cool``, ``quench``) run banded with both methods of the
 ensemble core: per-element thresholds sqrt(2E/k) (:class:`TrapLaw`).  ``age`` (thermal,
-any x >= 0) runs with the paper's scheme, every element yielding with probability r Dt a
-step (:class:`ThermalTrapLaw`); our fast stepper does not run it yet (refused with a
-ValueError naming method='paper').
+any x >= 0) runs with the paper's scheme (the default), every element yielding with
+probability r Dt a step (:class:`ThermalTrapLaw`), or with our fast stepper (opt-in,
+``method="fast"``): hazards integrated along each step's linear paths, an active set
+bounded by the hazard over a time horizon (see jaxyield._ensemble_fast).  Its measured
+bias: Sigma 0.1-0.4% low near the peak, growing with dl_max (README, SGR).
 """
 
 from __future__ import annotations
@@ -272,6 +274,16 @@ class ThermalTrapLaw(YieldLaw):
     def reborn(self, key, rows):
         return self.xg * jax.random.exponential(key, rows.shape, dtype=jnp.float32)
 
+    def log_rate(self, l, E):
+        """log(r tau0) = min{0, (k l^2/2 - E)/x} (float32), clamped at -80 (r tau0 < 2e-35
+        counts as 0; at x = 0 this is the athermal rule: 0 above threshold, -80 below)."""
+        x = jnp.maximum(self.x.astype(jnp.float32), 1e-30)
+        return jnp.clip((0.5 * self.k * l * l - E) / x, -80.0, 0.0)
+
+    def threshold(self, E):
+        """|l| where the rate reaches 1/tau0: sqrt(2E/k)."""
+        return jnp.sqrt(2.0 * jnp.maximum(E, 0.0) / self.k)
+
     def hazard(self, l, E, dt):
         x = self.x.astype(jnp.float32)
         excess = 0.5 * self.k * l * l - E                     # k l^2/2 - E
@@ -291,22 +303,14 @@ def sgr_law(p: SGRParams):
 
 # --------------------------------------------------------------------------- kernels
 
-def _check_method(p, method):
-    """The fast (active-set) stepper is athermal: protocol age (a thermal law) runs with the
-    paper's scheme until the thermal active set lands."""
-    if method == "fast" and p.protocol == "age":
-        raise ValueError("method='fast' does not run protocol age (thermal, x >= 0) yet; use method='paper'")
-
-
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
               homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
     """One banded (or homogeneous-ensemble) SGR run; :class:`jaxyield.Curves` saved at
     ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble core's
-    active-set stepper; options as for the EPM; athermal protocols only) or "paper"
-    (fixed Dt = ``dt``; every protocol, any x).
+    active-set stepper; options as for the EPM; at x > 0 opt-in, see the module) or
+    "paper" (fixed Dt = ``dt``; every protocol, any x).
     Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
     require_x64("solve_sgr")
-    _check_method(p, method)
     n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
     check_strain(strain)
     strain = jnp.asarray(strain, jnp.float64)
@@ -414,7 +418,6 @@ def member_bytes(method, streamlines, options, capacity):
 
 def check_sweep(p, method, streamlines, options):
     """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
-    _check_method(p, method)
     _ensemble.check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
     if method == "paper":
         _ensemble.check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
@@ -446,7 +449,6 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
         default = allowed[0] if homogeneous or p.protocol != "age" else "paper"
         method = default if method is None else V.choice("method", method, allowed)
-        _check_method(p, method)
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()

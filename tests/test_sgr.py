@@ -166,7 +166,7 @@ def test_vmap_equals_loop_and_same_key_same_result():
     (["--protocol", "age", "--tw", "10", "--x", "-0.1"], "x must be in"),
     (["--protocol", "melt", "--x0", "2"], "protocol must be one of"),
     (["--protocol", "age"], "protocol age needs --tw"),
-    (["--protocol", "age", "--tw", "10", "--method", "fast"], "does not run protocol age"),
+    (["--protocol", "age", "--tw", "10", "--method", "rk4"], "method must be one of"),
 ])
 def test_cli_bad_input_one_line_exit_2(args, text, capsys):
     assert main(["run", "sgr", "--gdot", "1e-2", *args]) == 2
