@@ -232,6 +232,38 @@ def test_thermal_paper_scheme_converges_to_renewal_as_dt_falls():
     _thermal_against_renewal(0.3, 0.0125, 5000, 6, 1.5e-3)
 
 
+def test_thermal_fast_against_renewal():
+    """Our stepper at x = 0.3 (homogeneous, w = 0: independent elements) against the
+    deterministic curve: within 4 standard errors plus its measured bias (Sigma about
+    0.15% low near the peak at the default dl_max; README, SGR)."""
+    seeds = 8
+    r = jy.run("sgr", 1e-2, 1e3, protocol="age", x=0.3, homogeneous=True, method="fast", streamlines=4,
+               elements=5000, seeds=seeds, w=0.0, strain_max=2.5)
+    assert r.ok.all()
+    with x64():
+        p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
+        det = np.asarray(jax.jit(sgr.homogeneous_curves)(p, jnp.asarray(r.strain)).stress)
+    mean, se = r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds)
+    at = r.strain > 0.3
+    assert np.all(np.abs(det - mean)[at] < 4 * se[at] + 2.5e-3 * det[at]), np.max(np.abs(det - mean)[at] - 4 * se[at])
+    assert det.max() > 1.15
+
+
+def test_thermal_fast_at_small_x_is_the_athermal_stepper():
+    """x = 1e-3 (ageing at that x leaves E ~ rho) through the thermal path against x = 0
+    from E ~ rho (quench from x0 = 1e4) through the athermal one, both banded with our
+    stepper: peak, its strain and S_max within 4 combined standard errors."""
+    kw = dict(method="fast", streamlines=8, elements=2000, seeds=6, strain_max=3.0)
+    hot = jy.run("sgr", 1e-2, 1.0, protocol="age", x=1e-3, **kw)
+    cold = jy.run("sgr", 1e-2, 1e4, protocol="quench", **kw)
+    assert hot.ok.all() and cold.ok.all()
+    oh, oc = hot.observables(), cold.observables()
+    for name in ("peak_stress", "strain_at_peak", "S_max"):
+        a, b = oh[name], oc[name]
+        se = np.sqrt(a.var(ddof=1) / a.size + b.var(ddof=1) / b.size)
+        assert abs(a.mean() - b.mean()) < 4 * se + 2e-3 * abs(b.mean()), (name, a.mean(), b.mean(), se)
+
+
 def test_hard_cases_laws_and_curves(hom_fn):
     """x0 = 1.01 (a broad equilibrium law, mean depth 101), t_w = 1e12, alpha = 1e-4: the
     laws stay normalised and converged in their time steps, and the deterministic curve
