@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr figures figures-epm figures-sgr clean
+.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr figures figures-epm figures-sgr figures-sgr-planes clean
 
 venv: $(STAMP)
 
@@ -55,6 +55,12 @@ figures-sgr: $(STAMP)
 	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol age --elements 8000 --out out --quiet
+
+# SGR phase planes of the athermal protocols (7 x 7 points x 4 seeds, N = 20, M = 80000) as
+# colour maps like Fig. 5: docs/sgr_{quench,cool}_plane.png; stores under out/ (a rerun resumes)
+figures-sgr-planes: $(STAMP)
+	$(BIN)/python scripts/fig_sgr_planes.py --protocol quench --out out --quiet
+	$(BIN)/python scripts/fig_sgr_planes.py --protocol cool --out out --quiet
 
 # SGR speed against error: the paper's scheme against ours, one case per protocol
 bench-sgr: $(STAMP)

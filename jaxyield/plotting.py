@@ -114,7 +114,8 @@ def cell_edges(centres):
 def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
     """Figs. 3 and 5 of the paper from a phase-diagram Dataset: S_max (left) and B_max
     (right, log colour) as seed means over (annealing, gdot), both on log colour scales,
-    with the homogeneous overshoot contours (``levels``, default the model's).  contour:
+    with the homogeneous overshoot contours (``levels``, default the model's; none
+    registered: chosen from the data).  contour:
     another Dataset (e.g. a finer homogeneous-only grid) to take the contours from.
     Saves to ``path`` if given; returns the figure."""
     import matplotlib
@@ -154,7 +155,8 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
         jx, jy = np.argsort(cx), np.argsort(cy)
         co = c.overshoot_hom.values[np.ix_(jy, jx)]
         if min(co.shape) >= 2 and np.isfinite(co).any():
-            cs = ax.contour(cx[jx], cy[jy], co, levels=list(levels), colors="w", linewidths=0.8)
+            # a model without levels: matplotlib picks them from the data
+            cs = ax.contour(cx[jx], cy[jy], co, levels=list(levels) or None, colors="w", linewidths=0.8)
             cs.set(path_effects=outline)
             if len(cs.levels):
                 ax.clabel(cs, fontsize=6, fmt="%g")
@@ -162,8 +164,8 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
                     t.set_path_effects(outline)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        x = xs(values)
-        if x.max() / x.min() < 1e3:  # a narrow log axis: ticks at 1, 2, 5 x 10^k, plain numbers
+        x = cell_edges(xs(values))  # the axis as drawn
+        if x.max() / x.min() < 1e2:  # a narrow log axis: ticks at 1, 2, 5 x 10^k, plain numbers
             import matplotlib.ticker as mticker
 
             ax.xaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
