@@ -1,0 +1,38 @@
+"""scripts/fig_sgr_planes.py end to end at a tiny size, and ``jaxyield plot`` on its store."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_quick_plane_script_and_cli_plot(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "fig_sgr_planes.py"), "--protocol", "quench", "--quick",
+           "--elements", "200", "--streamlines", "4", "--out", str(out), "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, MPLBACKEND="Agg"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    png, js = out / "sgr_quench_plane.png", out / "sgr_quench_plane.json"
+    assert png.stat().st_size > 10_000
+    res = json.loads(js.read_text())
+    s, b, hom = np.array(res["S_max"], float), np.array(res["B_max"], float), np.array(res["overshoot_hom"], float)
+    assert s.shape == b.shape == hom.shape == (3, 3)
+    assert res["n_failed"] == 0 and np.isfinite(s).all() and (b > 0).all()
+    # the deeper quench (x0 = 1.1) overshoots more than the shallow one (x0 = 10), at every rate
+    assert res["x0"] == [1.1, 2.0, 10.0] and (hom[:, 0] > hom[:, -1]).all()
+    # the registry's contour levels fall inside the homogeneous overshoot's range
+    assert sum(hom.min() < v < hom.max() for v in res["levels"]) >= 5
+
+    import jaxyield as jy
+    from jaxyield.cli import main
+
+    ds = jy.load(out / "sgr_quench_plane")
+    assert dict(ds.sizes) == dict(gdot=3, x0=3, seed=1) and ds.attrs["model"] == "sgr-quench"
+    np.testing.assert_allclose(ds.B_max.mean("seed").values, b)
+    assert main(["plot", str(out / "sgr_quench_plane"), "--out", str(tmp_path / "cli.png")]) == 0
+    assert (tmp_path / "cli.png").stat().st_size > 10_000
