@@ -151,6 +151,10 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
         mesh = ax.pcolormesh(cell_edges(xs(values)[ix]), cell_edges(gdot[iy]), np.ma.masked_invalid(f),
                              cmap=cmap, norm=norm, shading="flat")
         fig.colorbar(mesh, ax=ax, label=name)
+        # log axes before clabel: its inline gaps are cut in the screen space of the moment
+        # (on linear axes a label near the slow end cut away the contour's whole slow part)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
         cx, cy = xs(c[ann].values), c.gdot.values
         jx, jy = np.argsort(cx), np.argsort(cy)
         co = c.overshoot_hom.values[np.ix_(jy, jx)]
@@ -162,8 +166,6 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
                 ax.clabel(cs, fontsize=6, fmt="%g")
                 for t in cs.labelTexts:
                     t.set_path_effects(outline)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
         x = cell_edges(xs(values))  # the axis as drawn
         if x.max() / x.min() < 1e2:  # a narrow log axis: ticks at 1, 2, 5 x 10^k, plain numbers
             import matplotlib.ticker as mticker

@@ -249,6 +249,7 @@ def test_thermal_fast_against_renewal():
     assert det.max() > 1.15
 
 
+@pytest.mark.slow
 def test_thermal_fast_at_small_x_is_the_athermal_stepper():
     """x = 1e-3 (ageing at that x leaves E ~ rho) through the thermal path against x = 0
     from E ~ rho (quench from x0 = 1e4) through the athermal one, both banded with our
