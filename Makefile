@@ -50,7 +50,7 @@ figures-epm: $(STAMP)
 	$(BIN)/python scripts/fig5_epm.py --out out --quiet
 
 # SGR: SI Figs. 2 and 3 (athermal, our fast stepper) and SI Fig. 1 (ageing, the paper's
-# scheme at M = 8000: ours does not run x > 0 yet)
+# scheme at M = 8000: ours runs x > 0 only as an opt-in, with a measured bias)
 figures-sgr: $(STAMP)
 	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet

@@ -1,5 +1,5 @@
 """The fast stepper of the streamline ensembles (``method="fast"``): the continuous-time
-model on an active set, shared by the EPM and athermal SGR (x = 0).
+model on an active set, shared by the EPM and SGR (athermal, and thermal at x > 0).
 
 The model is the paper's with its time step taken to zero: an element above its threshold
 yields at rate 1/tau0.  Thresholds are uniform (EPM: l_c) or per element (SGR at x = 0:
@@ -8,6 +8,13 @@ says which, how elements start and what a reborn element draws.  Each element ca
 (units tau0), drawn at the start and at every rebirth; it yields when the clock runs out.
 That is the same law as Bernoulli trials of probability Dt/tau0 per step as Dt -> 0, and
 it means random numbers are drawn per yield only.
+
+Thermal laws (SGR at x > 0: every element has a rate r(l, E)): the clock runs on the
+integrated hazard along each step's linear path (:func:`_thermal_hazard`); the active set
+holds the elements whose clock is within a hazard bound over a time horizon (see
+:func:`rebuild`); a kicked element's clock restarts at the kick.  Measured bias and cost:
+README, SGR (Sigma about 0.1% low near the peak at the default dl_max; the queue is not
+processed in time order).
 
 What makes it fast:
 
