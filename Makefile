@@ -49,8 +49,8 @@ figures-epm: $(STAMP)
 	$(BIN)/python scripts/fig4_epm.py --out out --quiet
 	$(BIN)/python scripts/fig5_epm.py --out out --quiet
 
-# SGR: SI Figs. 2 and 3 (athermal, our fast stepper) and SI Fig. 1 (ageing, the paper's
-# scheme at M = 8000: ours runs x > 0 only as an opt-in, with a measured bias)
+# SGR: SI Figs. 3, 2 and 1 (quench, cooling, ageing at x = 0.3), our fast stepper; ageing at
+# M = 8000 (at the paper's 80000 a run takes about 5 min on one core)
 figures-sgr: $(STAMP)
 	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet

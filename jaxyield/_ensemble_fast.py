@@ -12,9 +12,11 @@ it means random numbers are drawn per yield only.
 Thermal laws (SGR at x > 0: every element has a rate r(l, E)): the clock runs on the
 integrated hazard along each step's linear path (:func:`_thermal_hazard`); the active set
 holds the elements whose clock is within a hazard bound over a time horizon (see
-:func:`rebuild`); a kicked element's clock restarts at the kick.  Measured bias and cost:
-README, SGR (Sigma about 0.1% low near the peak at the default dl_max; the queue is not
-processed in time order).
+:func:`rebuild`); a kicked element's clock restarts at the kick.  That restart is unbiased
+only if every kick reaches a W member before the member's own later yield, so the thermal
+queue is processed in time order: the pending entries are sorted by instant before each
+chunk (:func:`_sort_pending`), and a chunk is cut before its first entry kicked by an
+earlier entry of the same chunk.  Measured bias and cost: README, SGR.
 
 What makes it fast:
 
@@ -164,6 +166,29 @@ def _thermal_hit(law, x0, x1, dur, E, c):
     from_up = jnp.where(c <= up, c, up + _grow_time(c - up, low, 0.0, b))
     from_low = jnp.where(c <= low_hazard, _grow_time(c, low, a, b), low + (c - low_hazard))
     return jnp.where(a >= 0, from_up, from_low)
+
+
+def _sort_pending(qpos, qty, head, qlen, chunk, grow=(1, 4, 16, 64)):
+    """The queue's pending entries [head, qlen) sorted by instant: a window of the least
+    size chunk*g (g in ``grow``) that holds them, or the largest one (its first entries
+    then sorted among themselves only); none beyond the buffer's end."""
+    pending = qlen - head
+    cap = qpos.shape[0]
+    sizes = [chunk * g for g in grow]
+    for k, size in enumerate(sizes):
+        lo = 1 if k == 0 else sizes[k - 1]
+        want = (pending > lo) & ((pending <= size) | (k == len(sizes) - 1)) & (head + size <= cap)
+
+        def body(c, size=size):
+            qp, qt, _ = c
+            live = jnp.arange(size) < pending
+            t = jnp.where(live, jax.lax.dynamic_slice(qt, (head,), (size,)), jnp.inf)
+            t, pos = jax.lax.sort((t, jax.lax.dynamic_slice(qp, (head,), (size,))), num_keys=1)
+            return (jax.lax.dynamic_update_slice(qp, pos, (head,)),
+                    jax.lax.dynamic_update_slice(qt, t, (head,)), False)
+
+        qpos, qty, _ = jax.lax.while_loop(lambda c: c[2], body, (qpos, qty, want))
+    return qpos, qty
 
 
 def _rates(p, st, m, homogeneous, h):
@@ -389,14 +414,32 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
          dsum, jump, jump_w, key, wthr, wq, it) = c
         key, k_c, k_t = jax.random.split(key, 3)
+        if thermal:  # the pending entries in time order (cascade entries were appended)
+            qpos, qty = _sort_pending(qpos, qty, head, qlen, chunk)
         done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
         ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
         yes = (head + jnp.arange(chunk)) < qlen
         wp = jnp.where(yes, wp, 0)
-        if thermal:  # skip entries cancelled by a kick (see below)
+        cols = jax.random.randint(k_t, (chunk, 3), 0, m, dtype=jnp.int32)
+        if thermal:
+            # skip entries cancelled by a kick (see below)
             yes = yes & (wc[wp] >= 0.5 * BIG) & (wq[wp] == ty)
             wp = jnp.where(yes, wp, 0)
+            # process only the prefix of the chunk in which no entry is kicked by an earlier
+            # one: a kick must reach a member before its own (later) yield, which the kick
+            # then cancels and decides afresh (a W member's clock is conditioned by the
+            # list's bound, so only the clock drawn fresh at the kick is unbiased)
+            row0 = jnp.minimum(wi[wp], s - 1) // m
+            tgt0 = jnp.where(yes[:, None], kick_rows(row0, n) * m + cols, s).astype(jnp.int32).ravel()
+            own = jnp.where(yes, wi[wp], s)
+            owner = owner.at[own].set(k3, mode="drop").at[tgt0].set(k3, mode="drop")
+            owner = owner.at[tgt0].min(ids, mode="drop")
+            hit_by_earlier = yes & (owner[jnp.minimum(own, s - 1)] < 3 * jnp.arange(chunk, dtype=jnp.int32))
+            cut = jnp.min(jnp.where(hit_by_earlier, jnp.arange(chunk, dtype=jnp.int32), chunk))
+            yes = yes & (jnp.arange(chunk) < cut)
+            wp = jnp.where(yes, wp, 0)
+            done = jnp.minimum(head + cut, qlen)
         row = jnp.minimum(wi[wp], s - 1) // m
         after = gd32[row] * (h32 - ty)            # reborn at t_y, advected to the step end
         l_y = jnp.where(yes, wl[wp] + ge32[row] - after, 0.0)  # strain released
@@ -424,7 +467,6 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         decay = jnp.exp(-decay_rate * (h32 - ty))
         rows = kick_rows(row, n)
         kick = kick_sizes(p.w.astype(jnp.float32), l_y).ravel()
-        cols = jax.random.randint(k_t, (chunk, 3), 0, m, dtype=jnp.int32)
         tgt = jnp.where(yes[:, None], rows * m + cols, s).astype(jnp.int32).ravel()
         tsafe = jnp.minimum(tgt, s - 1)
         tslot = jax.lax.optimization_barrier(jnp.where(tgt < s, slot[tsafe], -1))
@@ -437,8 +479,12 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         jump = jump.at[all_rows].add(dl_rows.ravel())
         jump_w = jump_w.at[all_rows].add((dl_rows * decay[:, None].astype(jnp.float64)).ravel())
 
-        # distinct kicked elements (one winner per element in this chunk)
-        owner = owner.at[tgt].set(ids, mode="drop")
+        # distinct kicked elements (one winner per element in this chunk; thermal: the
+        # earliest kick, from which the element is decided afresh)
+        if thermal:
+            owner = owner.at[tgt].set(k3, mode="drop").at[tgt].min(ids, mode="drop")
+        else:
+            owner = owner.at[tgt].set(ids, mode="drop")
         win = (tgt < s) & (owner[tsafe] == ids)
         trow = tsafe // m
         lt = l_rel[tsafe]

@@ -28,11 +28,11 @@ Banding measure: the std over y of gdot_n / gdot (``banding_std``).
 
 Methods.  The athermal protocols (``cool``, ``quench``) run banded with both methods of the
 ensemble core: per-element thresholds sqrt(2E/k) (:class:`TrapLaw`).  ``age`` (thermal,
-any x >= 0) runs with the paper's scheme (the default), every element yielding with
-probability r Dt a step (:class:`ThermalTrapLaw`), or with our fast stepper (opt-in,
-``method="fast"``): hazards integrated along each step's linear paths, an active set
-bounded by the hazard over a time horizon (see jaxyield._ensemble_fast).  Its measured
-bias: Sigma 0.1-0.4% low near the peak, growing with dl_max (README, SGR).
+any x >= 0, :class:`ThermalTrapLaw`) runs with our fast stepper (the default): hazards
+integrated along each step's linear paths, an active set bounded by the hazard over a time
+horizon, yields processed in time order (see jaxyield._ensemble_fast); or with the paper's
+scheme, every element yielding with probability r Dt a step.  Against the renewal curve
+both sit within about 0.1% (README, SGR).
 """
 
 from __future__ import annotations
@@ -436,8 +436,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             h_max=10.0, dl_max=0.0025, max_steps=2_000_000, memory_budget=4e9):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
-    own parameter.  Banded: method "fast" (default for cool and quench) or "paper"
-    (Dt = ``dt``; the default, and for now the only method, for age).
+    own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper")."""
     with x64():
@@ -447,8 +446,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
         allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
-        default = allowed[0] if homogeneous or p.protocol != "age" else "paper"
-        method = default if method is None else V.choice("method", method, allowed)
+        method = allowed[0] if method is None else V.choice("method", method, allowed)
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()

@@ -4,13 +4,11 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
 10 steps a saved interval of 0.005 in strain), N = 20 streamlines, strain window 4.0
 (the stress peak is at strain ~2.0-2.2, the drop after it):
 
-* quench, x0 = 1.5 (brittle) and cool, alpha = 1e-2 (from x0 = 5), both athermal: the
-  paper scheme (Dt = 0.05, the reference), a second paper ensemble on independent seeds
-  (the noise floor), and ours at three accuracy settings (dl_max, h_max) = (1e-2, 10)
-  coarse, (2.5e-3, 10) default, (5e-4, 1) fine;
-* age, t_w = 1e4 at x = 0.3 (thermal; the peak is at ~1.8): the paper scheme only.  Our
-  fast stepper is athermal and refuses protocol age: row "ours: not yet (thermal fast
-  stepper pending)".
+* quench, x0 = 1.5 (brittle) and cool, alpha = 1e-2 (from x0 = 5), both athermal, and
+  age, t_w = 1e4 at x = 0.3 (thermal; the peak is at ~1.8): each with the paper scheme
+  (Dt = 0.05, the reference), a second paper ensemble on independent seeds (the noise
+  floor), and ours at three accuracy settings (dl_max, h_max) = (1e-2, 10) coarse,
+  (2.5e-3, 10) default, (5e-4, 1) fine.  --cases picks a subset.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -45,7 +43,7 @@ estimate exceeds --big-budget), which checks the estimate (no errors there: one 
 
     python scripts/bench_sgr.py [--quick] [--seeds K] [--elements M] [--out DIR] [--repeats R]
                                 [--big-elements M] [--big-budget S] [--strain-max S]
-                                [--no-floor] [--no-age] [--no-big-paper]
+                                [--no-floor] [--cases quench,cool,age] [--no-big-paper]
 """
 
 from __future__ import annotations
@@ -184,7 +182,7 @@ def paper_estimate(case, m, k, short_steps, repeats):
     return t.median / (k * steps), [w / k for w in t.walls]
 
 
-def athermal_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure_paper):
+def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure_paper):
     label, window = case[2], case[4]
     tag = f"{label} M={m}"
     ps = paper_steps(window)
@@ -254,8 +252,6 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
                         calibration=factor))
     log(f"{tag}: paper estimated {est:.3g} s/run ({1e3 * per_step:.3g} ms/step)"
         + ("" if est_hi is None else f", yield-corrected {est_hi:.3g} s/run"))
-    if protocol == "age":
-        return rows
     paper_wall = None
     if measure_paper:
         if (est_hi or est) > big_budget:
@@ -279,22 +275,6 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
                     timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
-    return rows
-
-
-def age_block(case, m, k, big, short_steps, repeats):
-    label, window = case[2], case[4]
-    ps = paper_steps(window)
-    log(f"{label} M={m}: paper scheme (thermal), {k} seeds, {ps} steps a run")
-    r = run(case, "paper", m, k, SEED_PAPER, window)
-    st = stats(r)
-    log(f"{label} M={m}: paper: {warm(r) / k:.3g} s/run warm (compile {r.compile_s:.3g} s), ok={st['ok']}")
-    rows = [row(case, m, window, "paper", f"Dt {DT:g}", warm(r) / k, st, compile_s=r.compile_s),
-            row(case, m, window, "ours: not yet (thermal fast stepper pending)", "–", None,
-                timing="not run (method='fast' refuses protocol age)")]
-    if big:
-        calib = calibrate(case, m, k, short_steps, repeats, warm(r) / k, rows[0], f"{label} M={m}")
-        rows += big_block(case, big, repeats, short_steps, None, None, (calib, m))
     return rows
 
 
@@ -415,7 +395,6 @@ def write(out_dir, cmd, rows, total, cfg, final):
         "'paper (measured, 1 seed)': the paper's full run there (unless --no-big-paper or its estimate is over "
         f"--big-budget); lower bound / measured there: {', '.join(cal_big) if cal_big else '–'}.  paper/ours there: measured (est. lower bound – yield-corrected).  Ours there: 1 seed "
         "measured at the default setting (no errors: one seed each, no seed std at that size).", "",
-        "age (thermal): paper scheme only; ours: not yet (thermal fast stepper pending).", "",
     ]
     found = findings(rows)
     text = "\n".join(notes + table(rows, COLUMNS) + ([""] + ["Findings:"] + [f"- {f}" for f in found] if found else []))
@@ -437,7 +416,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2, help="warm repeats of our batches (median)")
     ap.add_argument("--strain-max", type=float, default=None, help="window of every case")
     ap.add_argument("--no-floor", action="store_true", help="skip the paper's independent-seed ensembles")
-    ap.add_argument("--no-age", action="store_true", help="skip the age case")
+    ap.add_argument("--cases", default="quench,cool,age", help="protocols to run (default quench,cool,age)")
     ap.add_argument("--no-big-paper", action="store_true",
                     help="at --big-elements, only estimate the paper's cost (no full 1-seed run)")
     ap.add_argument("--out", default="out", help="folder of bench_sgr.json (and bench_sgr.md)")
@@ -451,18 +430,19 @@ def main(argv=None):
         windows = {c[0]: c[4] for c in CASES + [AGE]}
     if a.strain_max is not None:
         windows = {p: a.strain_max for p in windows}
-    cases = [c[:4] + (windows[c[0]],) for c in CASES]
-    age = AGE[:4] + (windows["age"],)
+    wanted = [c.strip() for c in a.cases.split(",") if c.strip()]
+    known = [c[0] for c in CASES + [AGE]]
+    if not wanted or any(c not in known for c in wanted):
+        ap.error(f"--cases must be a list from {','.join(known)} (got {a.cases!r})")
+    cases = [c[:4] + (windows[c[0]],) for c in CASES + [AGE] if c[0] in wanted]
     cfg = dict(gdot=GDOT, streamlines=N, elements=m, seeds=k, repeats=repeats, big=big, short_steps=short,
                windows=windows, dt=DT, dstrain=DSTRAIN, fast_settings=FAST, quick=a.quick, load_start=_load())
     cmd = "python scripts/bench_sgr.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     for case in cases:
-        rows += athermal_block(case, m, k, repeats, not a.no_floor, big, short, a.big_budget,
-                               not a.no_big_paper)
+        rows += case_block(case, m, k, repeats, not a.no_floor, big, short, a.big_budget,
+                           not a.no_big_paper)
         write(a.out, cmd, rows, time.perf_counter() - t_start, cfg, final=False)
-    if not a.no_age:
-        rows += age_block(age, m, k, big, short, repeats)
     total = time.perf_counter() - t_start
     text = write(a.out, cmd, rows, total, cfg, final=True)
     print(text)

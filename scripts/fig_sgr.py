@@ -7,12 +7,11 @@ parameter, seed means; (c), (d) a well and a poorly annealed sample over gdot = 
 (ageing: fixed gdot t_w = 1e4 and 10, so t_w changes with gdot).  Two phase_diagram calls
 (stored in DIR/sgr_<protocol>_{ab,cd}: a rerun resumes).
 
-Protocols and their method: cool and quench (athermal) with our fast stepper; age (x = 0.3)
-with the paper's scheme (our fast stepper is athermal), which is slow at M = 80000.
+Every protocol runs banded with our fast stepper (--method paper: the SI's fixed-Dt scheme).
 
 Writes DIR/sgr_<protocol>.png and .json.  Usage:
     python scripts/fig_sgr.py --protocol age|cool|quench [--out DIR] [--elements M]
-        [--streamlines N] [--seeds K] [--panels a,b,c,d] [--quick] [--quiet]
+        [--streamlines N] [--seeds K] [--panels a,b,c,d] [--method fast|paper] [--quick] [--quiet]
 --quick: M = 500, four annealing values and three rates, short windows (a smoke test).
 """
 
@@ -95,6 +94,8 @@ def main(argv=None):
     ap.add_argument("--streamlines", type=int, default=20, help="streamlines N (default 20)")
     ap.add_argument("--seeds", type=int, default=4, help="seeds per point of panel b (default 4; the caption: 50)")
     ap.add_argument("--panels", default="a,b,c,d", help="any of a,b,c,d (default all)")
+    ap.add_argument("--method", default="fast", choices=("fast", "paper"),
+                    help="banded stepper (default fast, ours; paper: the SI's fixed-Dt scheme)")
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -110,8 +111,7 @@ def main(argv=None):
     jy.use_host_devices()
     jy.enable_compilation_cache()
     os.makedirs(args.out, exist_ok=True)
-    method = "paper" if protocol == "age" else "fast"
-    common = dict(protocol=protocol, method=method, streamlines=args.streamlines, elements=elements,
+    common = dict(protocol=protocol, method=args.method, streamlines=args.streamlines, elements=elements,
                   strain_max=4.0 if q else None, curves=True, progress=False if args.quiet else None)
     t0 = time.perf_counter()
     try:
