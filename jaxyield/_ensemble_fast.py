@@ -174,7 +174,7 @@ def _sort_pending(qpos, qty, head, qlen, chunk, grow=(1, 4, 16, 64)):
     then sorted among themselves only); none beyond the buffer's end."""
     pending = qlen - head
     cap = qpos.shape[0]
-    sizes = [chunk * g for g in grow]
+    sizes = [chunk * g for g in grow if chunk * g <= cap] or [cap]
     for k, size in enumerate(sizes):
         lo = 1 if k == 0 else sizes[k - 1]
         want = (pending > lo) & ((pending <= size) | (k == len(sizes) - 1)) & (head + size <= cap)
@@ -184,8 +184,10 @@ def _sort_pending(qpos, qty, head, qlen, chunk, grow=(1, 4, 16, 64)):
             live = jnp.arange(size) < pending
             t = jnp.where(live, jax.lax.dynamic_slice(qt, (head,), (size,)), jnp.inf)
             t, pos = jax.lax.sort((t, jax.lax.dynamic_slice(qp, (head,), (size,))), num_keys=1)
+            # positions past the pending ones get instant 0, not the sort's inf key (they
+            # are read, masked, as a chunk's tail)
             return (jax.lax.dynamic_update_slice(qp, pos, (head,)),
-                    jax.lax.dynamic_update_slice(qt, t, (head,)), False)
+                    jax.lax.dynamic_update_slice(qt, jnp.where(live, t, 0.0), (head,)), False)
 
         qpos, qty, _ = jax.lax.while_loop(lambda c: c[2], body, (qpos, qty, want))
     return qpos, qty
@@ -425,7 +427,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         if thermal:
             # skip entries cancelled by a kick (see below)
             yes = yes & (wc[wp] >= 0.5 * BIG) & (wq[wp] == ty)
-            wp = jnp.where(yes, wp, 0)
+            wp, ty = jnp.where(yes, wp, 0), jnp.where(yes, ty, 0.0)
             # process only the prefix of the chunk in which no entry is kicked by an earlier
             # one: a kick must reach a member before its own (later) yield, which the kick
             # then cancels and decides afresh (a W member's clock is conditioned by the

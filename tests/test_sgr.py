@@ -249,6 +249,17 @@ def test_thermal_fast_against_renewal():
     assert det.max() > 1.15
 
 
+def test_thermal_fast_banded_long_steps_stay_finite():
+    """Banded ageing with our stepper at long steps (many yields a step, so the queue is
+    sorted and chunks read past its end): every run ok, stress and B finite, and B above its
+    floor (the sin seed grows)."""
+    r = jy.run("sgr", 1e-2, 1e4, protocol="age", x=0.3, method="fast", streamlines=8, elements=1000,
+               seeds=2, strain_max=3.0, dl_max=0.01)
+    assert r.ok.all(), r.status
+    assert np.all(np.isfinite(r.stress)) and np.all(np.isfinite(r.banding))
+    assert np.all(r.observables()["B_max"] > 1.0)
+
+
 @pytest.mark.slow
 def test_thermal_fast_in_time_order_against_renewal():
     """Long steps (dl_max = 0.01, many yields a step), where processing the yield queue out
