@@ -206,6 +206,8 @@ def _register_builtin():
 # (x0 = 1.1), and 0.33 (cooling at alpha = 10^-0.5) to 1.34 (1e-3): steps of 0.1 up to 0.4,
 # then 0.2, so both planes get 5-9 readable contours
 SGR_OVERSHOOT_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4)
+# ageing at x = 0.3 overshoots more: 0.04 (t_w = 1e2, gdot = 1e-4) .. 2.5 (t_w = 1e10, gdot = 0.1)
+SGR_AGE_OVERSHOOT_LEVELS = (0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.6, 2.0, 2.4)
 
 
 def _sgr_settings(names, annealing, p):
@@ -247,7 +249,8 @@ def _register_sgr(sgr):
             annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
             member_bytes=sgr.member_bytes, cost=lambda p, strain_max: strain_max,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
-            overshoot_levels=SGR_OVERSHOOT_LEVELS, check=sgr.check_sweep,
+            overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
+            check=sgr.check_sweep,
             annealing_axis=axes[ann], options=own[protocol] + common,
             settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
     register(Model(

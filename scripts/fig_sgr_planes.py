@@ -1,24 +1,25 @@
-"""The SGR phase planes of the athermal protocols as colour maps, like the paper's Fig. 5.
+"""The SGR phase planes of the three protocols as colour maps, like the paper's Figs. 3 and 5.
 
 Left S_max, right B_max (seed means, log colour) over (annealing parameter, gdot) from
 banded runs (our fast stepper), with contours of the homogeneous overshoot (the renewal
 curve) at the SGR registry levels 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4 (the
 homogeneous overshoot spans 0.06 .. 1.43 for quench, 0.33 .. 1.34 for cool, and hardly
-depends on gdot).  One ``jaxyield.phase_diagram`` call for the banded plane, stored in
+depends on gdot; age, which spans 0.04 .. 2.5 and rises with gdot: 0.1 .. 2.4).  One ``jaxyield.phase_diagram`` call for the banded plane, stored in
 DIR/sgr_<protocol>_plane (a rerun resumes; other settings into the same DIR are refused),
 and one homogeneous-only call on a finer grid for the contours (DIR/sgr_<protocol>_contours;
 on the 7 x 7 plane alone they would zigzag, the field being nearly constant in gdot).
 
 Defaults: 7 x 7 points, gdot = 1e-4 .. 1e-1 log-spaced; quench: x0 = 1.1, 1.25, 1.5, 2, 3,
 5, 10 (values of SI Fig. 3's caption, about log-spaced in x0 - 1, where the law's mean
-depth x0/(x0 - 1) lives); cool (from x0 = 5): alpha = 1e-3 .. 10^-0.5 log-spaced; N = 20,
+depth x0/(x0 - 1) lives); cool (from x0 = 5): alpha = 1e-3 .. 10^-0.5 log-spaced; age (at
+x = 0.3, thermal): t_w = 1e2 .. 1e10 log-spaced; N = 20,
 M = 80000, eta = w = 0.05, delta = 1e-3, 4 seeds, the model's default window per point;
 contours on 15 x 15 log-spaced points over the same ranges.
 One JAX device a usable core (the CPU affinity, so ``taskset -c 1`` gives one).
 
 Writes FIGDIR/sgr_<protocol>_plane.png and .json (seed means, homogeneous overshoot, wall
 time).  Usage:
-    python scripts/fig_sgr_planes.py --protocol quench|cool [--out DIR] [--figdir DIR]
+    python scripts/fig_sgr_planes.py --protocol quench|cool|age [--out DIR] [--figdir DIR]
         [--seeds K] [--elements M] [--streamlines N] [--n-contour NC] [--quick] [--quiet]
 --quick: a 3 x 3 plane, M = 2000, 1 seed, contours from the plane itself (a smoke test);
 its figure goes to DIR, not docs/.  --n-contour 0: contours from the plane itself.
@@ -41,6 +42,7 @@ GDOT = (1e-4, 1e-1)  # log-spaced
 ANNEALING = {
     "quench": [1.1, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0],
     "cool": list(np.geomspace(1e-3, 10 ** -0.5, 7)),
+    "age": list(np.geomspace(1e2, 1e10, 7)),
 }
 PROTOCOLS = tuple(ANNEALING)
 
