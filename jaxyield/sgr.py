@@ -307,7 +307,7 @@ def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, eleme
               homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
     """One banded (or homogeneous-ensemble) SGR run; :class:`jaxyield.Curves` saved at
     ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble core's
-    active-set stepper; options as for the EPM; at x > 0 opt-in, see the module) or
+    active-set stepper, at any x; options as for the EPM) or
     "paper" (fixed Dt = ``dt``; every protocol, any x).
     Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
     require_x64("solve_sgr")
