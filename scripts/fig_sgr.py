@@ -121,6 +121,11 @@ def main(argv=None):
         cd = {}
         for tag in sorted({"c", "d"} & set(panels)):
             pts = cd_points(protocol, tag, q)
+            if protocol == "age":  # t_w changes with gdot: one point a call, not the grid of all pairs
+                cd[tag] = [(jy.phase_diagram("sgr", [gg], seeds=1, store=os.path.join(
+                    args.out, f"sgr_{protocol}_{tag}", f"point{i}"), **{ann: [aa]}, **common), gg, aa)
+                    for i, (gg, aa) in enumerate(pts)]
+                continue
             g = sorted({p[0] for p in pts})
             a = sorted({p[1] for p in pts})
             ds = jy.phase_diagram("sgr", g, seeds=1, store=os.path.join(args.out, f"sgr_{protocol}_{tag}"),
@@ -130,7 +135,7 @@ def main(argv=None):
         print(f"fig_sgr.py: {e}", file=sys.stderr)
         sys.exit(2)
     wall = time.perf_counter() - t0
-    caption = (f"SGR, protocol {protocol}; N={args.streamlines}, M={elements}, method {method}, "
+    caption = (f"SGR, protocol {protocol}; N={args.streamlines}, M={elements}, method {args.method}, "
                f"eta=w=0.05, delta=1e-3; panel b: {args.seeds} seed(s) a point")
     png = os.path.join(args.out, f"sgr_{protocol}.png")
     draw(png, protocol, panels, ab, cd, caption)

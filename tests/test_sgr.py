@@ -284,8 +284,10 @@ def test_thermal_fast_in_time_order_against_renewal():
 def test_thermal_fast_at_small_x_is_the_athermal_stepper():
     """x = 1e-3 (ageing at that x leaves E ~ rho) through the thermal path against x = 0
     from E ~ rho (quench from x0 = 1e4) through the athermal one, both banded with our
-    stepper: peak, its strain and S_max within 4 combined standard errors."""
-    kw = dict(method="fast", streamlines=8, elements=2000, seeds=6, strain_max=3.0)
+    stepper: peak, its strain and S_max within 4 combined standard errors (12 seeds: S_max
+    of this ductile start is a max over noise, heavy-tailed over seeds, and 6 seeds' se
+    was measured too small by 2-3x)."""
+    kw = dict(method="fast", streamlines=8, elements=2000, seeds=12, strain_max=3.0)
     hot = jy.run("sgr", 1e-2, 1.0, protocol="age", x=1e-3, **kw)
     cold = jy.run("sgr", 1e-2, 1e4, protocol="quench", **kw)
     assert hot.ok.all() and cold.ok.all()
