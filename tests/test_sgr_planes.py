@@ -36,3 +36,26 @@ def test_quick_plane_script_and_cli_plot(tmp_path):
     np.testing.assert_allclose(ds.B_max.mean("seed").values, b)
     assert main(["plot", str(out / "sgr_quench_plane"), "--out", str(tmp_path / "cli.png")]) == 0
     assert (tmp_path / "cli.png").stat().st_size > 10_000
+
+
+def test_si_figure_script_ageing_panel_d(tmp_path):
+    """scripts/fig_sgr.py for ageing, panel d only, tiny: it writes its figure with our
+    stepper, and runs only the caption's (gdot, t_w) pairs (gdot t_w fixed), one store a
+    point, not the grid of all pairs."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "fig_sgr.py"), "--protocol", "age", "--quick",
+           "--panels", "d", "--elements", "100", "--streamlines", "4", "--out", str(out), "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ, MPLBACKEND="Agg"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "sgr_age.png").stat().st_size > 10_000
+    res = json.loads((out / "sgr_age.json").read_text())
+    assert res["panels"] == ["d"] and "method fast" in res["caption"]
+
+    import jaxyield as jy
+
+    stores = sorted((out / "sgr_age_d").iterdir())
+    assert len(stores) == 3
+    for s in stores:
+        ds = jy.load(s)
+        assert ds.sizes["gdot"] == ds.sizes["tw"] == 1 and int(ds.n_failed.sum()) == 0
+        assert np.isclose(float(ds.gdot[0] * ds.tw[0]), 10.0)
