@@ -233,19 +233,23 @@ def test_thermal_paper_scheme_converges_to_renewal_as_dt_falls():
     _thermal_against_renewal(0.3, 0.0125, 5000, 6, 1.5e-3)
 
 
-def test_thermal_fast_against_renewal():
-    """Our stepper at x = 0.3 (homogeneous, w = 0: independent elements) against the
-    deterministic curve: within 4 standard errors plus 0.1% (the reference's accuracy and
-    the stepper's measured residual, README, SGR)."""
-    seeds = 8
-    r = jy.run("sgr", 1e-2, 1e3, protocol="age", x=0.3, homogeneous=True, method="fast", streamlines=4,
-               elements=5000, seeds=seeds, w=0.0, strain_max=2.5)
+def _fast_ageing_against_renewal(seeds, **kw):
+    """Our stepper's homogeneous ensemble at x = 0.3, t_w = 1e3, gdot = 1e-2, w = 0
+    (independent elements): (strain, seed mean, its se, the deterministic renewal curve)."""
+    r = jy.run("sgr", 1e-2, 1e3, protocol="age", x=0.3, homogeneous=True, method="fast", seeds=seeds, w=0.0, **kw)
     assert r.ok.all()
     with x64():
         p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
         det = np.asarray(jax.jit(sgr.homogeneous_curves)(p, jnp.asarray(r.strain)).stress)
-    mean, se = r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds)
-    at = r.strain > 0.3
+    return r.strain, r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds), det
+
+
+def test_thermal_fast_against_renewal():
+    """Our stepper at x = 0.3 (homogeneous, w = 0: independent elements) against the
+    deterministic curve: within 4 standard errors plus 0.1% (the reference's accuracy and
+    the stepper's measured residual, README, SGR)."""
+    strain, mean, se, det = _fast_ageing_against_renewal(8, streamlines=4, elements=5000, strain_max=2.5)
+    at = strain > 0.3
     assert np.all(np.abs(det - mean)[at] < 4 * se[at] + 1e-3 * det[at]), np.max(np.abs(det - mean)[at] - 4 * se[at])
     assert det.max() > 1.15
 
@@ -267,17 +271,11 @@ def test_thermal_fast_in_time_order_against_renewal():
     of time order showed most (N = 20, M = 2000, homogeneous, w = 0: Sigma 0.36% low at the
     peak, about 15 standard errors of 128 seeds): through the peak and the drop, the mean
     within 3.5 se plus the reference's own accuracy (3e-4)."""
-    seeds = 128
-    r = jy.run("sgr", 1e-2, 1e3, protocol="age", x=0.3, homogeneous=True, method="fast", streamlines=20,
-               elements=2000, seeds=seeds, seed=100, w=0.0, strain_max=2.4, dl_max=0.01)
-    assert r.ok.all()
-    with x64():
-        p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
-        det = np.asarray(jax.jit(sgr.homogeneous_curves)(p, jnp.asarray(r.strain)).stress)
-    mean, se = r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds)
-    at = r.strain > 0.2
+    strain, mean, se, det = _fast_ageing_against_renewal(128, streamlines=20, elements=2000, strain_max=2.4,
+                                                         seed=100, dl_max=0.01)
+    at = strain > 0.2
     excess = np.abs(det - mean)[at] - 3.5 * se[at] - 3e-4 * det[at]
-    assert np.all(excess < 0), (np.max(excess), r.strain[at][np.argmax(excess)])
+    assert np.all(excess < 0), (np.max(excess), strain[at][np.argmax(excess)])
 
 
 @pytest.mark.slow
