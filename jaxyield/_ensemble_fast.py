@@ -75,7 +75,10 @@ class FastState(eqx.Module):
     all (a uniform law: then nothing per element is stored); a thermal law stores trap
     depths E there.  t_left: time to the thermal horizon [tau0] (inf for athermal laws);
     wq: for a thermal law, the instant in the step a W entry is queued to yield at (a
-    queue entry whose instant no longer matches was cancelled by a kick)."""
+    queue entry whose instant no longer matches was cancelled by a kick).  jrate (N,):
+    the predicted stress-jump rate of each streamline [G/tau0] (an average of the last
+    steps' jumps, see ``predict`` in :func:`solve`); jpred (N,): the jumps the last step
+    predicted [G]."""
 
     l_rel: jax.Array
     clock: jax.Array
@@ -99,6 +102,8 @@ class FastState(eqx.Module):
     wthr: jax.Array
     t_left: jax.Array
     wq: jax.Array
+    jrate: jax.Array
+    jpred: jax.Array
 
 
 def _at(a, i):
@@ -193,18 +198,22 @@ def _sort_pending(qpos, qty, head, qlen, chunk, grow=(1, 4, 16, 64)):
     return qpos, qty
 
 
-def _rates(p, st, m, homogeneous, h):
-    """Streamline rates of an implicit step of length h (h = 0: explicit)."""
+def _rates(p, st, m, homogeneous, h, predict=False):
+    """Streamline rates of an implicit step of length h (h = 0: explicit); with
+    ``predict``, the step's stress jumps are taken as h * jrate, implicitly with the rest."""
     sig = p.G * (st.lsum / m + st.gamma)
     if homogeneous:
         return jnp.full_like(sig, p.gdot)
+    if predict:
+        sig = sig + h * st.jrate
     return force_balance(sig, p.gdot, p.eta, p.G * h)
 
 
-def readout(p, st, m, homogeneous):
+def readout(p, st, m, homogeneous, predict=False):
     """(Sigma, B): B = var_n(gdot_n)/gdot^2 with the continuous-time rates (see module):
     the implicit rates of the last step, with each of its stress jumps counted at its
-    exact decay instead of the implicit weight."""
+    exact decay instead of the implicit weight (and, with ``predict``, the predicted
+    jumps of the next step of the same length in the implicit part)."""
     sig = p.G * (st.lsum / m + st.gamma)
     total = total_stress(sig, p.gdot, p.eta)
     if homogeneous:
@@ -212,6 +221,8 @@ def readout(p, st, m, homogeneous):
     h = st.h_prev
     jw = st.jump_w - jnp.mean(st.jump_w)
     j = st.jump - jnp.mean(st.jump)
+    if predict:
+        sig = sig + h * st.jrate
     gd = force_balance(sig, p.gdot, p.eta, p.G * h) - (jw / p.eta - j / (p.eta + p.G * h))
     return total, obs.banding_variance(gd, p.gdot)
 
@@ -233,7 +244,7 @@ def init(p, law, key, n, m, *, pad):
         gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
         qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
         jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run, thr=thr, wthr=wthr,
-        t_left=jnp.full((), jnp.inf), wq=zc())
+        t_left=jnp.full((), jnp.inf), wq=zc(), jrate=jnp.zeros((n,)), jpred=jnp.zeros((n,)))
 
 
 def _compact_words(near, count_cap, block):
@@ -358,13 +369,13 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
              key if thermal else st.key))
 
 
-def step(p, law, st, h, m, homogeneous, *, block, chunk):
+def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
     """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok)."""
     n = st.gamma.shape[0]
     s = n * m
     tau0 = p.tau0.astype(jnp.float32)
     h32 = h.astype(jnp.float32)
-    gd = _rates(p, st, m, homogeneous, h)
+    gd = _rates(p, st, m, homogeneous, h, predict > 0)
     g_end = st.gamma + gd * h
     ge32, gd32 = g_end.astype(jnp.float32), gd.astype(jnp.float32)
     gref32 = st.gref.astype(jnp.float32)
@@ -562,16 +573,23 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk):
         st.wlen, qpos, qty, zn, zn, zn, sub, st.wthr, wq, jnp.zeros((), jnp.int32)))
     (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, dsum, jump, jump_w, _, wthr, wq, _) = c
     scale = p.G / m
+    jrate, jpred = st.jrate, st.jpred
+    if predict > 0:  # the jump rate predicted for the next step: an average over steps
+        jpred = h * jrate
+        jrate = (1.0 - predict) * jrate + predict * (scale * jump) / h
     st = FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
                    st.lsum + dsum, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
-                   st.t_left - h, wq)
+                   st.t_left - h, wq, jrate, jpred)
     return st, head >= qlen
 
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
-          block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000):
+          block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000, predict=0.0):
     """One run of the fast method; (Sigma, B) saved at the strains ``strain`` (uniform
     from 0; repeats of the last value are padding and take no steps).
+    predict (0 <= predict < 1; 0: off): the rates of a step include its stress jumps,
+    predicted as h times a running average of the jump rate (weight ``predict`` for the
+    last step); lag_max then bounds the prediction's error instead of the jumps.
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
     s = n * m
     pad = max(block, 3 * chunk)
@@ -587,6 +605,8 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         # |h (gdot + d_n/(eta + G h))| <= dl_max, d_n = mean(sigma) - sigma_n, solved
         # exactly per streamline (quadratics in h), plus the stress-jump (lag) limit
         sig = p.G * (st.lsum / m + st.gamma)
+        if predict > 0:
+            sig = sig + st.h_prev * st.jrate
         d = jnp.zeros_like(sig) if homogeneous else jnp.mean(sig) - sig
         a = p.G * p.gdot
         c = dl_max * p.eta
@@ -596,7 +616,8 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         disc = bb * bb - 4.0 * a * c
         h_bwd = jnp.where((bb < 0) & (disc > 0), 2.0 * c / (-bb + jnp.sqrt(jnp.maximum(disc, 0.0))), jnp.inf)
         h = jnp.minimum(h_max * p.tau0, jnp.min(jnp.minimum(h_fwd, h_bwd)))
-        lag = jnp.max(jnp.abs(st.jump - jnp.mean(st.jump))) / p.G
+        miss = st.jump - st.jpred if predict > 0 else st.jump
+        lag = jnp.max(jnp.abs(miss - jnp.mean(miss))) / p.G
         h_act = jnp.where(lag > 0, st.h_prev * lag_max / jnp.maximum(lag, 1e-300), jnp.inf)
         return jnp.minimum(h, jnp.where(st.h_prev > 0, jnp.minimum(2.0 * st.h_prev, h_act), h))
 
@@ -605,7 +626,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         h_nat = natural(st)
         k = jnp.ceil((t_end - t) / h_nat * (1 - 1e-9))
         h = (t_end - t) / jnp.maximum(k, 1.0)     # equal steps that land on the save time
-        gd = _rates(p, st, m, homogeneous, h)
+        gd = _rates(p, st, m, homogeneous, h, predict > 0)
         need = jnp.any(jnp.abs(st.gamma + gd * h - st.gref) >= st.margin) | (h > st.t_left)
         adv = jnp.abs(gd) * h
         m_floor = margin_steps * jnp.maximum(adv, 0.1 * jnp.max(adv))
@@ -613,7 +634,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
             lambda q: q[1],
             lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h), False),
             (st, need))
-        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk)
+        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 
     def save(c, k):
@@ -622,7 +643,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         st, t, ok, count, nreb, _ = jax.lax.while_loop(
             lambda c: (c[1] < c[5] * (1 - 1e-12)) & (c[3] < max_steps), one_step,
             (st, t, ok, count, nreb, t_end))
-        return (st, t, ok, count, nreb), readout(p, st, m, homogeneous)
+        return (st, t, ok, count, nreb), readout(p, st, m, homogeneous, predict > 0)
 
     z = jnp.zeros((), jnp.int32)
     init_c = (st0, jnp.zeros(()), jnp.array(True), z, z)

@@ -98,6 +98,14 @@ def epm_init(p: EPMParams, key, n, m, dt) -> EPMState:
 
 
 
+# The fast method's EPM defaults: steps of up to 0.01 strain on any streamline, with the
+# step's stress jumps predicted in its force balance (a running average, weight 0.3) and
+# the prediction's miss bounded by 0.0025 strain.  Against a fine run (dl_max 5e-4,
+# h_max 1) they are as close as the earlier default (dl_max 0.0025 without prediction),
+# in 2.6-3.5x fewer steps (README, EPM speed against error).
+FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
+
+
 def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
               homogeneous=False, dt=PAPER_DT, chunk=512, observe=None, **fast):
     """One ensemble run; :class:`jaxyield.Curves` saved at the strains in ``strain``
@@ -105,7 +113,7 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
 
     method="fast" (default, as in :func:`run_epm`): our continuous-time active-set scheme
     (:mod:`jaxyield._ensemble_fast`); keyword options there (h_max [tau0], dl_max: most strain
-    of any streamline per step, lag_max, max_steps, ...).  method="paper": fixed Dt = ``dt``
+    of any streamline per step, lag_max, predict, max_steps, ...; defaults FAST_DEFAULTS).  method="paper": fixed Dt = ``dt``
     (refused where unstable, see :func:`check_paper_stability`); ``chunk``: yields
     processed per inner iteration.  observe (paper method only): a function
     ``observe(p, state) -> pytree`` evaluated on the :class:`EPMState` at every save after
@@ -119,7 +127,7 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
     if method == "fast":
         if observe is not None:
             raise ValueError("observe applies to method='paper' only")
-        cfg = tuple(sorted(fast.items()))
+        cfg = tuple(sorted({**FAST_DEFAULTS, **fast}.items()))
         return _ensemble.fast_solver(n, m, homogeneous, cfg)(p, epm_law(p), key, strain)
     if fast:
         raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
@@ -145,9 +153,11 @@ def check_sweep(p, method, streamlines, options):
         bad = sorted(set(options) & {"dt", "chunk"})
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
-        for name, hi in (("h_max", None), ("dl_max", 0.1)):
+        for name, hi in (("h_max", None), ("dl_max", 0.1), ("lag_max", 0.1)):
             if name in options:
                 V.number(name, options[name], lo=0, lo_open=True, hi=hi)
+        if "predict" in options:
+            V.number("predict", options["predict"], lo=0, hi=1, hi_open=True)
 
 
 def run_cost(p, strain_max):
@@ -195,13 +205,15 @@ HOMOGENEOUS_METHODS = ("master", "meanfield", "fast", "ensemble", "paper")
 
 def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
             eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512, h_max=10.0, dl_max=0.0025, max_steps=2_000_000, dt=PAPER_DT,
+            chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, dt=PAPER_DT,
             memory_budget=4e9):
     """Run the EPM at one (gdot, ltilde); returns a :class:`jaxyield.Run` (float64 inside,
     whatever the global JAX setting).
 
     Banded runs: method "fast" (default; our continuous-time active-set scheme, steps of
-    at most ``h_max`` tau0 and ``dl_max`` strain on any streamline, at most ``max_steps``
+    at most ``h_max`` tau0 and ``dl_max`` strain on any streamline (default 0.01), the stress
+    jumps predicted in the force balance (``predict``, default 0.3; 0: off) with the
+    prediction's miss at most ``lag_max`` (default 0.0025) strain, at most ``max_steps``
     steps, see :mod:`jaxyield._ensemble_fast`) or "paper" (the published scheme, Dt = ``dt`` = 0.05).
     homogeneous=True has two variants:
       method "master" (default): the deterministic master equation -- homogeneous flow and
@@ -259,9 +271,13 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
             core = "fast" if method == "fast" else "paper"
             if core == "fast":
-                opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
-                            dl_max=V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1),
+                opts = dict(FAST_DEFAULTS, h_max=V.number("h_max", h_max, lo=0, lo_open=True),
                             max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+                for name, v in (("dl_max", dl_max), ("lag_max", lag_max)):
+                    if v is not None:
+                        opts[name] = V.number(name, v, lo=0, lo_open=True, hi=0.1)
+                if predict is not None:
+                    opts["predict"] = V.number("predict", predict, lo=0, hi=1, hi_open=True)
             else:
                 opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
                 check_paper_stability(p, opts["dt"])

@@ -425,6 +425,11 @@ def check_sweep(p, method, streamlines, options):
         bad = sorted(set(options) & {"dt", "chunk"})
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
+        for name, hi in (("h_max", None), ("dl_max", 0.1), ("lag_max", 0.1)):
+            if name in options:
+                V.number(name, options[name], lo=0, lo_open=True, hi=hi)
+        if "predict" in options:
+            V.number("predict", options["predict"], lo=0, hi=1, hi_open=True)
 
 
 HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
@@ -433,7 +438,7 @@ HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
 def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
             homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
             seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
-            h_max=10.0, dl_max=0.0025, max_steps=2_000_000, memory_budget=4e9):
+            h_max=10.0, dl_max=0.0025, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
@@ -464,6 +469,10 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
                         dl_max=V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1),
                         max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+            if lag_max is not None:
+                opts["lag_max"] = V.number("lag_max", lag_max, lo=0, lo_open=True, hi=0.1)
+            if predict is not None:
+                opts["predict"] = V.number("predict", predict, lo=0, hi=1, hi_open=True)
             batch = seeds
         else:
             opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))

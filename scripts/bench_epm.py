@@ -2,7 +2,8 @@
 
 Cases (gdot, ltilde) = (1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421); the
 paper scheme (Dt = 0.05, the reference) and ours at three accuracy settings (dl_max, h_max)
-= (1e-2, 10) coarse, (2.5e-3, 10) default, (5e-4, 1) fine.  Strain windows (saved every
+= (1e-2, 10) coarse, (2.5e-3, 10) unpredicted (the default before session 8), (1e-2, 10)
+with the stress jumps predicted (the default), (5e-4, 1) fine.  Strain windows (saved every
 0.005): 3.0 at gdot = 1e-2 (the brittle drop is at strain ~1.3, the steady state after),
 2.0 at gdot = 1e-4 (drop at ~1.27 / peak at ~1.0, then part of the steady state).
 
@@ -61,7 +62,10 @@ jax.config.update("jax_enable_x64", True)
 jy.enable_compilation_cache()
 
 CASES = [(1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421)]
-FAST = [("coarse", 1e-2, 10.0), ("default", 2.5e-3, 10.0), ("fine", 5e-4, 1.0)]
+# (name, dl_max, h_max, predict, lag_max): the default predicts the step's stress jumps
+# (jaxyield.epm.FAST_DEFAULTS); "unpredicted" is the default before that
+FAST = [("coarse", 1e-2, 10.0, 0.0, 1e-2), ("unpredicted", 2.5e-3, 10.0, 0.0, 2.5e-3),
+        ("default", 1e-2, 10.0, 0.3, 2.5e-3), ("fine", 5e-4, 1.0, 0.0, 5e-4)]
 N = 20
 DT = 0.05
 DSTRAIN = 0.005
@@ -182,12 +186,12 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
         rows.append(row(case, m, strain, "paper (estimated)", f"Dt {DT:g}", paper_wall,
                         kind=f"estimated: {1e3 * per_step:.3g} ms/step x steps",
                         ms_per_step=1e3 * per_step, steps=float(paper_steps(gdot, strain))))
-    for name, dl, hm in FAST:
-        log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}), {k} seeds")
-        exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm)
+    for name, dl, hm, pr, lag in FAST:
+        log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}, predict {pr:g}, lag_max {lag:g}), {k} seeds")
+        exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm, predict=pr, lag_max=lag)
         r, w, walls = timed_exe(exe, keys_fast, repeats)
         st = stats(strain, r)
-        rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
+        rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}" + (f", predict {pr:g}, lag {lag:g}" if pr else ""), w / k, st, ref,
                         compile_s=tc, walls=[x / k for x in walls],
                         ratio=ratio(paper_wall, w / k)))
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (repeats {[round(x / k, 3) for x in walls]}), "

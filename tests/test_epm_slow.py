@@ -45,7 +45,7 @@ def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
 
 def test_fast_long_and_short_steps_agree_in_banded_flow():
     """The fast method's step is set by accuracy, not stability, in banded flow too:
-    h_max = 10 (default, dl_max 2.5e-3) against h_max = 0.25, dl_max = 5e-4, independent
+    the defaults (h_max 10, dl_max 0.01, jumps predicted) against h_max = 0.25, dl_max = 5e-4, independent
     seeds, M = 2000: S_max, log10 B_max and Sigma at every strain agree within sampling error."""
     kw = dict(elements=2000, seeds=10, strain_max=3.0)
     a = jy.run_epm(3e-3, 0.0562, seed=1, **kw)
