@@ -39,6 +39,14 @@ What makes it fast:
   ``dl_max`` strain of advection on any streamline, and ``lag_max`` of stress-drop strain
   (the yields' stress jumps / G, which reach the rates only at the next step) on any
   streamline relative to the mean, per step, and ``h_max`` tau0.
+* Predicted jumps (``predict`` > 0; the EPM's default).  Without them a step's rates see
+  its own stress jumps only at the next step, so in a steady band (jumps balancing the
+  loading) the implicit force balance needs a stress deficit (eta + G h)/eta times the
+  true one to carry the band's rate: of order G dl on the band, and dl_max must stay
+  small.  With them the step's jumps are taken as h times a running average of the jump
+  rate, inside the implicit solve, which makes that deficit exact in a steady band; what
+  lag_max then bounds is the prediction's miss, large only while the rates change (the
+  stress drop), so the steps stay short there and grow in the band.
 * Readout of B uses the continuous-time rates: the implicit rates for the slow part plus
   each recent stress jump with its exact decay exp(-G (h - t_y)/eta)/eta (the jumps of the
   last step would otherwise count with the implicit weight 1/(eta + G h)).
