@@ -147,3 +147,27 @@ def test_fast_gets_cheap_where_the_paper_scheme_is_dear():
     r = jy.run_epm(1e-4, 0.3, streamlines=N, elements=M, strain_max=0.8, dstrain=0.02)
     assert np.all(r.ok)
     assert int(r.n_steps[0]) < 0.8 / 1e-4 / 0.05 / 10
+
+
+@pytest.mark.parametrize("h", [0.01, 1.0, 10.0])
+def test_predicted_jumps_make_a_steady_band_a_fixed_point(h):
+    """Closed form: a steady band (streamline rates gd*, stress deficits eta (gd* - gdot),
+    jumps cancelling the loading, jump rate -G gd*) is carried at exactly gd* by a step
+    of any length when the jumps are predicted; without the prediction the implicit
+    force balance slows the band's excess rate by eta / (eta + G h)."""
+    with jax.enable_x64(True):
+        p = jy.epm_params(1e-3, 0.1, eta=0.05)
+        n = 4
+        gd_star = 1e-3 * jnp.array([4.0, 0.0, 0.0, 0.0])
+        sigma = 1.0 - p.eta * (gd_star - p.gdot)           # deficits relative to the mean
+        st = F.init(p, epm.epm_law(p), jax.random.PRNGKey(0), n, 8, pad=64)
+        st = eqx.tree_at(lambda s: (s.lsum, s.gamma, s.jrate), st,
+                         (jnp.zeros(n), sigma / p.G, -p.G * gd_star))
+        hh = jnp.asarray(h)
+        with_pred = F._rates(p, st, 8, False, hh, predict=True)
+        without = F._rates(p, st, 8, False, hh)
+        np.testing.assert_allclose(np.asarray(with_pred), np.asarray(gd_star), rtol=0, atol=1e-12)  # round-off of O(1) stresses / (eta + G h)
+        slowed = p.gdot + (gd_star - p.gdot) * p.eta / (p.eta + p.G * hh)
+        np.testing.assert_allclose(np.asarray(without), np.asarray(slowed), rtol=0, atol=1e-12)
+        if h >= 1.0:  # the band then runs far below its rate without the prediction
+            assert np.max(np.abs(np.asarray(without) - np.asarray(gd_star))) > 1e-5
