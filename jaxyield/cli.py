@@ -6,7 +6,7 @@
         [--json] [--out FILE] [--cache-dir DIR | --no-cache]
     jaxyield run epm --gdot G --ltilde L [--homogeneous] [--streamlines N] [--elements M]
         [--seeds K] [--seed S] [--strain-max X] [--method fast|paper|master|ensemble]
-        [--w W] [--eta E] [--dstrain D] [--dt DT] [--h-max H] [--dl-max D] [--chunk C]
+        [--w W] [--eta E] [--dstrain D] [--dt DT] [--h-max H] [--dl-max D] [--lag-max L] [--predict P] [--chunk C]
         [--json] [--out FILE] [--cache-dir DIR | --no-cache]
     jaxyield phase-diagram fluidity --gdot 1e-5:1e-1:9 --tw 1e2:1e12:11 --seeds 10 --out DIR
         [--scheduler ADDRESS | --workers K] [--devices D] [--json] [--quiet] [--method M]
