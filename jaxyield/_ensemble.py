@@ -243,6 +243,21 @@ def check_paper_stability(p, dt):
                          f"|1 - G dt/eta| = {abs(1 - G * dt / eta):g} a step); use method='fast' or a smaller dt")
 
 
+def fast_options(**given):
+    """The fast method's step options that are given (not None), validated: h_max > 0
+    [tau0], 0 < dl_max, lag_max <= 0.1, 0 <= predict < 1 (ValueError naming the option)."""
+    his = dict(h_max=None, dl_max=0.1, lag_max=0.1)
+    out = {}
+    for name, v in given.items():
+        if v is None:
+            continue
+        if name == "predict":
+            out[name] = V.number(name, v, lo=0, hi=1, hi_open=True)
+        else:
+            out[name] = V.number(name, v, lo=0, lo_open=True, hi=his[name])
+    return out
+
+
 def check_sizes(n, m, chunk=None):
     """Validated (streamlines, elements, chunk)."""
     n = V.integer("streamlines", n, lo=1, hi=10_000)

@@ -153,11 +153,7 @@ def check_sweep(p, method, streamlines, options):
         bad = sorted(set(options) & {"dt", "chunk"})
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
-        for name, hi in (("h_max", None), ("dl_max", 0.1), ("lag_max", 0.1)):
-            if name in options:
-                V.number(name, options[name], lo=0, lo_open=True, hi=hi)
-        if "predict" in options:
-            V.number("predict", options["predict"], lo=0, hi=1, hi_open=True)
+        _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
 
 
 def run_cost(p, strain_max):
@@ -271,13 +267,9 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
             core = "fast" if method == "fast" else "paper"
             if core == "fast":
-                opts = dict(FAST_DEFAULTS, h_max=V.number("h_max", h_max, lo=0, lo_open=True),
+                opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
+                                                                    predict=predict),
                             max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
-                for name, v in (("dl_max", dl_max), ("lag_max", lag_max)):
-                    if v is not None:
-                        opts[name] = V.number(name, v, lo=0, lo_open=True, hi=0.1)
-                if predict is not None:
-                    opts["predict"] = V.number("predict", predict, lo=0, hi=1, hi_open=True)
             else:
                 opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
                 check_paper_stability(p, opts["dt"])

@@ -425,11 +425,7 @@ def check_sweep(p, method, streamlines, options):
         bad = sorted(set(options) & {"dt", "chunk"})
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
-        for name, hi in (("h_max", None), ("dl_max", 0.1), ("lag_max", 0.1)):
-            if name in options:
-                V.number(name, options[name], lo=0, lo_open=True, hi=hi)
-        if "predict" in options:
-            V.number("predict", options["predict"], lo=0, hi=1, hi_open=True)
+        _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
 
 
 HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
@@ -466,13 +462,8 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
                        reported=reported(p.protocol), banding_measure="banding_std")
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         if method == "fast":
-            opts = dict(h_max=V.number("h_max", h_max, lo=0, lo_open=True),
-                        dl_max=V.number("dl_max", dl_max, lo=0, lo_open=True, hi=0.1),
+            opts = dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max, predict=predict),
                         max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
-            if lag_max is not None:
-                opts["lag_max"] = V.number("lag_max", lag_max, lo=0, lo_open=True, hi=0.1)
-            if predict is not None:
-                opts["predict"] = V.number("predict", predict, lo=0, hi=1, hi_open=True)
             batch = seeds
         else:
             opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
