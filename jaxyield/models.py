@@ -106,9 +106,9 @@ _REGISTRY: dict = {}
 _ENSEMBLE_STEPPER_OPTIONS = (
     Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
     Option("h_max", "fast method's longest step [tau0] (default 10)"),
-    Option("dl_max", "fast method's most strain of a streamline per step (default: EPM 0.01, SGR 0.0025)"),
+    Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)"),
     Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025)"),
-    Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; default: EPM 0.3, SGR 0)"),
+    Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; default 0.3)"),
     Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
     Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
 )

@@ -303,20 +303,28 @@ def sgr_law(p: SGRParams):
 
 # --------------------------------------------------------------------------- kernels
 
+# The fast method's SGR defaults, as the EPM's (jaxyield.epm.FAST_DEFAULTS): steps of up to
+# 0.01 strain on any streamline with the step's stress jumps predicted in its force balance.
+# Against a fine run (dl_max 1e-3, h_max 1) as close as the earlier default (dl_max 0.0025
+# without prediction) in 3-4x fewer steps (README, SGR speed against error).
+FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
+
+
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
               homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
     """One banded (or homogeneous-ensemble) SGR run; :class:`jaxyield.Curves` saved at
     ``strain`` with B = std_y(gdot_n)/gdot.  method "fast" (ours, the ensemble core's
     active-set stepper, at any x; options as for the EPM) or
-    "paper" (fixed Dt = ``dt``; every protocol, any x).
-    Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
+    "paper" (fixed Dt = ``dt``; every protocol, any x).  Fast options default to
+    FAST_DEFAULTS.  Not jitted itself (use :func:`jaxyield.epm_jit` for the fast method)."""
     require_x64("solve_sgr")
     n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
     check_strain(strain)
     strain = jnp.asarray(strain, jnp.float64)
     law = sgr_law(p)
     if method == "fast":
-        curves = _ensemble.fast_solver(n, m, homogeneous, tuple(sorted(fast.items())))(p, law, key, strain)
+        cfg = tuple(sorted({**FAST_DEFAULTS, **fast}.items()))
+        curves = _ensemble.fast_solver(n, m, homogeneous, cfg)(p, law, key, strain)
     else:
         V.choice("method", method, ("fast", "paper"))
         if fast:
@@ -434,7 +442,7 @@ HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
 def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
             homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
             seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
-            h_max=10.0, dl_max=0.0025, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9):
+            h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
@@ -462,7 +470,8 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
                        reported=reported(p.protocol), banding_measure="banding_std")
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         if method == "fast":
-            opts = dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max, predict=predict),
+            opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
+                                                                predict=predict),
                         max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
             batch = seeds
         else:

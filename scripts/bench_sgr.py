@@ -7,8 +7,10 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
 * quench, x0 = 1.5 (brittle) and cool, alpha = 1e-2 (from x0 = 5), both athermal, and
   age, t_w = 1e4 at x = 0.3 (thermal; the peak is at ~1.8): each with the paper scheme
   (Dt = 0.05, the reference), a second paper ensemble on independent seeds (the noise
-  floor), and ours at three accuracy settings (dl_max, h_max) = (1e-2, 10) coarse,
-  (2.5e-3, 10) default, (5e-4, 1) fine.  --cases picks a subset.
+  floor), and ours at four accuracy settings (dl_max, h_max, predict, lag_max):
+  (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the default before
+  session 9), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
+  stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -74,7 +76,11 @@ CASES = [  # (protocol, annealing value, label, extra run options, window)
     ("cool", 1e-2, "cool alpha=1e-2 (x0=5)", {}, 4.0),
 ]
 AGE = ("age", 1e4, "age tw=1e4 x=0.3", {"x": 0.3}, 4.0)
-FAST = [("coarse", 1e-2, 10.0), ("default", 2.5e-3, 10.0), ("fine", 5e-4, 1.0)]
+# (name, dl_max, h_max, predict, lag_max)
+FAST = [("coarse", 1e-2, 10.0, 0.0, 1e-2), ("unpredicted", 2.5e-3, 10.0, 0.0, 2.5e-3),
+        ("default", 1e-2, 10.0, 0.3, 2.5e-3), ("fine", 5e-4, 1.0, 0.0, 5e-4)]
+DEFAULT = FAST[2]
+assert dict(zip(("dl_max", "h_max", "predict", "lag_max"), DEFAULT[1:])) == dict(sgr.FAST_DEFAULTS, h_max=10.0)
 SEED_PAPER, SEED_FLOOR, SEED_OURS = 0, 1, 2   # jy.run's seed: keys split from PRNGKey(seed)
 SHORT_STEPS = 200
 SMOOTH = 0.05          # strain half-width of the RMS smoothing of the paper's seed std of Σ
@@ -94,6 +100,10 @@ def run(case, method, m, k, seed, window, **opts):
     protocol, value, _, extra, _ = case
     return jy.run("sgr", GDOT, value, protocol=protocol, method=method, streamlines=N, elements=m,
                   seeds=k, seed=seed, strain_max=window, **extra, **opts)
+
+
+def setting(dl, hm, pr):
+    return f"dl {dl:g}, h {hm:g}" + (f", predict {pr:g}" if pr else "")
 
 
 def paper_steps(window):
@@ -203,12 +213,13 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
                         stats(r2), ref))
     calib = calibrate(case, m, k, short_steps, repeats, paper_wall, rows[0], tag)
     default_wall = None
-    for name, dl, hm in FAST:
-        log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}), {k} seeds")
-        fn = lambda dl=dl, hm=hm: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm)
+    for name, dl, hm, pr, lag in FAST:
+        log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}, predict {pr:g}, lag_max {lag:g}), {k} seeds")
+        fn = lambda dl=dl, hm=hm, pr=pr, lag=lag: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm,
+                                                      predict=pr, lag_max=lag)
         rf, w, ws = timed_batch(fn, repeats)
         st = stats(rf)
-        rows.append(row(case, m, window, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w / k, st, ref,
+        rows.append(row(case, m, window, f"ours, {name}", setting(dl, hm, pr), w / k, st, ref,
                         compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k)))
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (warm batches {[round(x, 2) for x in ws]} s), ok={st['ok']}")
         if name == "default":
@@ -263,15 +274,16 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
             rows.append(row(case, mb, window, "paper (measured, 1 seed)", f"Dt {DT:g}", paper_wall, stats(r),
                             compile_s=r.compile_s, lower_bound_over_measured=est / paper_wall))
             log(f"{tag}: paper: {paper_wall:.3g} s/run; estimate (lower bound) / measured = {est / paper_wall:.3g}")
-    name, dl, hm = FAST[1]
+    name, dl, hm, pr, lag = DEFAULT
     if predicted is not None and predicted > big_budget:
         log(f"{tag}: ours skipped (predicted {predicted:.0f} s > {big_budget:.0f} s)")
-        rows.append(row(case, mb, window, f"ours, {name}", f"dl {dl:g}, h {hm:g}", None,
+        rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr), None,
                         timing=f"skipped: predicted {predicted:.0f} s > budget {big_budget:.0f} s"))
         return rows
     log(f"{tag}: ours, {name}, 1 seed")
-    rf, w, ws = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, dl_max=dl, h_max=hm), 1)
-    rows.append(row(case, mb, window, f"ours, {name}", f"dl {dl:g}, h {hm:g}", w, stats(rf),
+    rf, w, ws = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, dl_max=dl, h_max=hm,
+                                        predict=pr, lag_max=lag), 1)
+    rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr), w, stats(rf),
                     timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
