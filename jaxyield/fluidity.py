@@ -172,13 +172,20 @@ def _laplacian_zero_flux(f, n):
     return (pad[2:] - 2.0 * f + pad[:-2]) * n**2
 
 
+def local_rates(gd, sigma, tau, p):
+    """The model's local laws in the SI's form (f, g) = (d_t sigma [G/tau0], d_t tau
+    without diffusion [1]) at local shear rate gd [1/tau0]: f = G gd - sigma/tau,
+    g = 1 - |gd| tau / (1 + |gd| tau0).  Elementwise; jacfwd gives the SI's f_gdot, g_tau..."""
+    agd = jnp.abs(gd)
+    return p.G * gd - sigma / tau, 1.0 - agd * tau / (1.0 + agd * p.tau0)
+
+
 def _banded_vf(t, y, p):
     sigma, tau = y[0], y[1]
     n = sigma.shape[0]
     gd = force_balance(sigma, p.gdot, p.eta)
-    agd = jnp.abs(gd)
-    dsigma = p.G * gd - sigma / tau
-    dtau = 1.0 - agd * tau / (1.0 + agd * p.tau0) + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)
+    dsigma, g = local_rates(gd, sigma, tau, p)
+    dtau = g + (p.l0**2 / p.tau0) * _laplacian_zero_flux(tau, n)
     return jnp.stack([dsigma, dtau])
 
 

@@ -1,0 +1,93 @@
+"""Linear stability (jaxyield.stability): autodiff Jacobians against the SI's closed forms,
+omega = -d_t Sigma where the SI derives it, and the linear prediction of B against
+banded runs of the nonlinear model."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield import fluidity as fl
+from jaxyield import stability as st
+
+CELLS = 48
+
+
+def _state(gdot=3e-3, tw=1e7, sigma=2.3, tau=4.0e5, **kw):
+    return fl.fluidity_params(gdot, tw, **kw), jnp.float64(sigma), jnp.float64(tau)
+
+
+def test_local_jacobian_is_the_si_closed_form():
+    """jacfwd of the model's local laws f, g against the hand derivatives of
+    f = G gd - sigma/tau, g = 1 - |gd| tau/(1 + |gd| tau0), to 1e-10 relative."""
+    p, s, t = _state(G=1.3, tau0=0.7)
+    fg = lambda a: jnp.stack(fl.local_rates(a[0], a[1], a[2], p))
+    J = np.asarray(jax.jacfwd(fg)(jnp.stack([p.gdot, s, t])))
+    g, G, t0 = float(p.gdot), 1.3, 0.7
+    s, t = float(s), float(t)
+    want = np.array([[G, -1 / t, s / t**2], [-t / (1 + g * t0) ** 2, 0.0, -g / (1 + g * t0)]])
+    np.testing.assert_allclose(J, want, rtol=1e-10, atol=1e-300)
+    om, ratio = st.fluidity_si_omega(p, jnp.float64(s), jnp.float64(t))
+    np.testing.assert_allclose(float(om), t / (1 + g * t0) ** 2 * (s / t**2) / G - g / (1 + g * t0), rtol=1e-10)
+    np.testing.assert_allclose(float(ratio), -s / t**2 / G, rtol=1e-10)  # the SI takes its log: |.|
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_mode_matrix_is_the_linearised_model(m):
+    """jacfwd of the method-of-lines field along cos(m pi y) against the closed form: force
+    balance d_gdot = -d_sigma/eta, and the zero-flux grid Laplacian's eigenvalue
+    -4 N^2 sin^2(m pi/2N) on the tau diffusion; in (d_sigma, d_tau) and in (d_sigma, d_u)."""
+    p, s, t = _state(eta=0.03, l0=0.02)
+    A = np.asarray(st.fluidity_mode_matrix(p, s, t, m * math.pi, CELLS))
+    g, eta, D = float(p.gdot), 0.03, 0.02**2
+    s, t = float(s), float(t)
+    lam = 4 * CELLS**2 * math.sin(m * math.pi / (2 * CELLS)) ** 2
+    want = np.array([[-1 / eta - 1 / t, s / t**2], [t / (1 + g) ** 2 / eta, -g / (1 + g) - D * lam]])
+    np.testing.assert_allclose(A, want, rtol=1e-10)
+    Au = np.asarray(st.fluidity_mode_matrix(p, jnp.float64(s), jnp.float64(t), m * math.pi, CELLS, log_tau=True))
+    # u = log tau: d_u = d_tau / tau, and d_t d_u = (d_t d_tau)/tau - (g/tau) d_u
+    g_base = 1 - g * t / (1 + g)
+    want_u = np.array([[want[0, 0], want[0, 1] * t], [want[1, 0] / t, want[1, 1] - g_base / t]])
+    np.testing.assert_allclose(Au, want_u, rtol=1e-10, atol=1e-14)
+
+
+def test_bad_wavenumber_is_refused():
+    with pytest.raises(ValueError, match="k must be m\\*pi"):
+        st.fluidity_stability(1e-3, 1e6, k=2.0, cells=CELLS)
+    with pytest.raises(ValueError, match="tw"):
+        st.fluidity_stability(1e-3, -1.0, cells=CELLS)
+
+
+@pytest.fixture(scope="module")
+def si_limit():
+    """eta -> 0, l0 = 0, slow shear: where the SI derives omega = -d_t Sigma."""
+    return st.fluidity_stability(1e-4, 1e8, eta=1e-4, l0=0.0, cells=CELLS)
+
+
+def test_omega_is_minus_dSigma_dt_in_the_si_limit(si_limit):
+    s = si_limit.summary()
+    assert s["ok"] and s["omega_max"] > 0 and s["strain_omega_positive"] is not None
+    assert s["rel_err_omega_vs_minus_dSigma_dt"] < 0.01, s
+    # omega turns positive where the stress starts to fall (the peak), to a save interval
+    assert abs(s["strain_omega_positive"] - s["strain_at_peak"]) <= 0.011
+    # the linear system's growth over the drop is the SI's integrated form, exp(int omega dt)
+    # times the eigenvector-spinning factor (-f_tau/f_gdot)(t)/(-f_tau/f_gdot)(t_peak), to 1%
+    assert abs(s["log_growth_over_drop"] - s["log_growth_si_over_drop"]) < 0.01 * s["log_growth_si_over_drop"], s
+    # and exceeds the bare exp(Delta Sigma) by that factor (about e^1.9 here): not negligible
+    assert s["log_growth_over_drop"] > s["stress_drop"] + 1.0, s
+
+
+def test_omega_departs_from_minus_dSigma_dt_with_diffusion():
+    """With l0 kept the growing eigenvalue is -d_t Sigma - (l0 k)^2/tau0: at gdot = 1e-5
+    (omega ~ 1e-5, as the damping pi^2 l0^2 = 1e-5) the SI's relation fails by O(1)."""
+    s = st.fluidity_stability(1e-5, 1e9, cells=CELLS).summary()
+    lam = 4 * CELLS**2 * math.sin(math.pi / (2 * CELLS)) ** 2 * 1e-6
+    assert s["rel_err_omega_vs_minus_dSigma_dt"] > 0.3
+    # the shift is the diffusion rate, to the eta correction's order
+    r = st.fluidity_stability(1e-5, 1e9, cells=CELLS)
+    pos = r.omega > 0
+    shift = (r.minus_dSigma_dt - r.omega)[pos]
+    np.testing.assert_allclose(shift, lam, rtol=0.05)
