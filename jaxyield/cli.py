@@ -14,6 +14,9 @@
         [--curves] [--order cost|grid] [model options as for run]
     jaxyield phase-diagram epm --gdot ... --ltilde ... (likewise)
     jaxyield plot DIR [--out FILE]
+    jaxyield stability fluidity --gdot G --tw T [--k K] [--eta E] [--l0 L] [--delta D]
+        [--cells N] [--strain-max X] [--banded [--seeds K] [--seed S] [--streamlines N]]
+        [--json] [--plot FILE]
     jaxyield --version
 
 Ranges a:b:n are n log-spaced values from a to b; lists v1,v2,... work too.  A phase
@@ -111,6 +114,25 @@ def _sweep_parsers(sub):
         mp.add_argument("--quiet", action="store_true", help="no progress bar")
         mp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
         mp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    sp = sub.add_parser("stability", help="linear stability of the homogeneous base state (SI section 1)")
+    sm = sp.add_subparsers(dest="model", required=True, parser_class=_Parser)
+    fp = sm.add_parser("fluidity", help="fluidity model: autodiff Jacobians along the homogeneous run")
+    fp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+    fp.add_argument("--tw", required=True, help="sample age at the start of shear [tau0]")
+    fp.add_argument("--k", default=str(np.pi), help="the mode's wavenumber, m*pi (default pi)")
+    fp.add_argument("--eta", default="0.05", help="solvent viscosity (default 0.05)")
+    fp.add_argument("--l0", default="1e-3", help="diffusion length of tau (default 1e-3)")
+    fp.add_argument("--delta", default="0.01", help="noise amplitude relative to gdot (default 0.01)")
+    fp.add_argument("--cells", default=None, help="grid of the model's vector field (default 300)")
+    fp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
+    fp.add_argument("--banded", action="store_true", help="also run the banded model for the measured B_max")
+    fp.add_argument("--seeds", default="4", help="banded realisations (default 4)")
+    fp.add_argument("--seed", default="0", help="base random seed of the banded runs")
+    fp.add_argument("--streamlines", default=None, help="cells of the banded runs (default 300)")
+    fp.add_argument("--json", action="store_true", help="print one JSON object")
+    fp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
+    fp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+    fp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
@@ -268,6 +290,46 @@ def _plot(a):
     return 0
 
 
+def _stability(a):
+    from ._runtime import enable_compilation_cache
+    from .results import dumps
+    from .stability import DEFAULT_CELLS, fluidity_stability
+
+    num = lambda name, v: _number_arg(name, v)
+    kw = dict(eta=num("eta", a.eta), l0=num("l0", a.l0), delta=num("delta", a.delta), k=num("k", a.k),
+              cells=DEFAULT_CELLS if a.cells is None else _int_arg("cells", a.cells, lo=2),
+              strain_max=None if a.strain_max is None else num("strain-max", a.strain_max), banded=a.banded,
+              seeds=_int_arg("seeds", a.seeds, lo=1), seed=_int_arg("seed", a.seed),
+              streamlines=None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=2))
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
+    res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
+    s = res.summary()
+    if a.plot:
+        from .plotting import stability_figure
+
+        stability_figure(res, a.plot)
+    if a.json:
+        print(dumps(s))
+    else:
+        print(f"fluidity stability gdot={s['gdot']:g} tw={s['tw']:g} k={s['k']:.4g} ({s['cells']} cells)")
+        for key in ("omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
+                    "rel_err_omega_si_vs_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
+                    "log_growth_si_over_drop", "predicted_B_max", "measured_B_max", "wall_s"):
+            print(f"  {key:38s} {_fmt(s[key])}")
+    if not s["ok"]:
+        print("jaxyield: error: the base-state solve failed (non-finite or step cap)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _number_arg(name, v):
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"--{name} must be a number (got {v!r})") from None
+
+
 def write_curves(path, result, meta):
     """Write strain, Sigma and B per seed.  .csv: '#'-commented JSON header, then columns
     strain, stress_seed0.., banding_seed0..; otherwise .npz with arrays strain (T,),
@@ -399,6 +461,8 @@ def main(argv=None):
             return _phase_diagram(a)
         if a.command == "plot":
             return _plot(a)
+        if a.command == "stability":
+            return _stability(a)
     except (_UsageError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxyield: error: {msg}", file=sys.stderr)

@@ -186,3 +186,53 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
         fig.savefig(path, dpi=130)
         plt.close(fig)
     return fig
+
+
+def stability_figure(res, path):
+    """Three panels of a :class:`jaxyield.stability.FluidityStability`: (a) Sigma and the
+    rates omega, omega_SI, -d_t Sigma against strain; (b) the growth of |d_gdot| from the
+    peak (linear system, the SI's integrated form, exp(Delta Sigma)); (c) the predicted
+    mean B against the banded runs' (when there are any).  Written to ``path``."""
+    import matplotlib
+
+    matplotlib.use(matplotlib.get_backend())
+    import matplotlib.pyplot as plt
+
+    s = res.summary()
+    x = res.strain
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax[0].plot(x, res.Sigma, "k-", lw=1.2, label=r"$\Sigma$ (homogeneous)")
+    ax[0].set_xlabel(r"strain $\bar\gamma$")
+    ax[0].set_ylabel(r"$\Sigma$ [G]")
+    tw = ax[0].twinx()
+    scale = float(np.max(np.abs(res.minus_dSigma_dt)))
+    tw.plot(x, res.omega / scale, "C0-", label=r"$\omega$ (growing eigenvalue)")
+    tw.plot(x, res.omega_si / scale, "C1--", label=r"$\omega_{SI}=-g_{\dot\gamma}f_\tau/f_{\dot\gamma}+g_\tau$")
+    tw.plot(x, res.minus_dSigma_dt / scale, "C2:", lw=2, label=r"$-\partial_t\Sigma$")
+    tw.axhline(0.0, color="0.7", lw=0.8)
+    tw.set_ylabel(r"rate / max$|\partial_t\Sigma|$")
+    h0, l0 = ax[0].get_legend_handles_labels()
+    h1, l1 = tw.get_legend_handles_labels()
+    ax[0].legend(h0 + h1, l0 + l1, fontsize=7, loc="upper right")
+    ax[0].set_title(f"(a) gdot={s['gdot']:g}, tw={s['tw']:g}", loc="left", fontsize=10)
+    after = x >= x[res.i_peak]
+    ax[1].semilogy(x[after], res.growth[after], "C0-", label="linear system")
+    ax[1].semilogy(x[after], res.growth_si[after], "C1--", label="SI integrated (with spinning term)")
+    ax[1].semilogy(x[after], res.growth_drop[after], "C2:", lw=2, label=r"$\exp(\Delta\Sigma)$")
+    ax[1].set_xlabel(r"strain $\bar\gamma$")
+    ax[1].set_ylabel(r"$|\delta\dot\gamma|$ / its value at the peak")
+    ax[1].legend(fontsize=7)
+    ax[1].set_title("(b) growth after the stress peak", loc="left", fontsize=10)
+    ax[2].semilogy(x, res.banding, "k-", label="linear prediction (mean)")
+    if res.measured is not None:
+        B = np.asarray(res.measured.banding)
+        ax[2].semilogy(res.measured.strain, B.mean(0), "C3-", lw=1, alpha=0.8,
+                       label=f"banded runs, mean of {B.shape[0]}")
+    ax[2].set_xlabel(r"strain $\bar\gamma$")
+    ax[2].set_ylabel(r"$B=(\dot\gamma_{max}-\dot\gamma_{min})/\bar{\dot\gamma}$")
+    ax[2].legend(fontsize=7)
+    ax[2].set_title("(c) degree of banding", loc="left", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

@@ -91,3 +91,28 @@ def test_omega_departs_from_minus_dSigma_dt_with_diffusion():
     pos = r.omega > 0
     shift = (r.minus_dSigma_dt - r.omega)[pos]
     np.testing.assert_allclose(shift, lam, rtol=0.05)
+
+
+@pytest.mark.slow
+def test_linear_prediction_of_banding_against_banded_runs():
+    """Small-noise banded runs (our fast scheme, 48 cells, 32 seeds) against the linear
+    system's noise-driven prediction along the base state: the mean B on the noise floor
+    before the peak (many nearly independent saves: a tight test of the noise amplitude and
+    the fast mode's relaxation), and the mean B^2 where the mode grows (half-way up and at
+    the predicted maximum), each within 4 sampling standard errors."""
+    gdot, tw, k = 1e-2, 1e5, 32
+    r = st.fluidity_stability(gdot, tw, cells=CELLS, banded=True, seeds=k, seed=3, streamlines=CELLS)
+    B = np.asarray(r.measured.banding)
+    assert np.all(r.measured.ok)
+    ip = r.i_peak
+    floor = slice(int(0.2 * ip), int(0.8 * ip))
+    mean, se = B[:, floor].mean(), B[:, floor].std(ddof=1) / np.sqrt(B[:, floor].size / 10)  # saves ~10 apart independent
+    assert abs(mean - r.banding[floor].mean()) < 4 * se, (mean, r.banding[floor].mean(), se)
+    top = int(np.argmax(r.banding))
+    half = ip + int(np.argmin(np.abs(np.log(r.banding[ip:top] / r.banding[top]) - np.log(0.5))))
+    for i in (half, top):
+        b2 = B[:, i] ** 2
+        want = r.banding[i] ** 2 * np.pi / 2  # E B^2 = (pi/2) (E B)^2 for a Gaussian amplitude
+        assert abs(b2.mean() - want) < 4 * b2.std(ddof=1) / np.sqrt(k), (r.strain[i], b2.mean(), want)
+    s = r.summary()
+    assert s["measured_B_max"] > 10 * r.banding[floor].mean()  # it did grow

@@ -1,0 +1,262 @@
+"""Gradient-based fits (optax): the annealing that gives a target stress overshoot.
+
+The overshoot is differentiable: the homogeneous peak is located precisely (the root of
+d_t Sigma, found by diffrax's event handling with a Newton root finder on the dense
+solution, not the max over save points).  Its derivative is forward mode through that
+one solve (diffrax ForwardMode): at the peak d_t Sigma = 0, so the event time's own
+derivative drops out (envelope theorem).  :func:`forward_grad` hands that forward-mode
+gradient to reverse mode (jax.grad, optax) through a custom VJP: a gradient costs one solve
+with a tangent per parameter, about 2-2.5x the value alone (make bench-fit).
+
+(a) :func:`fit_overshoot`: the annealing parameter (fluidity: tw, fitted in log tw) giving
+a target ``peak`` or ``overshoot`` (peak - steady stress) at each of a row of gdot values:
+a coarse scan of the parameter range for a bracket and the starting point, then optax
+L-BFGS (zoom line search) on 0.5 (log q - log target)^2, every member in one vmapped,
+compiled step, until |achieved - target| <= rtol * target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+from . import _validate as V
+from . import fluidity as fl
+from ._runtime import compiled, x64
+
+__all__ = ["FitResult", "fit_overshoot", "fluidity_peak", "forward_grad", "PEAK_QUANTITIES"]
+
+PEAK_QUANTITIES = ("peak", "overshoot")
+RTOL_ODE = 1e-11
+STRAIN_CAP = 400.0  # the peak is searched up to this strain (it lies at ~1.5 log(gdot tw) + O(1))
+
+
+# --------------------------------------------------------------------------- fluidity
+
+def _fl_vf(t, y, p):
+    sigma, u = y
+    f, g = fl.local_rates(p.gdot, sigma, jnp.exp(u), p)
+    return (f, g * jnp.exp(-u))
+
+
+def _fl_y0(p):
+    return (jnp.zeros((), jnp.float64), jnp.log(p.tw))
+
+
+# Kvaerno5's default root finder (VeryChord, tolerances from the step controller) stalls
+# at old ages (tw >~ 1e13 at gdot = 1e-5: every step rejected, 20000 steps to reach
+# strain 1e-9); a Chord iteration with its own tolerances does not.
+_SOLVER = dfx.Kvaerno5(root_finder=optx.Chord(rtol=1e-12, atol=1e-12))
+
+
+def fluidity_peak(p: fl.FluidityParams):
+    """(peak Sigma [G], strain at peak, found) of the homogeneous run: the first
+    downcrossing of d_t Sigma = f(sigma, tau), located by diffrax's event handling (Newton
+    on the dense solution).  Forward-mode differentiable (jax.jvp / jax.jacfwd: the solve
+    uses diffrax's ForwardMode) in every leaf of p; the peak's derivative is exact by the
+    envelope theorem (d_t Sigma = 0 there, so the event time's own derivative drops out).
+    found False: the stress never falls before STRAIN_CAP (no overshoot)."""
+    cond = lambda t, y, args, **kw: _fl_vf(t, y, args)[0]
+    ev = dfx.Event(cond, root_finder=optx.Newton(rtol=1e-13, atol=1e-13), direction=False)
+    t_cap = STRAIN_CAP / p.gdot
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(_fl_vf), _SOLVER, 0.0, t_cap, None, _fl_y0(p), args=p,
+        saveat=dfx.SaveAt(t1=True), stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE),
+        max_steps=20_000, event=ev, throw=False, adjoint=dfx.ForwardMode())
+    t = jax.lax.stop_gradient(sol.ts[-1])
+    found = (sol.result == dfx.RESULTS.event_occurred) & (t < t_cap)
+    return sol.ys[0][-1] + p.eta * p.gdot, p.gdot * t, found
+
+
+def _fl_quantity(gdot, theta, quantity, fixed):
+    p = fl.FluidityParams(gdot=gdot, tw=jnp.exp(theta), **fixed)
+    peak, _, found = fluidity_peak(p)
+    q = peak - fl.steady_stress_exact(p) if quantity == "overshoot" else peak
+    return q, found
+
+
+def forward_grad(fn):
+    """fn(theta, *args) -> scalar, forward-mode differentiable in theta (a scalar or 1-D
+    array), as a function that reverse mode (jax.grad, optax) differentiates through its
+    forward-mode gradient: one solve with len(theta) tangents, instead of a reverse pass
+    through the adaptive solver.  No gradient flows to args."""
+
+    @jax.custom_vjp
+    def f(theta, *args):
+        return fn(theta, *args)
+
+    def fwd(theta, *args):
+        flat = jnp.reshape(theta, (-1,))
+        basis = jnp.eye(flat.shape[0], dtype=flat.dtype)
+        g = lambda x: fn(jnp.reshape(x, jnp.shape(theta)), *args)
+        value, jac = jax.vmap(lambda e: jax.jvp(g, (flat,), (e,)), out_axes=(None, 0))(basis)
+        return value, (jnp.reshape(jac, jnp.shape(theta)), args)
+
+    def bwd(res, ct):
+        jac, args = res
+        return (ct * jac,) + tuple(jax.tree_util.tree_map(jnp.zeros_like, args))
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
+# --------------------------------------------------------------------------- registry of fits
+
+@dataclasses.dataclass(frozen=True)
+class _Target:
+    """How one model's annealing parameter is fitted: its name, the fitted variable
+    theta = to(value) and back, theta's search range, and q(gdot, theta, quantity, fixed)."""
+
+    model: str
+    parameter: str
+    to: object
+    back: object
+    lo: float
+    hi: float
+    quantity: object
+    fixed_names: tuple
+
+
+_TARGETS = {
+    "fluidity": _Target("fluidity", "tw", np.log, np.exp, math.log(1.0), math.log(1e30), _fl_quantity,
+                        ("eta", "l0", "delta", "G", "tau0")),
+}
+
+
+def _target(model):
+    if model not in _TARGETS:
+        raise ValueError(f"model must be one of {', '.join(_TARGETS)} for fit overshoot (got {model!r})")
+    return _TARGETS[model]
+
+
+@dataclasses.dataclass
+class FitResult:
+    """A row of overshoot fits (numpy arrays over gdot)."""
+
+    model: str
+    quantity: str
+    parameter: str
+    gdot: np.ndarray
+    target: np.ndarray
+    value: np.ndarray        # the fitted parameter (e.g. tw [tau0])
+    achieved: np.ndarray     # the quantity at value
+    iterations: np.ndarray
+    converged: np.ndarray
+    rtol: float
+    wall_s: float
+    compile_s: float
+
+    def summary(self, i=None):
+        """JSON-ready dict (lists over gdot, or one point with i)."""
+        pick = (lambda a: a.tolist()) if i is None else (lambda a: a[i].item())
+        return dict(model=self.model, gdot=pick(self.gdot), quantity=self.quantity, target=pick(self.target),
+                    parameter=self.parameter, value=pick(self.value), achieved=pick(self.achieved),
+                    rel_err=pick(np.abs(self.achieved - self.target) / self.target),
+                    iterations=pick(self.iterations), converged=pick(self.converged), rtol=self.rtol,
+                    wall_s=self.wall_s, compile_s=self.compile_s)
+
+
+SCAN_POINTS = 17
+
+
+def _bracket(spec, quantity, fixed, gdot, target):
+    """theta0 (log-linear interpolation on a coarse scan of theta's range) and whether the
+    target lies inside what the range reaches."""
+    grid = jnp.linspace(spec.lo, spec.hi, SCAN_POINTS)
+    qs, found = jax.vmap(lambda th: spec.quantity(gdot, th, quantity, fixed))(grid)
+    qs = jnp.where(found | (quantity == "peak"), qs, 0.0)
+    above = qs >= target
+    reachable = above[-1] & ~above[0]
+    j = jnp.clip(jnp.argmax(above), 1, SCAN_POINTS - 1)  # first grid value at or above target
+    lq = lambda a: jnp.log(jnp.maximum(a, 1e-300))
+    w = (lq(target) - lq(qs[j - 1])) / (lq(qs[j]) - lq(qs[j - 1]))
+    return grid[j - 1] + jnp.clip(w, 0.0, 1.0) * (grid[j] - grid[j - 1]), reachable
+
+
+def _fitter(spec, quantity, rtol, fixed):
+    """(init, step, evaluate) of one member's L-BFGS on 0.5 (log q - log target)^2."""
+    value = lambda th, g: spec.quantity(g, th, quantity, fixed)[0]
+    q = forward_grad(value)
+    opt = optax.lbfgs()
+
+    def loss(th, g, target):
+        return 0.5 * (jnp.log(jnp.maximum(q(th, g), 1e-300)) - jnp.log(target)) ** 2
+
+    def init(g, target):
+        th, reachable = _bracket(spec, quantity, fixed, g, target)
+        return th, opt.init(th), reachable
+
+    def step(th, state, g, target):
+        lf = lambda x: loss(x, g, target)
+        val, grad = optax.value_and_grad_from_state(lf)(th, state=state)
+        upd, state = opt.update(grad, state, th, value=val, grad=grad, value_fn=lf)
+        return jnp.clip(optax.apply_updates(th, upd), spec.lo, spec.hi), state
+
+    def evaluate(th, g, target):
+        achieved, found = spec.quantity(g, th, quantity, fixed)
+        return achieved, (jnp.abs(achieved - target) <= rtol * target) & (found | (quantity == "peak"))
+
+    return init, step, evaluate
+
+
+def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=30, **fixed):
+    """The annealing parameter giving a homogeneous ``quantity`` (peak stress or overshoot
+    = peak - steady stress, [G]) equal to ``target`` at each gdot (scalar or 1-D);
+    returns a :class:`FitResult`.  One compiled, vmapped call for the whole row.  fixed:
+    the model's other parameters (fluidity: eta, l0, delta, G, tau0).  ValueError for a
+    target outside what the parameter's range reaches (below the steady stress, or above
+    the most-annealed sample's); a member that does not meet rtol in max_iter
+    iterations comes back with converged False."""
+    spec = _target(model)
+    quantity = V.choice("quantity", quantity, PEAK_QUANTITIES)
+    rtol = V.number("rtol", rtol, lo=1e-12, hi=0.1)
+    max_iter = V.integer("max_iter", max_iter, lo=1, hi=1000)
+    bad = sorted(set(fixed) - set(spec.fixed_names))
+    if bad:
+        raise ValueError(f"unknown parameter(s) {', '.join(bad)} for {model} (allowed: {', '.join(spec.fixed_names)})")
+    with x64():
+        g = np.atleast_1d(np.asarray(gdot, np.float64))
+        if g.ndim != 1 or g.size == 0:
+            raise ValueError("gdot must be a number or a non-empty 1-D list")
+        g = np.array([V.number("gdot", x, lo=0, lo_open=True) for x in g])
+        tg = np.broadcast_to(np.asarray(target, np.float64), g.shape).copy()
+        for x in tg:
+            V.number("target", x, lo=0, lo_open=True)
+        base = fl.fluidity_params(1.0, 1.0, **fixed)  # validated values of the fixed parameters
+        fx = {k: getattr(base, k) for k in spec.fixed_names}
+        t0 = time.perf_counter()
+        init, step, evaluate = _fitter(spec, quantity, rtol, fx)
+        key = (quantity, rtol, tuple(float(v) for v in fx.values()))
+        G, T = jnp.asarray(g), jnp.asarray(tg)
+        c_init, c1 = compiled(f"fit-{model}-init", key, jax.vmap(init), G, T)
+        th, state, reachable = c_init(G, T)
+        c_step, c2 = compiled(f"fit-{model}-step", key, jax.vmap(step), th, state, G, T)
+        c_eval, c3 = compiled(f"fit-{model}-eval", key, jax.vmap(evaluate), th, G, T)
+        achieved, ok = c_eval(th, G, T)
+        it = np.zeros(g.shape, np.int64)
+        while not bool(jnp.all(ok | ~reachable)) and it.max() < max_iter:
+            new_th, new_state = c_step(th, state, G, T)
+            live = ~(ok | ~reachable)
+            keep = lambda a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - 1)), a, b)
+            th = keep(new_th, th)
+            state = jax.tree_util.tree_map(keep, new_state, state)
+            it += np.asarray(live)
+            achieved, ok = c_eval(th, G, T)
+        th, achieved, ok, reachable = (np.asarray(a) for a in (th, achieved, ok, reachable))
+        comp = c1 + c2 + c3
+        wall = time.perf_counter() - t0
+    if not reachable.all():
+        i = int(np.argmin(reachable))
+        lo, hi = spec.back(spec.lo), spec.back(spec.hi)
+        raise ValueError(f"target={tg[i]:g} ({quantity}) is not reached at gdot={g[i]:g} for {spec.parameter} in "
+                         f"[{lo:g}, {hi:g}] (below the steady stress, or above the most annealed sample's)")
+    return FitResult(model, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp)
