@@ -17,6 +17,8 @@
     jaxyield stability fluidity --gdot G --tw T [--k K] [--eta E] [--l0 L] [--delta D]
         [--cells N] [--strain-max X] [--banded [--seeds K] [--seed S] [--streamlines N]]
         [--json] [--plot FILE]
+    jaxyield fit overshoot --model fluidity --gdot G[,G2,...] --target V
+        [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
     jaxyield --version
 
 Ranges a:b:n are n log-spaced values from a to b; lists v1,v2,... work too.  A phase
@@ -133,6 +135,18 @@ def _sweep_parsers(sub):
     fp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
     fp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
     fp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    ft = sub.add_parser("fit", help="gradient-based fits (optax)")
+    fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
+    fo = fs.add_parser("overshoot", help="the annealing giving a target homogeneous peak or overshoot")
+    fo.add_argument("--model", required=True, help="fluidity")
+    fo.add_argument("--gdot", required=True, help="shear rate(s): v or v1,v2,... or a:b:n (log-spaced)")
+    fo.add_argument("--target", required=True, help="target value [G]")
+    fo.add_argument("--quantity", default="peak", help="peak (stress) or overshoot (peak - steady stress)")
+    for name, what in (("eta", "solvent viscosity"), ("G", "modulus"), ("tau0", "microscopic time")):
+        fo.add_argument("--" + name, default=None, help=f"{what} (default: the model's)")
+    fo.add_argument("--rtol", default="1e-6", help="|achieved - target| <= rtol target (default 1e-6)")
+    fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
+    fo.add_argument("--json", action="store_true", help="print one JSON object")
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
@@ -323,6 +337,31 @@ def _stability(a):
     return 0
 
 
+def _fit(a):
+    from .fit import fit_overshoot
+    from .results import dumps
+    from .sweep import parse_values
+
+    gdot = parse_values("gdot", a.gdot)
+    fixed = {k: _number_arg(k, getattr(a, k)) for k in ("eta", "G", "tau0") if getattr(a, k) is not None}
+    r = fit_overshoot(a.model, gdot, _number_arg("target", a.target), quantity=a.quantity,
+                      rtol=_number_arg("rtol", a.rtol), max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
+    s = r.summary(0 if gdot.size == 1 else None)
+    if a.json:
+        print(dumps(s))
+    else:
+        for i in range(r.gdot.size):
+            print(f"{r.model} gdot={r.gdot[i]:g}: {r.parameter}={r.value[i]:.10g} -> {r.quantity} "
+                  f"{r.achieved[i]:.10g} (target {r.target[i]:g}, {int(r.iterations[i])} iterations"
+                  f"{'' if r.converged[i] else ', NOT converged'})")
+        print(f"  wall {r.wall_s:.2f} s (compile {r.compile_s:.2f} s)")
+    if not r.converged.all():
+        print(f"jaxyield: error: the fit did not converge to rtol={r.rtol:g} at gdot "
+              f"{', '.join(f'{g:g}' for g in r.gdot[~r.converged])}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _number_arg(name, v):
     try:
         return float(v)
@@ -463,6 +502,8 @@ def main(argv=None):
             return _plot(a)
         if a.command == "stability":
             return _stability(a)
+        if a.command == "fit":
+            return _fit(a)
     except (_UsageError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxyield: error: {msg}", file=sys.stderr)

@@ -36,7 +36,7 @@ from ._runtime import compiled, x64
 __all__ = ["FitResult", "fit_overshoot", "fluidity_peak", "forward_grad", "PEAK_QUANTITIES"]
 
 PEAK_QUANTITIES = ("peak", "overshoot")
-RTOL_ODE = 1e-11
+RTOL_ODE = 1e-12  # the peak to ~1e-9 relative (against the closed form)
 STRAIN_CAP = 400.0  # the peak is searched up to this strain (it lies at ~1.5 log(gdot tw) + O(1))
 
 
@@ -64,7 +64,8 @@ def fluidity_peak(p: fl.FluidityParams):
     on the dense solution).  Forward-mode differentiable (jax.jvp / jax.jacfwd: the solve
     uses diffrax's ForwardMode) in every leaf of p; the peak's derivative is exact by the
     envelope theorem (d_t Sigma = 0 there, so the event time's own derivative drops out).
-    found False: the stress never falls before STRAIN_CAP (no overshoot)."""
+    found False: no overshoot (the stress never falls before STRAIN_CAP, or its peak is
+    within 1e-9 of the steady stress, round-off)."""
     cond = lambda t, y, args, **kw: _fl_vf(t, y, args)[0]
     ev = dfx.Event(cond, root_finder=optx.Newton(rtol=1e-13, atol=1e-13), direction=False)
     t_cap = STRAIN_CAP / p.gdot
@@ -73,15 +74,19 @@ def fluidity_peak(p: fl.FluidityParams):
         saveat=dfx.SaveAt(t1=True), stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE),
         max_steps=20_000, event=ev, throw=False, adjoint=dfx.ForwardMode())
     t = jax.lax.stop_gradient(sol.ts[-1])
-    found = (sol.result == dfx.RESULTS.event_occurred) & (t < t_cap)
-    return sol.ys[0][-1] + p.eta * p.gdot, p.gdot * t, found
+    peak = sol.ys[0][-1] + p.eta * p.gdot
+    # near the steady state d_t Sigma is round-off and can cross zero: an overshoot is one
+    # that stands above the steady stress by more than that
+    ss = fl.steady_stress_exact(p)
+    found = (sol.result == dfx.RESULTS.event_occurred) & (t < t_cap) & (peak - ss > 1e-9 * ss)
+    return peak, p.gdot * t, jax.lax.stop_gradient(found)
 
 
-def _fl_quantity(gdot, theta, quantity, fixed):
+def _fl_quantity(gdot, theta, over, fixed):
+    """(peak - over * steady stress, found): over = 0 the peak, 1 the overshoot [G]."""
     p = fl.FluidityParams(gdot=gdot, tw=jnp.exp(theta), **fixed)
     peak, _, found = fluidity_peak(p)
-    q = peak - fl.steady_stress_exact(p) if quantity == "overshoot" else peak
-    return q, found
+    return peak - over * fl.steady_stress_exact(p), found | (over == 0)
 
 
 def forward_grad(fn):
@@ -114,7 +119,8 @@ def forward_grad(fn):
 @dataclasses.dataclass(frozen=True)
 class _Target:
     """How one model's annealing parameter is fitted: its name, the fitted variable
-    theta = to(value) and back, theta's search range, and q(gdot, theta, quantity, fixed)."""
+    theta = to(value) and back, theta's search range, and q(gdot, theta, over, fixed) ->
+    (peak - over * steady stress, found); every argument of q may be traced."""
 
     model: str
     parameter: str
@@ -168,12 +174,12 @@ class FitResult:
 SCAN_POINTS = 17
 
 
-def _bracket(spec, quantity, fixed, gdot, target):
+def _bracket(spec, g, target, over, fixed):
     """theta0 (log-linear interpolation on a coarse scan of theta's range) and whether the
     target lies inside what the range reaches."""
     grid = jnp.linspace(spec.lo, spec.hi, SCAN_POINTS)
-    qs, found = jax.vmap(lambda th: spec.quantity(gdot, th, quantity, fixed))(grid)
-    qs = jnp.where(found | (quantity == "peak"), qs, 0.0)
+    qs, found = jax.vmap(lambda th: spec.quantity(g, th, over, fixed))(grid)
+    qs = jnp.where(found, qs, 0.0)
     above = qs >= target
     reachable = above[-1] & ~above[0]
     j = jnp.clip(jnp.argmax(above), 1, SCAN_POINTS - 1)  # first grid value at or above target
@@ -182,36 +188,43 @@ def _bracket(spec, quantity, fixed, gdot, target):
     return grid[j - 1] + jnp.clip(w, 0.0, 1.0) * (grid[j] - grid[j - 1]), reachable
 
 
-def _fitter(spec, quantity, rtol, fixed):
-    """(init, step, evaluate) of one member's L-BFGS on 0.5 (log q - log target)^2."""
-    value = lambda th, g: spec.quantity(g, th, quantity, fixed)[0]
-    q = forward_grad(value)
+def _fitter(spec):
+    """(init, step, evaluate) of one member's L-BFGS on 0.5 (log q - log target)^2; all
+    their arguments arrays (one compilation a model and row length)."""
+    q = forward_grad(lambda th, g, over, fixed: spec.quantity(g, th, over, fixed)[0])
     opt = optax.lbfgs()
 
-    def loss(th, g, target):
-        return 0.5 * (jnp.log(jnp.maximum(q(th, g), 1e-300)) - jnp.log(target)) ** 2
+    def loss(th, g, target, over, fixed):
+        return 0.5 * (jnp.log(jnp.maximum(q(th, g, over, fixed), 1e-300)) - jnp.log(target)) ** 2
 
-    def init(g, target):
-        th, reachable = _bracket(spec, quantity, fixed, g, target)
+    def init(g, target, over, fixed):
+        th, reachable = _bracket(spec, g, target, over, fixed)
         return th, opt.init(th), reachable
 
-    def step(th, state, g, target):
-        lf = lambda x: loss(x, g, target)
+    def step(th, state, g, target, over, fixed):
+        lf = lambda x: loss(x, g, target, over, fixed)
         val, grad = optax.value_and_grad_from_state(lf)(th, state=state)
         upd, state = opt.update(grad, state, th, value=val, grad=grad, value_fn=lf)
         return jnp.clip(optax.apply_updates(th, upd), spec.lo, spec.hi), state
 
-    def evaluate(th, g, target):
-        achieved, found = spec.quantity(g, th, quantity, fixed)
-        return achieved, (jnp.abs(achieved - target) <= rtol * target) & (found | (quantity == "peak"))
+    def evaluate(th, g, target, over, rtol, fixed):
+        achieved, found = spec.quantity(g, th, over, fixed)
+        return achieved, (jnp.abs(achieved - target) <= rtol * target) & found
 
     return init, step, evaluate
+
+
+def _padded(n):
+    """Row length compiled for n members: 4, 8, 16, ... (so rows of other lengths reuse it)."""
+    return max(4, 1 << (n - 1).bit_length())
 
 
 def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=30, **fixed):
     """The annealing parameter giving a homogeneous ``quantity`` (peak stress or overshoot
     = peak - steady stress, [G]) equal to ``target`` at each gdot (scalar or 1-D);
-    returns a :class:`FitResult`.  One compiled, vmapped call for the whole row.  fixed:
+    returns a :class:`FitResult`.  The row's members step together (one compiled, vmapped
+    L-BFGS step; rows padded to 4, 8, 16, ... members share it, as do both quantities,
+    every rtol and every value of the fixed parameters).  fixed:
     the model's other parameters (fluidity: eta, l0, delta, G, tau0).  ValueError for a
     target outside what the parameter's range reaches (below the steady stress, or above
     the most-annealed sample's); a member that does not meet rtol in max_iter
@@ -224,7 +237,10 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
     if bad:
         raise ValueError(f"unknown parameter(s) {', '.join(bad)} for {model} (allowed: {', '.join(spec.fixed_names)})")
     with x64():
-        g = np.atleast_1d(np.asarray(gdot, np.float64))
+        try:
+            g = np.atleast_1d(np.asarray(gdot, np.float64))
+        except (TypeError, ValueError):
+            raise ValueError(f"gdot must be a number or a 1-D list of numbers (got {gdot!r})") from None
         if g.ndim != 1 or g.size == 0:
             raise ValueError("gdot must be a number or a non-empty 1-D list")
         g = np.array([V.number("gdot", x, lo=0, lo_open=True) for x in g])
@@ -234,29 +250,32 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         base = fl.fluidity_params(1.0, 1.0, **fixed)  # validated values of the fixed parameters
         fx = {k: getattr(base, k) for k in spec.fixed_names}
         t0 = time.perf_counter()
-        init, step, evaluate = _fitter(spec, quantity, rtol, fx)
-        key = (quantity, rtol, tuple(float(v) for v in fx.values()))
-        G, T = jnp.asarray(g), jnp.asarray(tg)
-        c_init, c1 = compiled(f"fit-{model}-init", key, jax.vmap(init), G, T)
-        th, state, reachable = c_init(G, T)
-        c_step, c2 = compiled(f"fit-{model}-step", key, jax.vmap(step), th, state, G, T)
-        c_eval, c3 = compiled(f"fit-{model}-eval", key, jax.vmap(evaluate), th, G, T)
-        achieved, ok = c_eval(th, G, T)
-        it = np.zeros(g.shape, np.int64)
+        n, m = g.size, _padded(g.size)
+        pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], m - n)]))
+        G, T = pad(g), pad(tg)
+        O = jnp.full((m,), 1.0 if quantity == "overshoot" else 0.0)
+        R = jnp.full((m,), rtol)
+        init, step, evaluate = _fitter(spec)
+        c_init, c1 = compiled(f"fit-{model}-init", (), jax.vmap(init, (0, 0, 0, None)), G, T, O, fx)
+        th, state, reachable = c_init(G, T, O, fx)
+        if not bool(np.all(np.asarray(reachable)[:n])):
+            i = int(np.argmin(np.asarray(reachable)[:n]))
+            lo, hi = spec.back(spec.lo), spec.back(spec.hi)
+            raise ValueError(f"target={tg[i]:g} ({quantity}) is not reached at gdot={g[i]:g} for {spec.parameter} "
+                             f"in [{lo:g}, {hi:g}] (below the steady stress, or above the most annealed sample's)")
+        c_step, c2 = compiled(f"fit-{model}-step", (), jax.vmap(step, (0, 0, 0, 0, 0, None)), th, state, G, T, O, fx)
+        c_eval, c3 = compiled(f"fit-{model}-eval", (), jax.vmap(evaluate, (0, 0, 0, 0, 0, None)), th, G, T, O, R, fx)
+        achieved, ok = c_eval(th, G, T, O, R, fx)
+        it = np.zeros(m, np.int64)
         while not bool(jnp.all(ok | ~reachable)) and it.max() < max_iter:
-            new_th, new_state = c_step(th, state, G, T)
+            new_th, new_state = c_step(th, state, G, T, O, fx)
             live = ~(ok | ~reachable)
             keep = lambda a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - 1)), a, b)
             th = keep(new_th, th)
             state = jax.tree_util.tree_map(keep, new_state, state)
             it += np.asarray(live)
-            achieved, ok = c_eval(th, G, T)
-        th, achieved, ok, reachable = (np.asarray(a) for a in (th, achieved, ok, reachable))
+            achieved, ok = c_eval(th, G, T, O, R, fx)
+        th, achieved, ok, reachable, it = (np.asarray(a)[:n] for a in (th, achieved, ok, reachable, it))
         comp = c1 + c2 + c3
         wall = time.perf_counter() - t0
-    if not reachable.all():
-        i = int(np.argmin(reachable))
-        lo, hi = spec.back(spec.lo), spec.back(spec.hi)
-        raise ValueError(f"target={tg[i]:g} ({quantity}) is not reached at gdot={g[i]:g} for {spec.parameter} in "
-                         f"[{lo:g}, {hi:g}] (below the steady stress, or above the most annealed sample's)")
     return FitResult(model, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp)

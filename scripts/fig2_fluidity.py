@@ -5,7 +5,10 @@
 (b) S_max homogeneous (open circles) and banded (closed, mean over seeds) and B_max
     (right axis, log) vs tw at gdot = 1e-3.
 (c), (d) the same format as (a) at a fixed homogeneous stress peak of 17.0 / 5.0, for
-    gdot = 1e-5 ... 1e-1; tw for each gdot is found by a root solve on log10(tw).
+    gdot = 1e-5 ... 1e-1; tw for each gdot is fitted (jaxyield.fit.fit_overshoot: the
+    peak by diffrax's event handling, its gradient by autodiff, optax L-BFGS, one call a
+    row) to |peak - target| <= 1e-6 target.
+(e) the fitted tw against gdot (with gdot tw, the variable the peak depends on at low gdot).
 
 Banded runs use the library's "fast" integrator (the paper's explicit scheme is far too
 slow at gdot = 1e-5: ~3e8 steps a run).
@@ -21,7 +24,6 @@ import json
 import os
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
 import jaxyield as jy
@@ -39,34 +41,15 @@ GDOT_CD = [10.0**k for k in range(-5, 0)]
 PEAKS_CD = {"c": 17.0, "d": 5.0}
 
 
-# --------------------------------------------------------------------------- root solve
+# --------------------------------------------------------------------------- fit
 
-def homogeneous_peak(gdot, tw, strain_max=200.0):
-    """Peak of the closed-form homogeneous Sigma(gamma): argmax on a 0.01 strain grid,
-    then refined on a 1e-4 grid around it."""
-    p = jy.fluidity_params(gdot, tw)
-    g = np.linspace(0.0, strain_max, int(round(strain_max / 0.01)) + 1)
-    s = np.asarray(jy.homogeneous_exact(p, jnp.asarray(g)))
-    i = int(np.argmax(s))
-    fine = np.linspace(max(g[i] - 0.01, 0.0), g[i] + 0.01, 201)
-    return float(np.max(np.asarray(jy.homogeneous_exact(p, jnp.asarray(fine)))))
-
-
-def find_tw(gdot, target, lo=0.0, hi=25.0, tol=1e-9):
-    """tw such that the homogeneous peak equals ``target``: bisection on log10(tw)
-    (the peak grows monotonically with tw).  Raises if [lo, hi] does not bracket it."""
-    f = lambda x: homogeneous_peak(gdot, 10.0**x) - target
-    flo, fhi = f(lo), f(hi)
-    if flo * fhi > 0:
-        raise ValueError(f"peak {target} not bracketed for gdot={gdot} in log10 tw [{lo}, {hi}]")
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        fmid = f(mid)
-        if (fmid > 0) == (fhi > 0):
-            hi, fhi = mid, fmid
-        else:
-            lo, flo = mid, fmid
-    return 10.0 ** (0.5 * (lo + hi))
+def fit_row(gdots, target):
+    """The fitted tw per gdot (homogeneous peak = target) and the fit's report; refuses
+    (SystemExit) if any member did not converge."""
+    r = jy.fit.fit_overshoot("fluidity", gdots, target, quantity="peak", rtol=1e-6)
+    if not r.converged.all():
+        raise SystemExit(f"fig2_fluidity.py: the tw fit did not converge for peak {target}: {r.summary()}")
+    return [float(v) for v in r.value], r.summary()
 
 
 # --------------------------------------------------------------------------- runs
@@ -118,13 +101,13 @@ def run_series(tag, points, *, seeds, grid):
 
 # --------------------------------------------------------------------------- figure
 
-def draw(path, a_nums, a_curves, cd):
+def draw(path, a_nums, a_curves, cd, fits):
     import matplotlib
 
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
+    fig, axes = plt.subplots(3, 2, figsize=(11, 12.5))
     ax = axes[0, 0]
     for num, cur, col in zip(a_nums, a_curves, plotting.tw_colors(len(a_nums))):
         plotting.plot_curves(ax, cur["strain"], cur["hom"], cur["band"],
@@ -147,6 +130,16 @@ def draw(path, a_nums, a_curves, cd):
                                  label=rf"$\dot\gamma=10^{{{np.log10(num['gdot']):.0f}}}$", color=col)
         plotting.style_stress_axes(ax, rf"({tag}) homogeneous peak $\Sigma_{{\max}}={PEAKS_CD[tag]:g}$")
         ax.legend(fontsize=7)
+    ax = axes[2, 0]
+    for (tag, f), mk in zip(sorted(fits.items()), ("o", "s")):
+        g = np.asarray(f["gdot"])
+        ax.loglog(g, f["value"], mk + "-", label=rf"$t_w$, peak {f['target'][0]:g}")
+        ax.loglog(g, g * np.asarray(f["value"]), mk + "--", mfc="none", label=rf"$\dot\gamma t_w$, peak {f['target'][0]:g}")
+    ax.set_xlabel(r"$\dot\gamma$")
+    ax.set_ylabel(r"fitted $t_w$ (solid), $\dot\gamma t_w$ (dashed)")
+    ax.set_title("(e) tw fitted to the homogeneous peak (optax L-BFGS)", loc="left", fontsize=10)
+    ax.legend(fontsize=7)
+    axes[2, 1].set_visible(False)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -167,19 +160,21 @@ def main(argv=None):
     seeds = min(args.seeds, 2) if args.quick else args.seeds
 
     a_nums, a_curves = run_series("a/b", [(GDOT_A, tw) for tw in tws], seeds=seeds, grid=args.grid)
-    cd = {}
+    cd, fits = {}, {}
     for tag, target in PEAKS_CD.items():
-        points = [(g, find_tw(g, target)) for g in gdots]
+        tws_fit, report = fit_row(gdots, target)
+        fits[tag] = report
+        points = list(zip(gdots, tws_fit))
         print(f"[{tag}] peak {target}: " + ", ".join(f"gdot={g:.0e} -> tw={tw:.4e}" for g, tw in points),
               flush=True)
         cd[tag] = run_series(tag, points, seeds=seeds, grid=args.grid)
 
     png = os.path.join(args.out, "fig2.png")
-    draw(png, a_nums, a_curves, cd)
+    draw(png, a_nums, a_curves, cd, fits)
     result = dict(
         figure="fig2", seeds=seeds, grid=args.grid, quick=args.quick,
         a_b=dict(gdot=GDOT_A, points=a_nums),
-        **{tag: dict(target_peak=PEAKS_CD[tag], points=cd[tag][0]) for tag in cd},
+        **{tag: dict(target_peak=PEAKS_CD[tag], points=cd[tag][0], fit=fits[tag]) for tag in cd},
         total_s=time.perf_counter() - t0,
     )
     with open(os.path.join(args.out, "fig2.json"), "w") as fh:

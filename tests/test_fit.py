@@ -1,0 +1,127 @@
+"""Gradient-based overshoot fits (jaxyield.fit): the differentiable peak against the
+closed form, its gradients against central finite differences, the L-BFGS fit against the
+closed form at the fitted parameter, and refusals."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield import cli
+from jaxyield import fit
+from jaxyield import fluidity as fl
+
+
+def _params(gdot, log_tw, eta=0.05):
+    return fl.FluidityParams(gdot=gdot, tw=jnp.exp(log_tw), eta=eta)
+
+
+_peak = jax.jit(lambda g, lt, eta: fit.fluidity_peak(_params(g, lt, eta))[0])
+
+
+def _closed_form_peak(gdot, tw, eta=0.05, strain0=None):
+    """Newton on d Sigma / d strain of the closed-form homogeneous curve."""
+    p = fl.FluidityParams(gdot=gdot, tw=tw, eta=eta)
+    d1 = jax.grad(lambda x: fl.homogeneous_exact(p, x))
+    d2 = jax.grad(d1)
+    x = strain0
+    if x is None:
+        grid = np.linspace(0.0, 200.0, 200001)
+        x = float(grid[np.argmax(np.asarray(fl.homogeneous_exact(p, jnp.asarray(grid))))])
+    for _ in range(30):
+        x = x - float(d1(x)) / float(d2(x))
+    return float(fl.homogeneous_exact(p, jnp.float64(x))), x
+
+
+@pytest.mark.parametrize("gdot, tw", [(1e-3, 1e6), (1e-5, 1e14), (1e-1, 3e4)])
+def test_peak_is_the_closed_form_peak(gdot, tw):
+    peak, strain, found = jax.jit(fit.fluidity_peak)(fl.FluidityParams(gdot=gdot, tw=tw))
+    want, x = _closed_form_peak(gdot, tw)
+    assert bool(found)
+    assert abs(float(peak) - want) < 5e-9 * want, (float(peak), want)  # ODE rtol 1e-12
+    assert abs(float(strain) - x) < 1e-5, (float(strain), x)
+
+
+def test_no_overshoot_is_flagged():
+    """tw below the steady tau (1 + 1/gdot): the stress rises monotonically, no peak."""
+    _, _, found = jax.jit(fit.fluidity_peak)(fl.FluidityParams(gdot=1e-2, tw=10.0))
+    assert not bool(found)
+
+
+@pytest.mark.parametrize("arg", [1, 2])
+def test_peak_gradients_against_finite_differences(arg):
+    """d peak / d log tw and d peak / d eta by forward mode through the event solve (the
+    event time's own derivative drops out at the peak) against central differences."""
+    x = [jnp.float64(1e-3), jnp.float64(np.log(1e7)), jnp.float64(0.05)]
+    tangent = [0.0, 0.0, 0.0]
+    tangent[arg] = 1.0
+    _, dpeak = jax.jvp(lambda *a: fit.fluidity_peak(_params(*a))[0], tuple(x), tuple(jnp.float64(t) for t in tangent))
+    h = 1e-4 * (1.0 if arg == 1 else 0.05)
+    up, dn = list(x), list(x)
+    up[arg], dn[arg] = x[arg] + h, x[arg] - h
+    fd = (float(_peak(*up)) - float(_peak(*dn))) / (2 * h)
+    assert abs(float(dpeak) - fd) < 1e-5 * abs(fd), (float(dpeak), fd)
+
+
+def test_reverse_mode_through_forward_grad_and_vmap():
+    """jax.grad of forward_grad(f) equals the forward-mode derivative, and
+    grad of a vmapped sum equals vmap of grad."""
+    q = fit.forward_grad(lambda lt, g: fit.fluidity_peak(_params(g, lt))[0])
+    lt = jnp.log(jnp.array([1e6, 1e8, 1e10]))
+    g = jnp.array([1e-3, 1e-2, 1e-4])
+    grads = jax.jit(jax.vmap(jax.grad(q)))(lt, g)
+    summed = jax.jit(jax.grad(lambda a: jnp.sum(jax.vmap(q)(a, g))))(lt)
+    fwd = jax.vmap(lambda a, b: jax.jvp(lambda x: fit.fluidity_peak(_params(b, x))[0], (a,), (jnp.float64(1.0),))[1])(lt, g)
+    # the same solve compiled three ways (batched tangents, a vmapped sum): round-off only
+    np.testing.assert_allclose(np.asarray(grads), np.asarray(fwd), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(summed), np.asarray(grads), rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def row():
+    return jy.fit_overshoot("fluidity", [1e-4, 1e-2], 5.0)
+
+
+def test_fit_reaches_the_target_and_the_closed_form_agrees(row):
+    assert row.converged.all() and row.iterations.max() <= 30
+    assert np.all(np.abs(row.achieved - 5.0) <= 1e-6 * 5.0)
+    for g, tw in zip(row.gdot, row.value):
+        want, _ = _closed_form_peak(g, tw)
+        assert abs(want - 5.0) < 2e-6 * 5.0, (g, tw, want)
+    # at low gdot the peak is a function of gdot tw (the SI's scaling)
+    assert abs(np.log(row.gdot[0] * row.value[0] / (row.gdot[1] * row.value[1]))) < 0.1
+
+
+def test_fit_overshoot_quantity():
+    r = jy.fit_overshoot("fluidity", 1e-3, 2.0, quantity="overshoot")
+    assert r.converged.all()
+    p = fl.FluidityParams(gdot=1e-3, tw=float(r.value[0]))
+    want, _ = _closed_form_peak(1e-3, float(r.value[0]))
+    assert abs(want - float(fl.steady_stress_exact(p)) - 2.0) < 1e-5
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(target=0.5), "not reached"),            # below the steady stress
+    (dict(target=1e4), "not reached"),            # above what tw <= 1e30 reaches
+    (dict(target=5.0, quantity="height"), "quantity"),
+    (dict(target=5.0, ltilde=0.1), "unknown parameter"),
+    (dict(target=-1.0), "target"),
+])
+def test_fit_refusals(kw, match):
+    with pytest.raises(ValueError, match=match):
+        jy.fit_overshoot("fluidity", [1e-4, 1e-2], **kw)
+
+
+def test_cli_fit_overshoot(capsys):
+    assert cli.main(["fit", "overshoot", "--model", "fluidity", "--gdot", "1e-4,1e-2", "--target", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("model", "gdot", "quantity", "target", "parameter", "value", "achieved", "iterations", "wall_s"):
+        assert k in out
+    assert out["parameter"] == "tw" and out["converged"] == [True, True]
+    assert cli.main(["fit", "overshoot", "--model", "fluidity", "--gdot", "1e-3", "--target", "0.5"]) == 2
+    assert cli.main(["fit", "overshoot", "--model", "fluidity", "--gdot", "1e-3", "--target", "x"]) == 2
+    assert "not reached" in capsys.readouterr().err
+    assert cli.main(["fit", "overshoot", "--model", "nope", "--gdot", "1e-3", "--target", "5"]) == 2
