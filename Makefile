@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr figures figures-epm figures-sgr figures-sgr-planes clean
+.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes clean
 
 venv: $(STAMP)
 
@@ -65,6 +65,10 @@ figures-sgr-planes: $(STAMP)
 # SGR speed against error: the paper's scheme against ours, one case per protocol
 bench-sgr: $(STAMP)
 	$(BIN)/python scripts/bench_sgr.py --out out
+
+# the overshoot gradient's cost against the forward solve, and the Fig. 2c/2d fits
+bench-fit: $(STAMP)
+	$(BIN)/python scripts/bench_fit.py --out out
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -19,6 +19,8 @@
         [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
+    jaxyield fit curve --model fluidity --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
+        [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
     jaxyield --version
 
 Ranges a:b:n are n log-spaced values from a to b; lists v1,v2,... work too.  A phase
@@ -147,6 +149,16 @@ def _sweep_parsers(sub):
     fo.add_argument("--rtol", default="1e-6", help="|achieved - target| <= rtol target (default 1e-6)")
     fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
     fo.add_argument("--json", action="store_true", help="print one JSON object")
+    fc = fs.add_parser("curve", help="model parameters fitted to a measured stress-strain curve")
+    fc.add_argument("--model", required=True, help="fluidity (its homogeneous curve)")
+    fc.add_argument("--data", required=True, help="CSV of strain,stress rows (or a file written by run --out .csv)")
+    fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (tw, eta, G, tau0, gdot)")
+    fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
+    fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
+    fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")
+    fc.add_argument("--max-iter", default="200", help="L-BFGS iterations at most (default 200)")
+    fc.add_argument("--json", action="store_true", help="print one JSON object")
+    fc.add_argument("--plot", default=None, help="write data and fit to FILE (.png)")
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
@@ -337,8 +349,69 @@ def _stability(a):
     return 0
 
 
+def _pairs(name, text):
+    out = {}
+    for item in (text or "").split(","):
+        if not item.strip():
+            continue
+        k, eq, v = item.partition("=")
+        if not eq:
+            raise ValueError(f"--{name} must be k=v,... (got {item!r})")
+        out[k.strip()] = _number_arg(f"{name} {k.strip()}", v)
+    return out
+
+
+def _header_gdot(path):
+    """gdot from the JSON header of a CSV written by ``jaxyield run --out``, else None."""
+    try:
+        with open(path) as fh:
+            if fh.readline().strip() != "# jaxyield curves":
+                return None
+            return float(json.loads(fh.readline()[2:]).get("gdot"))
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def _fit_curve(a):
+    from .fit import fit_curve, read_curve
+    from .results import dumps
+
+    strain, stress = read_curve(a.data)
+    free = tuple(x.strip() for x in a.free.split(",") if x.strip())
+    fixed = _pairs("fixed", a.fixed)
+    if a.gdot is not None:
+        fixed["gdot"] = _number_arg("gdot", a.gdot)
+    elif "gdot" not in free and "gdot" not in fixed:
+        g = _header_gdot(a.data)
+        if g is None:
+            raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
+        fixed["gdot"] = g
+    r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
+                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
+    s = r.summary()
+    if a.plot:
+        from .plotting import curve_fit_figure
+
+        curve_fit_figure(r, a.plot)
+    if a.json:
+        print(dumps(s))
+    else:
+        print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "
+              f"R^2 {r.r2:.6f}, {r.iterations} iterations{'' if r.converged else ', NOT converged'}")
+        for k in r.free:
+            print(f"  {k:6s} {r.values[k]:.8g} +- {r.std[k]:.3g}")
+    if not r.converged:
+        print("jaxyield: error: the curve fit did not converge (see iterations; try --init or fewer --free)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
 def _fit(a):
     from .fit import fit_overshoot
+
+    if a.fit == "curve":
+        return _fit_curve(a)
     from .results import dumps
     from .sweep import parse_values
 

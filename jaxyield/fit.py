@@ -11,7 +11,7 @@ with a tangent per parameter, about 2-2.5x the value alone (make bench-fit).
 (a) :func:`fit_overshoot`: the annealing parameter (fluidity: tw, fitted in log tw) giving
 a target ``peak`` or ``overshoot`` (peak - steady stress) at each of a row of gdot values:
 a coarse scan of the parameter range for a bracket and the starting point, then optax
-L-BFGS (zoom line search) on 0.5 (log q - log target)^2, every member in one vmapped,
+L-BFGS (backtracking line search) on 0.5 (log q - log target)^2, every member in one vmapped,
 compiled step, until |achieved - target| <= rtol * target.
 """
 
@@ -174,6 +174,14 @@ class FitResult:
 SCAN_POINTS = 17
 
 
+def _lbfgs():
+    """optax L-BFGS with a backtracking (Armijo) line search: as few iterations as the
+    default zoom search on these fits, and a third less compilation (one call site of the
+    loss's value and gradient in the search instead of two)."""
+    return optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20,
+                                                                        store_grad=True))
+
+
 def _bracket(spec, g, target, over, fixed):
     """theta0 (log-linear interpolation on a coarse scan of theta's range) and whether the
     target lies inside what the range reaches."""
@@ -192,7 +200,7 @@ def _fitter(spec):
     """(init, step, evaluate) of one member's L-BFGS on 0.5 (log q - log target)^2; all
     their arguments arrays (one compilation a model and row length)."""
     q = forward_grad(lambda th, g, over, fixed: spec.quantity(g, th, over, fixed)[0])
-    opt = optax.lbfgs()
+    opt = _lbfgs()
 
     def loss(th, g, target, over, fixed):
         return 0.5 * (jnp.log(jnp.maximum(q(th, g, over, fixed), 1e-300)) - jnp.log(target)) ** 2
@@ -279,3 +287,224 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         comp = c1 + c2 + c3
         wall = time.perf_counter() - t0
     return FitResult(model, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp)
+
+
+# --------------------------------------------------------------------------- (b) curve fits
+
+# fitted parameters of the homogeneous fluidity curve, each in log space within these
+# bounds (a sigmoid reparametrisation: the optimiser's variable is unbounded)
+CURVE_PARAMS = {"fluidity": dict(tw=(1e-3, 1e30), eta=(1e-6, 10.0), G=(1e-6, 1e6), tau0=(1e-6, 1e6),
+                                 gdot=(1e-12, 10.0))}
+CURVE_DEFAULTS = {"fluidity": dict(eta=0.05, G=1.0, tau0=1.0)}
+
+
+def _fl_curve(values, strain):
+    """Homogeneous Sigma [G] at the strains (increasing from 0 or more), for the parameter
+    dict ``values`` (gdot, tw, eta, G, tau0): diffrax Kvaerno5, ForwardMode (forward-mode
+    differentiable, so jacfwd and its Hessian pass through)."""
+    p = fl.FluidityParams(gdot=values["gdot"], tw=values["tw"], eta=values["eta"], G=values["G"],
+                          tau0=values["tau0"])
+    ts = strain / p.gdot
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(_fl_vf), _SOLVER, 0.0, ts[-1], None, _fl_y0(p), args=p, saveat=dfx.SaveAt(ts=ts),
+        stepsize_controller=dfx.PIDController(rtol=1e-10, atol=1e-10), max_steps=20_000, throw=False,
+        adjoint=dfx.ForwardMode())
+    return sol.ys[0] + p.eta * p.gdot, sol.result == dfx.RESULTS.successful
+
+
+@dataclasses.dataclass
+class CurveFit:
+    """A fit of model parameters to a measured stress-strain curve."""
+
+    model: str
+    free: tuple
+    values: dict             # fitted (free) and fixed parameter values
+    std: dict                # 1-sigma uncertainty of each free parameter (same units)
+    rel_std: dict            # std / value (the std of log value)
+    correlation: np.ndarray  # of the free parameters' logs
+    rms_residual: float      # [G]
+    r2: float
+    iterations: int
+    converged: bool
+    loss: float
+    strain: np.ndarray
+    stress: np.ndarray       # the data
+    fitted: np.ndarray       # the model at the data's strains
+    wall_s: float
+
+    def summary(self):
+        return dict(model=self.model, free=list(self.free), values=self.values, std=self.std, rel_std=self.rel_std,
+                    correlation=self.correlation.tolist(), rms_residual=self.rms_residual, r2=self.r2,
+                    n_points=int(self.strain.size), iterations=self.iterations, converged=self.converged,
+                    loss=self.loss, wall_s=self.wall_s)
+
+
+def read_curve(path):
+    """(strain, stress) from a CSV file of two columns (lines starting with '#' and a
+    non-numeric first line are skipped).  ValueError (naming the file) when it is empty,
+    malformed, non-finite or its strains do not increase."""
+    try:
+        with open(path) as fh:
+            rows = [ln.strip() for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    except OSError as e:
+        raise ValueError(f"data file {path}: cannot be read ({e.strerror})") from None
+    if rows and not rows[0].replace(",", " ").split()[0].lstrip("+-").replace(".", "", 1).replace("e", "", 1) \
+            .replace("E", "", 1).lstrip("+-").isdigit():
+        rows = rows[1:]  # a header line of names
+    data = []
+    for i, ln in enumerate(rows):
+        parts = [x for x in ln.replace(",", " ").split()]
+        try:
+            vals = [float(x) for x in parts]
+        except ValueError:
+            raise ValueError(f"data file {path}: line {i + 1} of data is not numbers ({ln[:40]!r})") from None
+        if len(vals) < 2:
+            raise ValueError(f"data file {path}: line {i + 1} of data has {len(vals)} column(s), need strain,stress")
+        data.append(vals[:2])
+    if not data:
+        raise ValueError(f"data file {path}: no data rows")
+    a = np.asarray(data, np.float64)
+    return check_curve(a[:, 0], a[:, 1], str(path))
+
+
+def check_curve(strain, stress, what="data"):
+    strain, stress = np.asarray(strain, np.float64), np.asarray(stress, np.float64)
+    if strain.ndim != 1 or strain.shape != stress.shape or strain.size < 2:
+        raise ValueError(f"{what}: strain and stress must be 1-D of equal length >= 2")
+    if not (np.all(np.isfinite(strain)) and np.all(np.isfinite(stress))):
+        raise ValueError(f"{what}: non-finite values")
+    if strain[0] < 0 or np.any(np.diff(strain) <= 0):
+        raise ValueError(f"{what}: strains must be >= 0 and strictly increasing")
+    return strain, stress
+
+
+def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_iter=200, gtol=1e-9, **fixed):
+    """Fit the free parameters of the model's homogeneous curve to (strain, stress) by
+    least squares (optax L-BFGS on log parameters within CURVE_PARAMS' bounds); returns a
+    :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
+    Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  fixed: the
+    other parameters (fluidity: gdot is required, free or fixed; eta, G, tau0 default to
+    the model's).  init: starting values of free parameters (default: tw the best of a
+    scan over 1 ... 1e20, the others their defaults)."""
+    if model not in CURVE_PARAMS:
+        raise ValueError(f"model must be one of {', '.join(CURVE_PARAMS)} for fit curve (got {model!r})")
+    bounds = CURVE_PARAMS[model]
+    free = tuple(free)
+    if not free:
+        raise ValueError("free must name at least one parameter")
+    bad = sorted(set(free) - set(bounds))
+    if bad or len(set(free)) != len(free):
+        raise ValueError(f"free: unknown or repeated parameter(s) {', '.join(bad) or free} "
+                         f"(allowed: {', '.join(bounds)})")
+    bad = sorted(set(fixed) - set(bounds))
+    if bad:
+        raise ValueError(f"unknown parameter(s) {', '.join(bad)} (allowed: {', '.join(bounds)})")
+    clash = sorted(set(fixed) & set(free))
+    if clash:
+        raise ValueError(f"parameter(s) {', '.join(clash)} given both as free and fixed")
+    strain, stress = check_curve(strain, stress)
+    if strain.size <= len(free):
+        raise ValueError(f"need more data points ({strain.size}) than free parameters ({len(free)})")
+    values = dict(CURVE_DEFAULTS[model], **{k: V.number(k, v, lo=0, lo_open=True) for k, v in fixed.items()})
+    if "gdot" not in values and "gdot" not in free:
+        raise ValueError("gdot must be given (fixed) or named free")
+    init = dict(init or {})
+    for k, v in init.items():
+        if k not in free:
+            raise ValueError(f"init names {k!r}, which is not free")
+        lo, hi = bounds[k]
+        V.number(k, v, lo=lo, hi=hi)
+    max_iter = V.integer("max_iter", max_iter, lo=1, hi=100_000)
+    t0 = time.perf_counter()
+    with x64():
+        # starting values: init, else the defaults; a free tw without init starts from the
+        # best of a scan of log tw (TW_SCAN) with the others at their starting values
+        start = {k: float(init[k]) if k in init else float(CURVE_DEFAULTS[model].get(k, 1e6 if k == "tw" else 1.0))
+                 for k in free}
+        if "gdot" in free and "gdot" not in init:
+            raise ValueError("init must give gdot when gdot is free")
+        scan = free.index("tw") if ("tw" in free and "tw" not in init) else -1
+        lo = np.log([bounds[k][0] for k in free])
+        hi = np.log([bounds[k][1] for k in free])
+        x0 = np.log([start[k] for k in free])
+        z0 = np.log((x0 - lo) / (hi - x0))  # inverse of the sigmoid map
+        fx = {k: jnp.float64(v) for k, v in values.items()}
+        S, Y = jnp.asarray(strain), jnp.asarray(stress)
+        scale = float(np.mean(stress**2))
+        exe, comp = compiled(f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan),
+                             lambda z, s, y, f: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, scale, scan),
+                             jnp.asarray(z0), S, Y, fx)
+        z, it, loss, ok, gnorm = exe(jnp.asarray(z0), S, Y, fx)
+        logs = lo + (hi - lo) * jax.nn.sigmoid(z)
+        vals = dict(values, **{k: float(np.exp(v)) for k, v in zip(free, np.asarray(logs))})
+        post, comp2 = compiled(f"fit-curve-{model}-post", (free, strain.size), lambda lg, s, y, f: _curve_post(
+            lg, s, y, f, free), jnp.asarray(logs), S, Y, fx)
+        pred, solved, H = (np.asarray(a) for a in post(jnp.asarray(logs), S, Y, fx))
+        r = pred - stress
+        n, k = strain.size, len(free)
+        s2 = float(np.sum(r**2)) / max(n - k, 1)
+        try:
+            cov = s2 * np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            cov = np.full((k, k), np.inf)
+        sd = np.sqrt(np.abs(np.diag(cov)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(sd, sd)
+    wall = time.perf_counter() - t0
+    ss_tot = float(np.sum((stress - stress.mean()) ** 2))
+    return CurveFit(model, free, vals, {kk: float(vals[kk] * sd[i]) for i, kk in enumerate(free)},
+                    {kk: float(sd[i]) for i, kk in enumerate(free)}, corr, float(np.sqrt(np.mean(r**2))),
+                    1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else float("nan"), int(it),
+                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall)
+
+
+def _curve_post(logs, strain, stress, fixed, free):
+    """The fitted curve, whether its solve succeeded, and the Hessian of 0.5 sum r^2 in the
+    free parameters' logs (forward over forward mode through the solve)."""
+    def values(lg):
+        return dict(fixed, **{name: jnp.exp(lg[i]) for i, name in enumerate(free)})
+
+    def half_sse(lg):
+        return 0.5 * jnp.sum((_fl_curve(values(lg), strain)[0] - stress) ** 2)
+
+    pred, ok = _fl_curve(values(logs), strain)
+    return pred, ok, jax.jacfwd(jax.jacfwd(half_sse))(logs)
+
+
+TW_SCAN = np.logspace(0.0, 20.0, 41)
+
+
+def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale, scan=-1):
+    """L-BFGS on z (theta = lo + (hi - lo) sigmoid(z), theta = log value) of
+    0.5 mean(r^2) / mean(stress^2); stops when |grad| <= gtol or after max_iter.  scan >=
+    0: first set z[scan] (tw's) to the best of TW_SCAN."""
+    lo, hi = jnp.asarray(lo), jnp.asarray(hi)
+
+    def model(z, s, f):
+        logs = lo + (hi - lo) * jax.nn.sigmoid(z)
+        v = dict(f, **{name: jnp.exp(logs[i]) for i, name in enumerate(free)})
+        return 0.5 * jnp.mean((_fl_curve(v, s)[0] - stress) ** 2) / scale
+
+    if scan >= 0:
+        zs = jnp.log((np.log(TW_SCAN) - lo[scan]) / (hi[scan] - np.log(TW_SCAN)))
+        losses = jax.vmap(lambda zz: model(z0.at[scan].set(zz), strain, fixed))(zs)
+        z0 = z0.at[scan].set(zs[jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))])
+    q = forward_grad(model)
+    loss = lambda z: q(z, strain, fixed)
+    opt = _lbfgs()
+    vg = optax.value_and_grad_from_state(loss)
+
+    def cond(c):
+        z, state, it, g = c
+        return (it < max_iter) & (g > gtol)
+
+    def body(c):
+        z, state, it, _ = c
+        value, grad = vg(z, state=state)
+        upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(z, upd), state, it + 1, optax.tree.norm(grad)
+
+    z, state, it, g = jax.lax.while_loop(cond, body, (z0, opt.init(z0), jnp.int32(0), jnp.float64(jnp.inf)))
+    value, grad = jax.value_and_grad(loss)(z)
+    gn = jnp.linalg.norm(grad)
+    return z, it, value, gn <= gtol * 10, gn

@@ -236,3 +236,23 @@ def stability_figure(res, path):
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+def curve_fit_figure(fit, path):
+    """Data and fitted curve of a :class:`jaxyield.fit.CurveFit`, with the residuals."""
+    import matplotlib.pyplot as plt
+
+    fig, (ax, axr) = plt.subplots(2, 1, figsize=(6, 5.5), sharex=True, gridspec_kw=dict(height_ratios=(3, 1)))
+    ax.plot(fit.strain, fit.stress, "k.", ms=3, label="data")
+    ax.plot(fit.strain, fit.fitted, "C0-", label="fit: " + ", ".join(
+        f"{k}={fit.values[k]:.4g}±{fit.std[k]:.2g}" for k in fit.free))
+    ax.set_ylabel(r"$\Sigma$ [G]")
+    ax.legend(fontsize=7)
+    axr.plot(fit.strain, fit.stress - fit.fitted, "k.", ms=3)
+    axr.axhline(0.0, color="0.6", lw=0.8)
+    axr.set_xlabel(r"strain $\bar\gamma$")
+    axr.set_ylabel("residual")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

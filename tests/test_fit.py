@@ -51,32 +51,33 @@ def test_no_overshoot_is_flagged():
     assert not bool(found)
 
 
+_peak_jvp = jax.jit(lambda x, v: jax.jvp(lambda a: fit.fluidity_peak(_params(a[0], a[1], a[2]))[0], (x,), (v,))[1])
+
+
 @pytest.mark.parametrize("arg", [1, 2])
 def test_peak_gradients_against_finite_differences(arg):
     """d peak / d log tw and d peak / d eta by forward mode through the event solve (the
     event time's own derivative drops out at the peak) against central differences."""
-    x = [jnp.float64(1e-3), jnp.float64(np.log(1e7)), jnp.float64(0.05)]
-    tangent = [0.0, 0.0, 0.0]
-    tangent[arg] = 1.0
-    _, dpeak = jax.jvp(lambda *a: fit.fluidity_peak(_params(*a))[0], tuple(x), tuple(jnp.float64(t) for t in tangent))
+    x = np.array([1e-3, np.log(1e7), 0.05])
     h = 1e-4 * (1.0 if arg == 1 else 0.05)
-    up, dn = list(x), list(x)
-    up[arg], dn[arg] = x[arg] + h, x[arg] - h
-    fd = (float(_peak(*up)) - float(_peak(*dn))) / (2 * h)
-    assert abs(float(dpeak) - fd) < 1e-5 * abs(fd), (float(dpeak), fd)
+    e = np.eye(3)[arg]
+    dpeak = float(_peak_jvp(jnp.asarray(x), jnp.asarray(e)))
+    fd = (float(_peak(*(x + h * e))) - float(_peak(*(x - h * e)))) / (2 * h)
+    assert abs(dpeak - fd) < 1e-5 * abs(fd), (dpeak, fd)
 
 
 def test_reverse_mode_through_forward_grad_and_vmap():
-    """jax.grad of forward_grad(f) equals the forward-mode derivative, and
-    grad of a vmapped sum equals vmap of grad."""
+    """jax.grad of forward_grad(f) (what optax differentiates) against central differences,
+    and grad of a vmapped sum equals vmap of grad."""
     q = fit.forward_grad(lambda lt, g: fit.fluidity_peak(_params(g, lt))[0])
     lt = jnp.log(jnp.array([1e6, 1e8, 1e10]))
     g = jnp.array([1e-3, 1e-2, 1e-4])
     grads = jax.jit(jax.vmap(jax.grad(q)))(lt, g)
     summed = jax.jit(jax.grad(lambda a: jnp.sum(jax.vmap(q)(a, g))))(lt)
-    fwd = jax.vmap(lambda a, b: jax.jvp(lambda x: fit.fluidity_peak(_params(b, x))[0], (a,), (jnp.float64(1.0),))[1])(lt, g)
-    # the same solve compiled three ways (batched tangents, a vmapped sum): round-off only
-    np.testing.assert_allclose(np.asarray(grads), np.asarray(fwd), rtol=1e-10)
+    h = 1e-4
+    fd = [(float(_peak(gg, a + h, 0.05)) - float(_peak(gg, a - h, 0.05))) / (2 * h) for a, gg in zip(lt, g)]
+    np.testing.assert_allclose(np.asarray(grads), fd, rtol=1e-5)
+    # the same solve compiled two ways (per member, a vmapped sum): round-off only
     np.testing.assert_allclose(np.asarray(summed), np.asarray(grads), rtol=1e-10)
 
 
@@ -125,3 +126,49 @@ def test_cli_fit_overshoot(capsys):
     assert cli.main(["fit", "overshoot", "--model", "fluidity", "--gdot", "1e-3", "--target", "x"]) == 2
     assert "not reached" in capsys.readouterr().err
     assert cli.main(["fit", "overshoot", "--model", "nope", "--gdot", "1e-3", "--target", "5"]) == 2
+
+
+def test_curve_fit_recovers_known_parameters():
+    """A synthetic homogeneous curve (200 points, the closed form: an independent route) of
+    known tw, G, tau0: recovered to 1e-6 without noise; with Gaussian noise (std 0.01, fixed key) each within 3 of its reported
+    standard deviations (from the Hessian of the loss), which are themselves about right
+    (the noisy fit's spread over 3 keys is of that order)."""
+    true = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
+    strain = np.linspace(0.05, 20.0, 200)
+    clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**true), jnp.asarray(strain)))
+    r = fit.fit_curve(strain, clean, free=("tw", "G", "tau0"), gdot=1e-3)
+    assert r.converged and r.rms_residual < 1e-8
+    for k in ("tw", "G", "tau0"):
+        assert abs(r.values[k] / true[k] - 1) < 1e-6, (k, r.values[k])
+    for key in range(3):
+        noisy = clean + 0.01 * np.random.default_rng(key).standard_normal(strain.size)
+        r = fit.fit_curve(strain, noisy, free=("tw", "G", "tau0"), gdot=1e-3)
+        assert r.converged and abs(r.rms_residual - 0.01) < 0.002
+        for k in ("tw", "G", "tau0"):
+            assert abs(r.values[k] - true[k]) < 3 * r.std[k], (key, k, r.values[k], r.std[k])
+        assert 0.0005 < r.rel_std["tw"] < 0.02 and r.rel_std["G"] < 1e-3
+
+
+@pytest.mark.parametrize("text, match", [
+    ("", "no data rows"),
+    ("strain,stress\n0,0\n1,x\n", "not numbers"),
+    ("0,0\n1,2\n0.5,1\n", "strictly increasing"),
+    ("0\n1\n", "column"),
+])
+def test_curve_file_refusals(tmp_path, text, match):
+    path = tmp_path / "d.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        fit.read_curve(str(path))
+
+
+def test_curve_fit_refusals():
+    s = np.linspace(0.1, 5, 20)
+    with pytest.raises(ValueError, match="unknown"):
+        fit.fit_curve(s, s, free=("tw", "ltilde"), gdot=1e-3)
+    with pytest.raises(ValueError, match="gdot must be given"):
+        fit.fit_curve(s, s, free=("tw",))
+    with pytest.raises(ValueError, match="more data points"):
+        fit.fit_curve(s[:2], s[:2], free=("tw", "G"), gdot=1e-3)
+    assert cli.main(["fit", "curve", "--model", "fluidity", "--data", "/nonexistent.csv", "--free", "tw",
+                     "--gdot", "1e-3"]) == 2

@@ -1,0 +1,127 @@
+"""Fitting benchmark: the cost of the overshoot's gradient against the forward solve, and
+the Fig. 2c/2d fits end to end.
+
+1. Gradient against forward, fluidity, at (gdot, tw) over Fig. 2's range: the forward solve
+   is jaxyield.fit.fluidity_peak (diffrax event solve, Kvaerno5, rtol 1e-12); the gradient
+   with respect to log tw (a) by forward mode through that solve (jax.jvp; diffrax
+   ForwardMode), (b) by reverse mode as the fits take it (jax.grad through the custom VJP
+   that hands over (a)), (c) by central finite differences (2 forward solves, for the
+   error column).  Per row: median of --repeats warm calls (each a vmapped batch of the
+   row's points), ratio to the forward solve, and the relative error of (a) against (c).
+2. Fig. 2c/2d: jaxyield.fit_overshoot for peak 17.0 and 5.0 over gdot = 1e-5 ... 1e-1
+   (5 points a row) from a cold start in this process (compilation included; the
+   persistent cache off), then warm: iterations, max |achieved - target| / target, wall.
+
+    python scripts/bench_fit.py [--repeats R] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from benchlib import make_log, write_report
+
+import jaxyield as jy
+from jaxyield import fit
+from jaxyield import fluidity as fl
+
+jax.config.update("jax_enable_x64", True)
+log = make_log("bench_fit")
+
+POINTS = [(1e-5, 1e14), (1e-4, 1e12), (1e-3, 1e6), (1e-3, 1e10), (1e-2, 1e5), (1e-1, 1e4)]
+GDOT_CD = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1]
+PEAKS = (17.0, 5.0)
+
+
+def peak(g, lt):
+    return fit.fluidity_peak(fl.FluidityParams(gdot=g, tw=jnp.exp(lt)))[0]
+
+
+def median_time(f, *args, repeats):
+    jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts), ts
+
+
+def gradient_rows(repeats):
+    g = jnp.array([p[0] for p in POINTS])
+    lt = jnp.log(jnp.array([p[1] for p in POINTS]))
+    fwd = jax.jit(jax.vmap(peak))
+    jvp = jax.jit(jax.vmap(lambda a, b: jax.jvp(lambda x: peak(a, x), (b,), (jnp.float64(1.0),))))
+    q = fit.forward_grad(lambda x, a: peak(a, x))
+    rev = jax.jit(jax.vmap(jax.value_and_grad(q), (0, 0)))
+    h = 1e-4
+    fd = jax.jit(lambda a, b: (jax.vmap(peak)(a, b + h) - jax.vmap(peak)(a, b - h)) / (2 * h))
+    t_f, ts_f = median_time(fwd, g, lt, repeats=repeats)
+    t_j, ts_j = median_time(jvp, g, lt, repeats=repeats)
+    t_r, ts_r = median_time(rev, lt, g, repeats=repeats)
+    t_d, ts_d = median_time(fd, g, lt, repeats=repeats)
+    _, d_jvp = jvp(g, lt)
+    d_fd = fd(g, lt)
+    err = np.abs(np.asarray(d_jvp) / np.asarray(d_fd) - 1)
+    rows = [dict(method="forward solve (value)", wall_ms=1e3 * t_f, ratio=1.0, walls_ms=[1e3 * x for x in ts_f]),
+            dict(method="value + gradient, forward mode (jax.jvp, diffrax ForwardMode)", wall_ms=1e3 * t_j,
+                 ratio=t_j / t_f, walls_ms=[1e3 * x for x in ts_j], max_rel_err_vs_fd=float(err.max())),
+            dict(method="value + gradient, reverse mode (jax.grad via the custom VJP)", wall_ms=1e3 * t_r,
+                 ratio=t_r / t_f, walls_ms=[1e3 * x for x in ts_r]),
+            dict(method="central finite difference (2 solves)", wall_ms=1e3 * t_d, ratio=t_d / t_f,
+                 walls_ms=[1e3 * x for x in ts_d])]
+    for r in rows:
+        log(f"{r['method']}: {r['wall_ms']:.2f} ms for {len(POINTS)} points, x{r['ratio']:.2f}")
+    return rows, err
+
+
+def fig2_rows():
+    rows = []
+    for label in ("cold (compile included)", "warm"):
+        t0 = time.perf_counter()
+        res = [jy.fit_overshoot("fluidity", GDOT_CD, target) for target in PEAKS]
+        wall = time.perf_counter() - t0
+        rel = max(float(np.max(np.abs(r.achieved - r.target) / r.target)) for r in res)
+        its = [int(x) for r in res for x in r.iterations]
+        rows.append(dict(run=label, wall_s=wall, compile_s=sum(r.compile_s for r in res), max_rel_err=rel,
+                         max_iterations=max(its), iterations=its, converged=bool(all(r.converged.all() for r in res)),
+                         tw={str(t): r.value.tolist() for t, r in zip(PEAKS, res)}))
+        log(f"Fig. 2c/2d fit, {label}: {wall:.2f} s (compile {rows[-1]['compile_s']:.2f} s), "
+            f"max rel err {rel:.2g}, iterations {its}")
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7, help="warm calls per timing (median)")
+    ap.add_argument("--out", default="out", help="folder of bench_fit.json / .md")
+    a = ap.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    t0 = time.perf_counter()
+    fig2 = fig2_rows()  # first: its cold row must include compilation
+    grad, err = gradient_rows(a.repeats)
+    lines = ["# Fitting benchmark", "", f"`python scripts/bench_fit.py --repeats {a.repeats}`; total {time.perf_counter() - t0:.0f} s.",
+             "", f"## Gradient of the homogeneous peak with respect to log tw (fluidity, {len(POINTS)} points "
+             f"{POINTS}, one vmapped batch; median of {a.repeats} warm calls)", "",
+             "| method | wall ms | / forward | max rel. err. vs central FD |", "|---|---|---|---|"]
+    for r in grad:
+        lines.append(f"| {r['method']} | {r['wall_ms']:.2f} | {r['ratio']:.2f} | "
+                     f"{r.get('max_rel_err_vs_fd', float('nan')):.2g} |")
+    lines += ["", "## Fig. 2c/2d fits (peak 17.0 and 5.0, gdot = 1e-5 ... 1e-1)", "",
+              "| run | wall s | compile s | max iterations | max rel. err. | converged |", "|---|---|---|---|---|---|"]
+    for r in fig2:
+        lines.append(f"| {r['run']} | {r['wall_s']:.2f} | {r['compile_s']:.2f} | {r['max_iterations']} | "
+                     f"{r['max_rel_err']:.2g} | {r['converged']} |")
+    write_report(os.path.join(a.out, "bench_fit.md"), "\n".join(lines) + "\n",
+                 dict(gradient=grad, fig2=fig2, points=POINTS, fd_rel_err=err.tolist()))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
