@@ -307,7 +307,7 @@ def _fl_curve(values, strain):
     ts = strain / p.gdot
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_fl_vf), _SOLVER, 0.0, ts[-1], None, _fl_y0(p), args=p, saveat=dfx.SaveAt(ts=ts),
-        stepsize_controller=dfx.PIDController(rtol=1e-10, atol=1e-10), max_steps=20_000, throw=False,
+        stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE), max_steps=20_000, throw=False,
         adjoint=dfx.ForwardMode())
     return sol.ys[0] + p.eta * p.gdot, sol.result == dfx.RESULTS.successful
 

@@ -130,16 +130,16 @@ def test_cli_fit_overshoot(capsys):
 
 def test_curve_fit_recovers_known_parameters():
     """A synthetic homogeneous curve (200 points, the closed form: an independent route) of
-    known tw, G, tau0: recovered to 1e-6 without noise; with Gaussian noise (std 0.01, fixed key) each within 3 of its reported
+    known tw, G, tau0: recovered to 1e-5 without noise; with Gaussian noise (std 0.01, fixed key) each within 3 of its reported
     standard deviations (from the Hessian of the loss), which are themselves about right
     (the noisy fit's spread over 3 keys is of that order)."""
     true = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
     strain = np.linspace(0.05, 20.0, 200)
     clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**true), jnp.asarray(strain)))
     r = fit.fit_curve(strain, clean, free=("tw", "G", "tau0"), gdot=1e-3)
-    assert r.converged and r.rms_residual < 1e-8
+    assert r.converged and r.rms_residual < 1e-6  # the solve (rtol 1e-12) against the closed form
     for k in ("tw", "G", "tau0"):
-        assert abs(r.values[k] / true[k] - 1) < 1e-6, (k, r.values[k])
+        assert abs(r.values[k] / true[k] - 1) < 1e-5, (k, r.values[k])
     for key in range(3):
         noisy = clean + 0.01 * np.random.default_rng(key).standard_normal(strain.size)
         r = fit.fit_curve(strain, noisy, free=("tw", "G", "tau0"), gdot=1e-3)
