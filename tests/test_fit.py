@@ -66,6 +66,7 @@ def test_peak_gradients_against_finite_differences(arg):
     assert abs(dpeak - fd) < 1e-5 * abs(fd), (dpeak, fd)
 
 
+@pytest.mark.slow
 def test_reverse_mode_through_forward_grad_and_vmap():
     """jax.grad of forward_grad(f) (what optax differentiates) against central differences,
     and grad of a vmapped sum equals vmap of grad."""
