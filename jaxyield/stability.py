@@ -39,6 +39,7 @@ import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from . import _validate as V
 from . import fluidity as fl
@@ -48,6 +49,13 @@ __all__ = ["FluidityStability", "fluidity_mode_matrix", "fluidity_si_omega", "fl
            "diffusive_cutoff"]
 
 DEFAULT_CELLS = fl.STREAMLINES["fast"]  # the banded solver's grid: A is what it integrates
+# Kvaerno5 with a Chord iteration of its own tolerances: the default (VeryChord with the
+# controller's) stalls at old ages (every step rejected at tw ~ 1e16, gdot ~ 1e-5)
+_SOLVER = dfx.Kvaerno5(root_finder=optx.Chord(rtol=1e-9, atol=1e-9))
+# The linear prediction of B is followed up to B_CAP and then frozen (a banded run's B
+# saturates long before: the linear theory holds for B << 1); beyond it the solve of a
+# mode grown by e^40 only costs steps (10^5 at gdot = 0.1, tw = 1e12).
+B_CAP = 1e3
 
 
 def _check_k(k, cells):
@@ -102,21 +110,28 @@ def _eig2(A):
     return jnp.stack([0.5 * tr + disc, 0.5 * tr - disc])
 
 
+def _span(cells):
+    """(max - min) over the cells of cos(pi y), y the cell centres."""
+    return 2.0 * jnp.cos(jnp.pi / (2 * cells))
+
+
 def _solve(p, strain, k, cells, rtol):
     """(base, tangent, covariance, stats) at the saved strains: one Kvaerno5 solve."""
     b = fl._noise_amplitude(p) * jnp.where(jnp.abs(k - jnp.pi) < 1e-9, 1.0, 0.0)
+    c_cap = (B_CAP * p.eta * p.gdot / (_span(cells) * jnp.sqrt(2.0 / jnp.pi))) ** 2
 
     def vf(t, y, args):
         sigma, u, x, C = y
         base = fl._banded_vf(t, jnp.stack([sigma[None], jnp.exp(u)[None]]), p)
         A = fluidity_mode_matrix(p, sigma, jnp.exp(u), k, cells, log_tau=True)
-        return (base[0, 0], base[1, 0] * jnp.exp(-u), A @ x,
-                A @ C + C @ A.T + jnp.array([[b * b, 0.0], [0.0, 0.0]]))
+        grow = C[0, 0] < c_cap  # the covariance frozen once the predicted B passes B_CAP
+        return (base[0, 0], base[1, 0] * jnp.exp(-u), jnp.where(jnp.max(jnp.abs(x)) < 1e30, A @ x, 0.0),
+                jnp.where(grow, A @ C + C @ A.T + jnp.array([[b * b, 0.0], [0.0, 0.0]]), 0.0))
 
     y0 = (jnp.zeros(()), jnp.log(p.tw), jnp.array([0.0, 1.0]), jnp.zeros((2, 2)))
     ts = strain / p.gdot
     sol = dfx.diffeqsolve(
-        dfx.ODETerm(vf), dfx.Kvaerno5(), ts[0], ts[-1], None, y0, saveat=dfx.SaveAt(ts=ts),
+        dfx.ODETerm(vf), _SOLVER, ts[0], ts[-1], None, y0, saveat=dfx.SaveAt(ts=ts),
         stepsize_controller=dfx.PIDController(rtol=rtol, atol=1e-12 * (1.0 + b * b)), max_steps=100_000,
         throw=False)
     return sol.ys, sol.stats["num_steps"], sol.result == dfx.RESULTS.successful
@@ -131,9 +146,8 @@ def _analyse(p, strain, k, cells, rtol):
     f, _ = fl.local_rates(p.gdot, sigma, tau, p)
     Sigma = sigma + p.eta * p.gdot
     # d_gdot of the mode = -d_sigma/eta (force balance); B = range over the cells / gdot
-    span = 2.0 * jnp.cos(jnp.pi / (2 * cells))
     rms = jnp.sqrt(jnp.maximum(C[:, 0, 0], 0.0)) / p.eta
-    banding = span * jnp.sqrt(2.0 / jnp.pi) * rms / p.gdot
+    banding = jnp.minimum(_span(cells) * jnp.sqrt(2.0 / jnp.pi) * rms / p.gdot, B_CAP)
     return dict(sigma=sigma, tau=tau, Sigma=Sigma, minus_dSigma_dt=-f, eigenvalues=eig, omega=eig[:, 0].real,
                 omega_si=om_si, ratio_si=ratio, dgdot_tangent=-x[:, 0] / p.eta, banding=banding, A=A,
                 n_steps=n_steps, ok=ok)
@@ -172,7 +186,8 @@ class FluidityStability:
         """Scalars (JSON-ready): omega_max, strain_omega_positive (first strain where
         omega > 0, None if never), rel_err_omega_vs_minus_dSigma_dt (max over omega > 0 of
         |omega + d_t Sigma| / max |d_t Sigma|; the same for the SI's formula),
-        predicted_B_max (max over strain of the predicted mean B), measured_B_max (seed
+        predicted_B_max (max over strain of the predicted mean B, at most B_CAP;
+        predicted_B_capped says it got there), measured_B_max (seed
         mean, when a banded run was requested), the drop Delta Sigma after the peak and
         the linear growth over it against exp(Delta Sigma)."""
         p = self.params
@@ -196,6 +211,7 @@ class FluidityStability:
                    stress_drop=drop, log_growth_over_drop=float(np.log(self.growth[j])),
                    log_growth_si_over_drop=float(np.log(self.growth_si[j])),
                    predicted_B_max=float(self.banding.max()),
+                   predicted_B_capped=bool(self.banding.max() >= B_CAP * (1 - 1e-9)),
                    strain_at_predicted_B_max=float(self.strain[int(np.argmax(self.banding))]),
                    measured_B_max=None, n_steps=self.n_steps, ok=self.ok, wall_s=self.wall_s)
         if self.measured is not None:

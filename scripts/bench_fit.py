@@ -111,8 +111,8 @@ def main(argv=None):
              f"{POINTS}, one vmapped batch; median of {a.repeats} warm calls)", "",
              "| method | wall ms | / forward | max rel. err. vs central FD |", "|---|---|---|---|"]
     for r in grad:
-        lines.append(f"| {r['method']} | {r['wall_ms']:.2f} | {r['ratio']:.2f} | "
-                     f"{r.get('max_rel_err_vs_fd', float('nan')):.2g} |")
+        err_cell = f"{r['max_rel_err_vs_fd']:.2g}" if "max_rel_err_vs_fd" in r else "–"
+        lines.append(f"| {r['method']} | {r['wall_ms']:.2f} | {r['ratio']:.2f} | {err_cell} |")
     lines += ["", "## Fig. 2c/2d fits (peak 17.0 and 5.0, gdot = 1e-5 ... 1e-1)", "",
               "| run | wall s | compile s | max iterations | max rel. err. | converged |", "|---|---|---|---|---|---|"]
     for r in fig2:

@@ -116,3 +116,14 @@ def test_linear_prediction_of_banding_against_banded_runs():
         assert abs(b2.mean() - want) < 4 * b2.std(ddof=1) / np.sqrt(k), (r.strain[i], b2.mean(), want)
     s = r.summary()
     assert s["measured_B_max"] > 10 * r.banding[floor].mean()  # it did grow
+
+
+def test_hard_case_old_sample_stays_finite_and_caps_the_prediction():
+    """tw = 1e16 at gdot = 3e-5 (the mode grows by ~e^12 over the drop; Kvaerno5's default
+    root finder stalled here): the solve finishes, every number is finite, and the predicted
+    B stops at the cap (the linear theory's validity is B << 1) with the flag set."""
+    r = st.fluidity_stability(3e-5, 1e16, cells=CELLS)
+    s = r.summary()
+    assert s["ok"] and s["predicted_B_capped"] and s["predicted_B_max"] == pytest.approx(st.B_CAP)
+    assert np.all(np.isfinite(r.Sigma)) and np.all(np.isfinite(r.banding)) and np.all(np.isfinite(r.omega))
+    assert s["n_steps"] < 5000
