@@ -318,7 +318,6 @@ def _plot(a):
 
 def _stability(a):
     from ._runtime import enable_compilation_cache
-    from .results import dumps
     from .stability import DEFAULT_CELLS, fluidity_stability
 
     num = lambda name, v: _number_arg(name, v)
@@ -331,12 +330,8 @@ def _stability(a):
         enable_compilation_cache(a.cache_dir)
     res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
     s = res.summary()
-    if a.plot:
-        from .plotting import stability_figure
-
-        stability_figure(res, a.plot)
-    if a.json:
-        print(dumps(s))
+    if _figure_and_json(a, "stability_figure", res, s):
+        pass
     else:
         print(f"fluidity stability gdot={s['gdot']:g} tw={s['tw']:g} k={s['k']:.4g} ({s['cells']} cells)")
         for key in ("omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
@@ -347,6 +342,19 @@ def _stability(a):
         print("jaxyield: error: the base-state solve failed (non-finite or step cap)", file=sys.stderr)
         return 1
     return 0
+
+
+def _figure_and_json(a, figure, result, summary):
+    """Draw ``plotting.<figure>(result, a.plot)`` when --plot is given; print the summary
+    as JSON and return True when --json is (else the caller prints its table)."""
+    from . import plotting
+    from .results import dumps
+
+    if a.plot:
+        getattr(plotting, figure)(result, a.plot)
+    if a.json:
+        print(dumps(summary))
+    return bool(a.json)
 
 
 def _pairs(name, text):
@@ -374,7 +382,6 @@ def _header_gdot(path):
 
 def _fit_curve(a):
     from .fit import fit_curve, read_curve
-    from .results import dumps
 
     strain, stress = read_curve(a.data)
     free = tuple(x.strip() for x in a.free.split(",") if x.strip())
@@ -389,12 +396,8 @@ def _fit_curve(a):
     r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
                   max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
     s = r.summary()
-    if a.plot:
-        from .plotting import curve_fit_figure
-
-        curve_fit_figure(r, a.plot)
-    if a.json:
-        print(dumps(s))
+    if _figure_and_json(a, "curve_fit_figure", r, s):
+        pass
     else:
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "
               f"R^2 {r.r2:.6f}, {r.iterations} iterations{'' if r.converged else ', NOT converged'}")

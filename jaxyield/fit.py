@@ -22,7 +22,6 @@ import math
 import time
 
 import diffrax as dfx
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -222,6 +221,11 @@ def _fitter(spec):
     return init, step, evaluate
 
 
+def _keep_live(live, new, old):
+    """new where the member (leading axis) is still live, else old."""
+    return jnp.where(jnp.reshape(live, live.shape + (1,) * (new.ndim - 1)), new, old)
+
+
 def _padded(n):
     """Row length compiled for n members: 4, 8, 16, ... (so rows of other lengths reuse it)."""
     return max(4, 1 << (n - 1).bit_length())
@@ -278,9 +282,8 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         while not bool(jnp.all(ok | ~reachable)) and it.max() < max_iter:
             new_th, new_state = c_step(th, state, G, T, O, fx)
             live = ~(ok | ~reachable)
-            keep = lambda a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - 1)), a, b)
-            th = keep(new_th, th)
-            state = jax.tree_util.tree_map(keep, new_state, state)
+            th = _keep_live(live, new_th, th)
+            state = jax.tree_util.tree_map(lambda x, y, lv=live: _keep_live(lv, x, y), new_state, state)
             it += np.asarray(live)
             achieved, ok = c_eval(th, G, T, O, R, fx)
         th, achieved, ok, reachable, it = (np.asarray(a)[:n] for a in (th, achieved, ok, reachable, it))

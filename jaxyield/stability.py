@@ -276,32 +276,29 @@ def fluidity_stability(gdot, tw, *, eta=0.05, l0=1e-3, delta=0.01, k=math.pi, ce
 
 
 def diffusive_cutoff(tw, *, l0=1e-3, level=10.0, gdot_lo=1e-8, gdot_hi=1e-3, eta=0.05, delta=0.01, tol=0.01,
-                     strain_max=None):
+                     cells=DEFAULT_CELLS):
     """The shear rate [1/tau0] below which the predicted B_max at age tw stays under
     ``level``: bisection in log gdot on :func:`fluidity_stability`'s predicted_B_max (the
-    linear theory with the tau diffusion kept), to ``tol`` decades.  Also returns the
-    rate below which the growing eigenvalue never turns positive.  ValueError when the
+    linear theory with the tau diffusion kept), to ``tol`` decades.  ValueError when the
     bracket [gdot_lo, gdot_hi] does not straddle the level."""
     tw = V.number("tw", tw, lo=fl.TAU_FLOOR)
-    lo, hi = math.log10(V.number("gdot_lo", gdot_lo, lo=0, lo_open=True)), math.log10(
-        V.number("gdot_hi", gdot_hi, lo=0, lo_open=True))
+    lo = math.log10(V.number("gdot_lo", gdot_lo, lo=0, lo_open=True))
+    hi = math.log10(V.number("gdot_hi", gdot_hi, lo=0, lo_open=True))
     if lo >= hi:
         raise ValueError(f"gdot_lo must be below gdot_hi (got {gdot_lo!r}, {gdot_hi!r})")
 
     def at(lg):
-        s = fluidity_stability(10.0**lg, tw, l0=l0, eta=eta, delta=delta, strain_max=strain_max).summary()
-        return s["predicted_B_max"], s["omega_max"]
+        return fluidity_stability(10.0**lg, tw, l0=l0, eta=eta, delta=delta, cells=cells).summary()["predicted_B_max"]
 
-    (b_lo, w_lo), (b_hi, w_hi) = at(lo), at(hi)
+    b_lo, b_hi = at(lo), at(hi)
     if not (b_lo < level <= b_hi):
         raise ValueError(f"predicted B_max does not cross level={level:g} between gdot {gdot_lo:g} ({b_lo:.3g}) "
                          f"and {gdot_hi:g} ({b_hi:.3g})")
     a, b = lo, hi
     while b - a > tol:
         mid = 0.5 * (a + b)
-        if at(mid)[0] < level:
+        if at(mid) < level:
             a = mid
         else:
             b = mid
-    return dict(tw=tw, l0=l0, level=level, gdot_cutoff=10.0 ** (0.5 * (a + b)),
-                D_k2=(l0 * math.pi) ** 2)
+    return dict(tw=tw, l0=l0, level=level, gdot_cutoff=10.0 ** (0.5 * (a + b)), D_k2=(l0 * math.pi) ** 2)

@@ -127,3 +127,29 @@ def test_hard_case_old_sample_stays_finite_and_caps_the_prediction():
     assert s["ok"] and s["predicted_B_capped"] and s["predicted_B_max"] == pytest.approx(st.B_CAP)
     assert np.all(np.isfinite(r.Sigma)) and np.all(np.isfinite(r.banding)) and np.all(np.isfinite(r.omega))
     assert s["n_steps"] < 5000
+
+
+def test_cli_stability_json_and_plot(tmp_path, capsys):
+    import json
+
+    from jaxyield import cli
+
+    png = tmp_path / "s.png"
+    assert cli.main(["stability", "fluidity", "--gdot", "1e-3", "--tw", "1e6", "--cells", str(CELLS), "--json",
+                     "--plot", str(png), "--no-cache"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("model", "gdot", "tw", "omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
+              "predicted_B_max", "measured_B_max", "wall_s"):
+        assert k in out
+    assert out["model"] == "fluidity" and out["measured_B_max"] is None and png.stat().st_size > 1000
+    assert cli.main(["stability", "fluidity", "--gdot", "1e-3", "--tw", "1e6", "--k", "1.0"]) == 2
+    assert "k must be" in capsys.readouterr().err
+
+
+def test_diffusive_cutoff_prediction():
+    """The linear theory's cutoff for old samples (tw = 1e16, l0 = 1e-3): predicted B_max
+    reaches 10 only above gdot ~ 6.4e-6, below the measured 6.7e-6 of Fig. 3's cutoff rows
+    by less than their half-decade spacing, and near the damping rate pi^2 l0^2."""
+    c = st.diffusive_cutoff(1e16, gdot_lo=1e-6, gdot_hi=1e-4, cells=CELLS, tol=0.02)
+    assert 3e-6 < c["gdot_cutoff"] < 1.2e-5, c
+    assert 0.3 < c["gdot_cutoff"] / c["D_k2"] < 1.2
