@@ -85,6 +85,7 @@ def test_euler_scheme_first_order_in_steps():
     assert 0.75 < order < 1.5, (order, errs, steps)
 
 
+@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
 def test_kvaerno5_scheme_error_follows_tolerance():
     """The default fast scheme (5th-order ESDIRK): error against the closed form falls
     with the tolerance and stays below ~10 rtol x peak."""

@@ -181,6 +181,7 @@ def test_master_is_the_default_homogeneous_method_and_accepted_by_name():
     assert a.config["method"] == "master"
 
 
+@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
 def test_padded_save_grid_gives_the_same_curves_as_an_exact_grid():
     """A run on a padded save grid equals the unpadded run at every real point."""
     with jax.enable_x64(True):
