@@ -125,6 +125,7 @@ def test_status_codes_and_honest_summaries(capsys):
     assert h.status[0] == jy.Status.MAX_STEPS and h.summary()["overshoot"] is None
 
 
+@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
 def test_nonfinite_state_sets_status_in_every_method():
     """A kernel fed a state that turns non-finite reports NONFINITE (never OK)."""
     with jax.enable_x64(True):

@@ -58,6 +58,7 @@ def test_epm_diagram_equals_points_run_one_by_one_bitwise(epm_diagram):
     assert (ds.status == 0).all() and int(ds.n_failed.sum()) == 0
 
 
+@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
 def test_fluidity_diagram_equals_points_to_rounding():
     """Lockstep vmap over members of other parameters: XLA vectorises differently than over
     one point's seeds, so results agree to rounding (1e-13 at the start), amplified by the
