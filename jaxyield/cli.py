@@ -330,9 +330,7 @@ def _stability(a):
         enable_compilation_cache(a.cache_dir)
     res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
     s = res.summary()
-    if _figure_and_json(a, "stability_figure", res, s):
-        pass
-    else:
+    if not _figure_and_json(a, "stability_figure", res, s):
         print(f"fluidity stability gdot={s['gdot']:g} tw={s['tw']:g} k={s['k']:.4g} ({s['cells']} cells)")
         for key in ("omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
                     "rel_err_omega_si_vs_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
@@ -396,9 +394,7 @@ def _fit_curve(a):
     r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
                   max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
     s = r.summary()
-    if _figure_and_json(a, "curve_fit_figure", r, s):
-        pass
-    else:
+    if not _figure_and_json(a, "curve_fit_figure", r, s):
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "
               f"R^2 {r.r2:.6f}, {r.iterations} iterations{'' if r.converged else ', NOT converged'}")
         for k in r.free:
