@@ -30,6 +30,9 @@ import optimistix as optx
 
 from . import _validate as V
 from . import fluidity as fl
+from . import sgr as _sgr
+from ._epm_master import master_equation_curve, steady_stress_renewal
+from .observables import first_peak
 from ._runtime import compiled, x64
 
 __all__ = ["FitResult", "fit_overshoot", "fluidity_peak", "forward_grad", "PEAK_QUANTITIES"]
@@ -115,11 +118,58 @@ def forward_grad(fn):
 
 # --------------------------------------------------------------------------- registry of fits
 
+# --------------------------------------------------------------------------- EPM and SGR
+
+# The EPM's and SGR's deterministic homogeneous curves come on strain grids (the master
+# equation's h = l_c/1000; the renewal curve's EPM_DSTRAIN-like spacing below); their
+# overshoot is the curve's first local maximum refined by a parabola (first_peak), a
+# smooth function of the parameters (gradients by forward mode through the solve).
+EPM_STRAIN = 3.0     # the EPM's first peak lies before l_c + a few 1/k (l_c = sqrt 2)
+SGR_DSTRAIN = 0.005  # the renewal curve's grid in fits (peaks converged to ~1e-4 relative)
+SGR_STRAIN = {"age": 8.0, "cool": 8.0, "quench": 16.0}  # windows past the first peak over the fit ranges
+
+
+def _epm_quantity(gdot, theta, over, fixed):
+    """EPM: (peak - over * steady stress, found) of the master-equation curve at
+    ltilde = exp(-theta) (theta grows with annealing)."""
+    strain, sig = master_equation_curve(gdot, jnp.exp(-theta), EPM_STRAIN, eta=fixed["eta"], tau0=fixed["tau0"])
+    peak, _, found = first_peak(strain, sig)
+    ss = steady_stress_renewal(gdot, eta=fixed["eta"], tau0=fixed["tau0"])
+    found = found & (peak - ss > 1e-9 * ss)
+    return peak - over * ss, found | (over == 0)
+
+
+def _sgr_quantity(protocol):
+    """SGR (one protocol): (peak - over * steady stress, found) of the renewal curve."""
+    to_params = {
+        "age": lambda th, f: dict(tw=jnp.exp(th), x=f["x"]),
+        "cool": lambda th, f: dict(alpha=jnp.exp(-th), x0=f["x0"]),
+        "quench": lambda th, f: dict(x0=1.0 + jnp.exp(-th)),
+    }[protocol]
+    n = int(round(SGR_STRAIN[protocol] / SGR_DSTRAIN)) + 1
+
+    def q(gdot, theta, over, fixed):
+        p = _sgr.SGRParams(gdot=gdot, eta=fixed["eta"], tau0=fixed["tau0"], protocol=protocol,
+                           **to_params(theta, fixed))
+        strain = SGR_DSTRAIN * jnp.arange(n, dtype=jnp.float64)
+        sig = _sgr.homogeneous_curves(p, strain).stress
+        peak, _, found = first_peak(strain, sig)
+        ss = _sgr.steady_stress(p)
+        found = found & (peak - ss > 1e-9 * ss)
+        return peak - over * ss, found | (over == 0)
+
+    return q
+
+
+# --------------------------------------------------------------------------- registry of fits
+
 @dataclasses.dataclass(frozen=True)
 class _Target:
     """How one model's annealing parameter is fitted: its name, the fitted variable
-    theta = to(value) and back, theta's search range, and q(gdot, theta, over, fixed) ->
-    (peak - over * steady stress, found); every argument of q may be traced."""
+    theta = to(value) and back (theta grows with annealing, so the peak grows with it),
+    theta's search range, q(gdot, theta, over, fixed) -> (peak - over * steady stress,
+    found) (every argument may be traced), and the fixed parameters with their defaults
+    and allowed ranges."""
 
     model: str
     parameter: str
@@ -128,18 +178,67 @@ class _Target:
     lo: float
     hi: float
     quantity: object
-    fixed_names: tuple
+    fixed: dict  # name -> (default, lo, hi, lo_open)
+
+    @property
+    def fixed_names(self):
+        return tuple(self.fixed)
+
+    def value_range(self):
+        a, b = float(self.back(self.lo)), float(self.back(self.hi))
+        return min(a, b), max(a, b)
+
+    def check_fixed(self, given):
+        """The fixed parameters (defaults completed), validated: ValueError naming any
+        unknown or out-of-range one."""
+        bad = sorted(set(given) - set(self.fixed))
+        if bad:
+            raise ValueError(f"unknown parameter(s) {', '.join(bad)} for {self.model} "
+                             f"(allowed: {', '.join(self.fixed)})")
+        out = {}
+        for k, (default, lo, hi, lo_open) in self.fixed.items():
+            v = given.get(k)
+            out[k] = jnp.float64(default if v is None else V.number(k, v, lo=lo, hi=hi, lo_open=lo_open))
+        return out
 
 
+_POS = (0.0, 1e12, True)   # > 0
+_ETA = (0.05, 0.0, 1e6, True)
 _TARGETS = {
     "fluidity": _Target("fluidity", "tw", np.log, np.exp, math.log(1.0), math.log(1e30), _fl_quantity,
-                        ("eta", "l0", "delta", "G", "tau0")),
+                        dict(eta=_ETA, l0=(1e-3, 0.0, 1e3, False), delta=(0.01, 0.0, 1e3, False),
+                             G=(1.0, *_POS), tau0=(1.0, *_POS))),
+    # ltilde from 0.6 (barely annealed) to 5e-3 (deeply annealed); theta = -log ltilde.  Above
+    # ~0.65 the first peak rises again (at gdot = 1e-4): the mass that starts above threshold
+    # resets to l = 0 at once and reaches l_c as one pulse, so the peak is not monotone there.
+    "epm": _Target("epm", "ltilde", lambda v: -np.log(v), lambda th: np.exp(-th), -math.log(0.6),
+                   -math.log(5e-3), _epm_quantity, dict(eta=_ETA, tau0=(1.0, *_POS))),
+    "sgr-age": _Target("sgr-age", "tw", np.log, np.exp, math.log(1.0), math.log(1e20), _sgr_quantity("age"),
+                       dict(x=(0.3, 0.0, 10.0, False), eta=_ETA, tau0=(1.0, *_POS))),
+    # cooling rates 1e2 ... 1e-6 (theta = -log alpha); x0 of the equilibrium start
+    "sgr-cool": _Target("sgr-cool", "alpha", lambda v: -np.log(v), lambda th: np.exp(-th), -math.log(1e2),
+                        -math.log(1e-6), _sgr_quantity("cool"),
+                        dict(x0=(5.0, 1.0, 1e6, True), eta=_ETA, tau0=(1.0, *_POS))),
+    # quench temperatures 101 ... 1.01 (theta = -log(x0 - 1))
+    "sgr-quench": _Target("sgr-quench", "x0", lambda v: -np.log(v - 1.0), lambda th: 1.0 + np.exp(-th),
+                          -math.log(100.0), -math.log(0.01), _sgr_quantity("quench"),
+                          dict(eta=_ETA, tau0=(1.0, *_POS))),
 }
 
 
-def _target(model):
+def fit_models():
+    """The names fit_overshoot takes (SGR: ``sgr`` with a protocol, or ``sgr-<protocol>``)."""
+    return ("fluidity", "epm", "sgr")
+
+
+def _target(model, protocol=None):
+    if model == "sgr":
+        protocol = V.choice("protocol", "quench" if protocol is None else protocol, _sgr.PROTOCOLS)
+        model = f"sgr-{protocol}"
+    elif protocol is not None and not str(model).startswith("sgr-"):
+        raise ValueError(f"protocol applies to model sgr only (got model {model!r})")
     if model not in _TARGETS:
-        raise ValueError(f"model must be one of {', '.join(_TARGETS)} for fit overshoot (got {model!r})")
+        raise ValueError(f"model must be one of {', '.join(fit_models())} for fit overshoot (got {model!r})")
     return _TARGETS[model]
 
 
@@ -231,24 +330,26 @@ def _padded(n):
     return max(4, 1 << (n - 1).bit_length())
 
 
-def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=30, **fixed):
+def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=30, protocol=None, **fixed):
     """The annealing parameter giving a homogeneous ``quantity`` (peak stress or overshoot
     = peak - steady stress, [G]) equal to ``target`` at each gdot (scalar or 1-D);
     returns a :class:`FitResult`.  The row's members step together (one compiled, vmapped
     L-BFGS step; rows padded to 4, 8, 16, ... members share it, as do both quantities,
-    every rtol and every value of the fixed parameters).  fixed:
-    the model's other parameters (fluidity: eta, l0, delta, G, tau0).  ValueError for a
+    every rtol and every value of the fixed parameters).  Models and their parameter:
+    fluidity tw; epm ltilde (the master equation); sgr with protocol age (tw), cool
+    (alpha) or quench (x0; the default protocol) on the renewal curve.  fixed: the model's
+    other parameters (fluidity: eta, l0, delta, G, tau0; epm: eta, tau0; sgr: eta, tau0,
+    and x for age, x0 for cool).  ValueError for a
     target outside what the parameter's range reaches (below the steady stress, or above
     the most-annealed sample's); a member that does not meet rtol in max_iter
     iterations comes back with converged False."""
-    spec = _target(model)
+    spec = _target(model, protocol)
+    model = spec.model
     quantity = V.choice("quantity", quantity, PEAK_QUANTITIES)
     rtol = V.number("rtol", rtol, lo=1e-12, hi=0.1)
     max_iter = V.integer("max_iter", max_iter, lo=1, hi=1000)
-    bad = sorted(set(fixed) - set(spec.fixed_names))
-    if bad:
-        raise ValueError(f"unknown parameter(s) {', '.join(bad)} for {model} (allowed: {', '.join(spec.fixed_names)})")
     with x64():
+        fx = spec.check_fixed(fixed)
         try:
             g = np.atleast_1d(np.asarray(gdot, np.float64))
         except (TypeError, ValueError):
@@ -259,8 +360,6 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         tg = np.broadcast_to(np.asarray(target, np.float64), g.shape).copy()
         for x in tg:
             V.number("target", x, lo=0, lo_open=True)
-        base = fl.fluidity_params(1.0, 1.0, **fixed)  # validated values of the fixed parameters
-        fx = {k: getattr(base, k) for k in spec.fixed_names}
         t0 = time.perf_counter()
         n, m = g.size, _padded(g.size)
         pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], m - n)]))
@@ -272,7 +371,7 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         th, state, reachable = c_init(G, T, O, fx)
         if not bool(np.all(np.asarray(reachable)[:n])):
             i = int(np.argmin(np.asarray(reachable)[:n]))
-            lo, hi = spec.back(spec.lo), spec.back(spec.hi)
+            lo, hi = spec.value_range()
             raise ValueError(f"target={tg[i]:g} ({quantity}) is not reached at gdot={g[i]:g} for {spec.parameter} "
                              f"in [{lo:g}, {hi:g}] (below the steady stress, or above the most annealed sample's)")
         c_step, c2 = compiled(f"fit-{model}-step", (), jax.vmap(step, (0, 0, 0, 0, 0, None)), th, state, G, T, O, fx)

@@ -57,6 +57,27 @@ def peak_stress_refined(stress):
     return xp.where(den < 0.0, s1 - (s2 - s0) ** 2 / (8.0 * safe), s1)
 
 
+def first_peak(strain, stress):
+    """(peak, strain at peak, found) of the first local maximum of a curve sampled on a
+    uniform grid: the first point above both neighbours (the first downcrossing of
+    d Sigma/d gamma), refined by the parabola through it and its neighbours.  Smooth in
+    the curve's values while that point stays the same one, so gradients through it are
+    the peak's (to the parabola's O(h^3)).  found False (and the curve's last value) when
+    the curve has no interior local maximum.  1-D curves (vmap for batches)."""
+    xp = _xp(strain, stress)
+    d = stress[1:] - stress[:-1]
+    is_max = (d[:-1] > 0) & (d[1:] <= 0)
+    found = xp.any(is_max)
+    i = xp.where(found, xp.argmax(is_max) + 1, stress.shape[-1] - 2)
+    s0, s1, s2 = stress[i - 1], stress[i], stress[i + 1]
+    den = s0 - 2.0 * s1 + s2
+    safe = xp.where(den < 0.0, den, -1.0)
+    shift = xp.where(den < 0.0, xp.clip(0.5 * (s0 - s2) / safe, -1.0, 1.0), 0.0)
+    peak = xp.where(den < 0.0, s1 - 0.25 * (s0 - s2) * shift, s1)
+    h = strain[1] - strain[0]
+    return (xp.where(found, peak, stress[-1]), xp.where(found, strain[i] + shift * h, strain[-1]), found)
+
+
 def steady_stress(stress, tail=0.1):
     """Steady-state stress: mean of Sigma over the last ``tail`` fraction of the saved
     points.  Averaging over a window (rather than taking the last point) keeps

@@ -334,25 +334,44 @@ def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, eleme
     return eqx.tree_at(lambda c: c.banding, curves, jnp.sqrt(curves.banding))
 
 
+def _safe_sqrt(a):
+    """sqrt with a finite derivative at 0 (the first cell edge: its tangent is 0, and
+    0 * inf would be NaN in forward mode)."""
+    pos = a > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, a, 1.0)), 0.0)
+
+
 def _survival(edges, mass, v, gdot, x, tau0, k):
     """sum_i mass_i exp(-H(E_i, v)) for strains since birth v (uniform from 0, spacing
     v[1]): H the integrated hazard in strain, tau0^-1 min{1, exp(-(E - k v^2/2)/x)} / gdot.
-    At x = 0 exact, H = (v - sqrt(2E/k))+ / (gdot tau0); at x > 0 by trapezoids in v,
-    carried cell by cell (memory ~ cells, not cells x strains)."""
+    At x > 0 by trapezoids in v at the cells' midpoints, carried cell by cell (memory ~
+    cells, not cells x strains).  At x = 0 exact for E uniform within each cell,
+    H = (v - sqrt(2E/k))+ / (gdot tau0) averaged over the cell in closed form: a smooth
+    curve (midpoint thresholds would make it a staircase with one step a cell, and the
+    stress a sawtooth whose first local maximum is not the overshoot)."""
     E = 0.5 * (edges[1:] + edges[:-1])
     g = gdot * tau0
     hv = v[1] - v[0]
-
-    s_th = jnp.sqrt(2.0 * E / k)
+    sa, sb = _safe_sqrt(2.0 * edges[:-1] / k), _safe_sqrt(2.0 * edges[1:] / k)
+    half_width = jnp.maximum(0.5 * (sb * sb - sa * sa), 1e-300)
 
     def hazard(vj):
         xs = jnp.where(x > 0, x, 1.0)
         return jnp.exp(jnp.minimum(-(E - 0.5 * k * vj * vj) / xs, 0.0)) / g
 
+    def athermal(vj):
+        # (1/|cell|) int exp(-(v - s)+/g) dE over the cell, E = k s^2/2: the part with
+        # s > v survives; below, int e^{-(v-s)/g} s ds = g [e^{-(v-s)/g} (s - g)]
+        c = jnp.clip(vj, sa, sb)
+        upper = 0.5 * (sb * sb - c * c)
+        lower = g * (jnp.exp(-jnp.maximum(vj - c, 0.0) / g) * (c - g)
+                     - jnp.exp(-jnp.maximum(vj - sa, 0.0) / g) * (sa - g))
+        return (upper + lower) / half_width
+
     def step(H, vj):
         H = H + 0.5 * hv * (hazard(vj - hv) + hazard(vj))
-        Ht = jnp.where(x > 0, H, jnp.maximum(vj - s_th, 0.0) / g)
-        return H, jnp.sum(mass * jnp.exp(-Ht))
+        surv = jnp.where(x > 0, jnp.exp(-H), athermal(vj))
+        return H, jnp.sum(mass * surv)
 
     _, surv = jax.lax.scan(step, jnp.zeros_like(E), v[1:])
     return jnp.concatenate([jnp.sum(mass)[None], surv])
@@ -400,6 +419,48 @@ def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
     stress = jnp.interp(strain, u, sigma)
     status = jnp.where(jnp.all(jnp.isfinite(stress)), Status.OK, Status.NONFINITE).astype(jnp.int32)
     return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(L - 1), status)
+
+
+def _phi2(z):
+    """int_0^1 s e^{-z s} ds = (1 - (1 + z) e^{-z}) / z^2, and 1/2 - z/3 near z = 0."""
+    zs = jnp.where(z > 1e-4, z, 1.0)
+    return jnp.where(z > 1e-4, (-jnp.expm1(-zs) - zs * jnp.exp(-zs)) / (zs * zs), 0.5 - z / 3.0 + z * z / 8.0)
+
+
+def steady_stress(p: SGRParams, n_points=8001):
+    """Steady-state Sigma [G] of homogeneous shear at p.gdot and the shearing temperature
+    (x for ``age``, 0 for the athermal protocols), by renewal-reward over one element's
+    life from its birth (E from rho, l = 0): sigma = k <int_0^T l dl> / <T>, T its strain
+    at yield.  At x = 0 closed form (T = sqrt(2E/k) + Exp(gdot tau0) strain):
+    k (x_g/k + g m + g^2)/(m + g), m = <sqrt(2E/k)> = sqrt(pi x_g/(2k)), g = gdot tau0.
+    At x > 0: k <int v S dv> / <int S dv> over the cells of rho, S = e^{-H} the survival in
+    strain since birth, H by trapezoids on n_points strains up to every threshold plus
+    40 g and integrated exactly over each interval for H linear in it (shallow traps at
+    slow shear live far less than an interval).  Differentiable."""
+    k, xg = p.G, p.xg
+    g = p.gdot * p.tau0
+    m = jnp.sqrt(jnp.pi * xg / (2.0 * k))
+    athermal = k * (xg / k + g * m + g * g) / (m + g)
+    if p.protocol != "age":
+        return athermal + p.eta * p.gdot
+    er = trap_edges(TAIL * xg, N_CELLS)
+    mr = exponential_masses(er, 1.0 / xg)
+    E = 0.5 * (er[1:] + er[:-1])
+    x = jnp.maximum(p.x, 1e-300)
+    hv = (jnp.sqrt(2.0 * TAIL * xg / k) + 40.0 * g + 1.0) / (n_points - 1)
+    rate = lambda v: jnp.exp(jnp.minimum(-(E - 0.5 * k * v * v) / x, 0.0)) / g
+
+    def step(c, j):
+        H, i0, i1 = c
+        v = j * hv
+        dH = 0.5 * hv * (rate(v) + rate(v + hv))
+        w = jnp.exp(-H)
+        return (H + dH, i0 + w * hv * _phi(dH), i1 + w * (v * hv * _phi(dH) + hv * hv * _phi2(dH))), None
+
+    z = jnp.zeros_like(E)
+    (_, i0, i1), _ = jax.lax.scan(step, (z, z, z), jnp.arange(n_points - 1, dtype=jnp.float64))
+    thermal = k * jnp.sum(mr * i1) / jnp.sum(mr * i0)
+    return jnp.where(p.x > 0, thermal, athermal) + p.eta * p.gdot
 
 
 def default_strain_max(p: SGRParams):
