@@ -50,7 +50,7 @@ from .sgr import SGRParams, run_sgr, sgr_params, solve_sgr  # noqa: E402
 from .sweep import crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
 from . import fit, stability  # noqa: E402
 from .fit import fit_overshoot  # noqa: E402
-from .stability import fluidity_stability  # noqa: E402
+from .stability import epm_stability, fluidity_stability  # noqa: E402
 
 _reg()
 
@@ -63,5 +63,5 @@ __all__ = [
     "homogeneous_curves", "homogeneous_exact", "homogeneous_tau_exact", "observables",
     "run_fluidity", "solve_banded", "use_host_devices", "solve_homogeneous", "steady_stress_exact", "strain_grid",
     "SGRParams", "run_sgr", "sgr", "sgr_params", "solve_sgr",
-    "fit", "fit_overshoot", "fluidity_stability", "stability",
+    "epm_stability", "fit", "fit_overshoot", "fluidity_stability", "stability",
 ]

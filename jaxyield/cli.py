@@ -17,7 +17,9 @@
     jaxyield stability fluidity --gdot G --tw T [--k K] [--eta E] [--l0 L] [--delta D]
         [--cells N] [--strain-max X] [--banded [--seeds K] [--seed S] [--streamlines N]]
         [--json] [--plot FILE]
-    jaxyield fit overshoot --model fluidity --gdot G[,G2,...] --target V
+    jaxyield stability epm --gdot G --ltilde L [--eta E] [--w W] [--streamlines N] [--elements M]
+        [--seeds K] [--seed S] [--banded [--dt DT]] [--json] [--plot FILE]
+    jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
     jaxyield fit curve --model fluidity --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
         [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
@@ -137,14 +139,32 @@ def _sweep_parsers(sub):
     fp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
     fp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
     fp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    ep = sm.add_parser("epm", help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes")
+    ep.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+    ep.add_argument("--ltilde", required=True, help="width of the initial strain distribution (> 0)")
+    ep.add_argument("--eta", default="0.05", help="solvent viscosity (default 0.05)")
+    ep.add_argument("--w", default="0.05", help="coupling strength of the banded runs (default 0.05)")
+    ep.add_argument("--streamlines", default="20", help="streamlines N (default 20)")
+    ep.add_argument("--elements", default="4000", help="elements per streamline M (default 4000)")
+    ep.add_argument("--seeds", default="4", help="realisations (default 4)")
+    ep.add_argument("--seed", default="0", help="base random seed")
+    ep.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
+    ep.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
+    ep.add_argument("--json", action="store_true", help="print one JSON object")
+    ep.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
+    ep.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+    ep.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     ft = sub.add_parser("fit", help="gradient-based fits (optax)")
     fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
     fo = fs.add_parser("overshoot", help="the annealing giving a target homogeneous peak or overshoot")
-    fo.add_argument("--model", required=True, help="fluidity")
+    fo.add_argument("--model", required=True, help="fluidity (fits tw), epm (ltilde) or sgr (see --protocol)")
+    fo.add_argument("--protocol", default=None, help="sgr: age (fits tw), cool (alpha) or quench (x0; default)")
     fo.add_argument("--gdot", required=True, help="shear rate(s): v or v1,v2,... or a:b:n (log-spaced)")
     fo.add_argument("--target", required=True, help="target value [G]")
     fo.add_argument("--quantity", default="peak", help="peak (stress) or overshoot (peak - steady stress)")
-    for name, what in (("eta", "solvent viscosity"), ("G", "modulus"), ("tau0", "microscopic time")):
+    for name, what in (("eta", "solvent viscosity"), ("G", "modulus (fluidity)"), ("tau0", "microscopic time"),
+                       ("x", "noise temperature (sgr age; default 0.3)"),
+                       ("x0", "equilibrium temperature of the start (sgr cool; default 5)")):
         fo.add_argument("--" + name, default=None, help=f"{what} (default: the model's)")
     fo.add_argument("--rtol", default="1e-6", help="|achieved - target| <= rtol target (default 1e-6)")
     fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
@@ -316,18 +336,38 @@ def _plot(a):
     return 0
 
 
+def _stability_epm(a):
+    from .stability import epm_stability
+
+    num = lambda name, v: _number_arg(name, v)
+    res = epm_stability(num("gdot", a.gdot), num("ltilde", a.ltilde), eta=num("eta", a.eta), w=num("w", a.w),
+                        streamlines=_int_arg("streamlines", a.streamlines, lo=2),
+                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
+                        seed=_int_arg("seed", a.seed), banded=a.banded,
+                        dt=None if a.dt is None else num("dt", a.dt))
+    s = res.summary()
+    if not _figure_and_json(a, "epm_stability_figure", res, s):
+        print(f"epm stability gdot={s['gdot']:g} ltilde={s['ltilde']:g} (N={s['streamlines']}, M={s['elements']})")
+        for key in ("strain_at_peak", "strain_at_peak_master", "dgamma0", "omega_max", "strain_omega_positive",
+                    "predicted_B_max", "measured_B_max", "holds_until_si", "holds_until_linear", "wall_s"):
+            print(f"  {key:38s} {_fmt(s.get(key))}")
+    return 0
+
+
 def _stability(a):
     from ._runtime import enable_compilation_cache
     from .stability import DEFAULT_CELLS, fluidity_stability
 
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
+    if a.model == "epm":
+        return _stability_epm(a)
     num = lambda name, v: _number_arg(name, v)
     kw = dict(eta=num("eta", a.eta), l0=num("l0", a.l0), delta=num("delta", a.delta), k=num("k", a.k),
               cells=DEFAULT_CELLS if a.cells is None else _int_arg("cells", a.cells, lo=2),
               strain_max=None if a.strain_max is None else num("strain-max", a.strain_max), banded=a.banded,
               seeds=_int_arg("seeds", a.seeds, lo=1), seed=_int_arg("seed", a.seed),
               streamlines=None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=2))
-    if not a.no_cache:
-        enable_compilation_cache(a.cache_dir)
     res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
     s = res.summary()
     if not _figure_and_json(a, "stability_figure", res, s):
@@ -415,9 +455,10 @@ def _fit(a):
     from .sweep import parse_values
 
     gdot = parse_values("gdot", a.gdot)
-    fixed = {k: _number_arg(k, getattr(a, k)) for k in ("eta", "G", "tau0") if getattr(a, k) is not None}
+    fixed = {k: _number_arg(k, getattr(a, k)) for k in ("eta", "G", "tau0", "x", "x0") if getattr(a, k) is not None}
     r = fit_overshoot(a.model, gdot, _number_arg("target", a.target), quantity=a.quantity,
-                      rtol=_number_arg("rtol", a.rtol), max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
+                      rtol=_number_arg("rtol", a.rtol), max_iter=_int_arg("max-iter", a.max_iter, lo=1),
+                      protocol=a.protocol, **fixed)
     s = r.summary(0 if gdot.size == 1 else None)
     if a.json:
         print(dumps(s))

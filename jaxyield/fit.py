@@ -258,11 +258,13 @@ class FitResult:
     rtol: float
     wall_s: float
     compile_s: float
+    protocol: str = None     # SGR's preparation protocol (None for the other models)
 
     def summary(self, i=None):
         """JSON-ready dict (lists over gdot, or one point with i)."""
         pick = (lambda a: a.tolist()) if i is None else (lambda a: a[i].item())
-        return dict(model=self.model, gdot=pick(self.gdot), quantity=self.quantity, target=pick(self.target),
+        extra = {} if self.protocol is None else dict(protocol=self.protocol)
+        return dict(model=self.model, **extra, gdot=pick(self.gdot), quantity=self.quantity, target=pick(self.target),
                     parameter=self.parameter, value=pick(self.value), achieved=pick(self.achieved),
                     rel_err=pick(np.abs(self.achieved - self.target) / self.target),
                     iterations=pick(self.iterations), converged=pick(self.converged), rtol=self.rtol,
@@ -345,6 +347,7 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
     iterations comes back with converged False."""
     spec = _target(model, protocol)
     model = spec.model
+    name, _, protocol = model.partition("-")
     quantity = V.choice("quantity", quantity, PEAK_QUANTITIES)
     rtol = V.number("rtol", rtol, lo=1e-12, hi=0.1)
     max_iter = V.integer("max_iter", max_iter, lo=1, hi=1000)
@@ -388,7 +391,8 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         th, achieved, ok, reachable, it = (np.asarray(a)[:n] for a in (th, achieved, ok, reachable, it))
         comp = c1 + c2 + c3
         wall = time.perf_counter() - t0
-    return FitResult(model, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp)
+    return FitResult(name, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp,
+                     protocol or None)
 
 
 # --------------------------------------------------------------------------- (b) curve fits

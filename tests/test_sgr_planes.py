@@ -11,6 +11,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@pytest.mark.slow  # 33 s of a subprocess's compiles: kept out of the 10-minute suite
 def test_quick_plane_script_and_cli_plot(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, os.path.join(ROOT, "scripts", "fig_sgr_planes.py"), "--protocol", "quench", "--quick",
