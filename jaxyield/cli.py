@@ -19,6 +19,8 @@
         [--json] [--plot FILE]
     jaxyield stability epm --gdot G --ltilde L [--eta E] [--w W] [--streamlines N] [--elements M]
         [--seeds K] [--seed S] [--banded [--dt DT]] [--json] [--plot FILE]
+    jaxyield stability sgr --protocol cool|quench --gdot G (--x0 X0 | --alpha A [--x0 X0]) [--delta D]
+        [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
     jaxyield fit curve --model fluidity --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
@@ -154,6 +156,23 @@ def _sweep_parsers(sub):
     ep.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
     ep.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
     ep.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    gp = sm.add_parser("sgr", help="athermal SGR (cool, quench): quasi-static force balance on the renewal curve")
+    gp.add_argument("--protocol", default="quench", help="cool or quench (default quench)")
+    gp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+    gp.add_argument("--x0", default=None, help="equilibrium temperature of the start (quench: its annealing)")
+    gp.add_argument("--alpha", default=None, help="cooling rate (cool)")
+    for name, default, what in (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength"),
+                                ("delta", "1e-3", "seed amplitude of the trap depths"),
+                                ("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M"),
+                                ("seeds", "4", "realisations"), ("seed", "0", "base random seed")):
+        gp.add_argument("--" + name, default=default, help=f"{what} (default {default})")
+    gp.add_argument("--strain-max", default=None, help="window (default: the renewal curve's peak + 0.3)")
+    gp.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
+    gp.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
+    gp.add_argument("--json", action="store_true", help="print one JSON object")
+    gp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
+    gp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+    gp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     ft = sub.add_parser("fit", help="gradient-based fits (optax)")
     fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
     fo = fs.add_parser("overshoot", help="the annealing giving a target homogeneous peak or overshoot")
@@ -354,6 +373,39 @@ def _stability_epm(a):
     return 0
 
 
+def _stability_sgr(a):
+    from .stability import sgr_stability
+
+    num = lambda name, v: None if v is None else _number_arg(name, v)
+    protocol = a.protocol
+    if protocol not in ("cool", "quench"):
+        raise ValueError(f"protocol must be cool or quench for stability sgr (got {protocol!r}; "
+                         "thermal ageing is not analysed yet)")
+    if protocol == "quench":
+        if a.alpha is not None:
+            raise ValueError("alpha does not apply to protocol quench")
+        if a.x0 is None:
+            raise ValueError("protocol quench needs --x0")
+        annealing, x0 = num("x0", a.x0), None
+    else:
+        if a.alpha is None:
+            raise ValueError("protocol cool needs --alpha")
+        annealing, x0 = num("alpha", a.alpha), num("x0", a.x0)
+    res = sgr_stability(num("gdot", a.gdot), annealing, protocol=protocol, x0=x0, eta=num("eta", a.eta),
+                        w=num("w", a.w), delta=num("delta", a.delta),
+                        streamlines=_int_arg("streamlines", a.streamlines, lo=3),
+                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
+                        seed=_int_arg("seed", a.seed), strain_max=num("strain-max", a.strain_max),
+                        banded=a.banded, dt=num("dt", a.dt))
+    s = res.summary()
+    if not _figure_and_json(a, "sgr_stability_figure", res, s):
+        print(f"sgr stability ({protocol}) gdot={s['gdot']:g} (N={s['streamlines']}, M={s['elements']})")
+        for key in ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_max", "measured_B_max",
+                    "holds_until_quasistatic", "distance_to_peak_quasistatic", "wall_s"):
+            print(f"  {key:38s} {_fmt(s.get(key))}")
+    return 0
+
+
 def _stability(a):
     from ._runtime import enable_compilation_cache
     from .stability import DEFAULT_CELLS, fluidity_stability
@@ -362,6 +414,8 @@ def _stability(a):
         enable_compilation_cache(a.cache_dir)
     if a.model == "epm":
         return _stability_epm(a)
+    if a.model == "sgr":
+        return _stability_sgr(a)
     num = lambda name, v: _number_arg(name, v)
     kw = dict(eta=num("eta", a.eta), l0=num("l0", a.l0), delta=num("delta", a.delta), k=num("k", a.k),
               cells=DEFAULT_CELLS if a.cells is None else _int_arg("cells", a.cells, lo=2),

@@ -125,7 +125,9 @@ def forward_grad(fn):
 # overshoot is the curve's first local maximum refined by a parabola (first_peak), a
 # smooth function of the parameters (gradients by forward mode through the solve).
 EPM_STRAIN = 3.0     # the EPM's first peak lies before l_c + a few 1/k (l_c = sqrt 2)
-SGR_DSTRAIN = 0.005  # the renewal curve's grid in fits (peaks converged to ~1e-4 relative)
+# the renewal curve's grid in fits: the athermal curves are smooth (peaks the same to 1e-4
+# relative at 0.01 and 0.0025); ageing's thermal survival at slow shear needs the finer one
+SGR_DSTRAIN = {"age": 0.005, "cool": 0.01, "quench": 0.01}
 SGR_STRAIN = {"age": 8.0, "cool": 8.0, "quench": 16.0}  # windows past the first peak over the fit ranges
 
 
@@ -146,15 +148,16 @@ def _sgr_quantity(protocol):
         "cool": lambda th, f: dict(alpha=jnp.exp(-th), x0=f["x0"]),
         "quench": lambda th, f: dict(x0=1.0 + jnp.exp(-th)),
     }[protocol]
-    n = int(round(SGR_STRAIN[protocol] / SGR_DSTRAIN)) + 1
+    du = SGR_DSTRAIN[protocol]
+    n = int(round(SGR_STRAIN[protocol] / du)) + 1
 
     def q(gdot, theta, over, fixed):
         p = _sgr.SGRParams(gdot=gdot, eta=fixed["eta"], tau0=fixed["tau0"], protocol=protocol,
                            **to_params(theta, fixed))
-        strain = SGR_DSTRAIN * jnp.arange(n, dtype=jnp.float64)
+        strain = du * jnp.arange(n, dtype=jnp.float64)
         sig = _sgr.homogeneous_curves(p, strain).stress
         peak, _, found = first_peak(strain, sig)
-        ss = _sgr.steady_stress(p)
+        ss = _sgr.steady_stress(p, n_points=2001)  # converged to 1e-5 there (exponential integration)
         found = found & (peak - ss > 1e-9 * ss)
         return peak - over * ss, found | (over == 0)
 

@@ -284,6 +284,52 @@ def epm_stability_figure(res, path):
     return path
 
 
+def sgr_stability_figure(res, path):
+    """Three panels of a :class:`jaxyield.stability.SGRStability`: (a) the renewal curve
+    and its slope; (b) the rms strain heterogeneity, predicted (the seed's and the
+    sampling noise's quasi-static responses) against the banded runs'; (c) B, the seed's
+    linear response against the runs'.  Written to ``path``."""
+    import matplotlib
+
+    matplotlib.use(matplotlib.get_backend())
+    import matplotlib.pyplot as plt
+
+    s = res.summary()
+    x = res.strain
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax[0].plot(x, res.Sigma, "k-", lw=1.2, label=r"$\Sigma(\bar\gamma)$, renewal curve")
+    ax[0].plot(x, res.dSigma, "C0--", label=r"$\partial_\gamma\Sigma$")
+    ax[0].plot(x, res.dSeed, "C1:", label=r"$\partial\Sigma/\partial s$ (seed, autodiff)")
+    ax[0].axhline(0.0, color="0.7", lw=0.8)
+    if res.strain_peak is not None:
+        for a in ax:
+            a.axvline(res.strain_peak, color="0.6", lw=0.8, ls=":")
+    ax[0].set_xlabel(r"strain $\bar\gamma$")
+    ax[0].legend(fontsize=7)
+    ann = "x0" if s["protocol"] == "quench" else "alpha"
+    ax[0].set_title(f"(a) SGR {s['protocol']}, gdot={s['gdot']:g}, {ann}={s[ann]:g}", loc="left", fontsize=10)
+    ax[1].semilogy(x, res.dgamma_quasistatic(), "k-", lw=1, label="quasi-static: seed and sampling noise")
+    ax[1].semilogy(x, res.dgamma_seed, "C1--", label=r"the seed alone ($\delta$ sin $2\pi y$)")
+    if res.measured_dgamma is not None:
+        ax[1].semilogy(res.measured_strain, res.rms(res.measured_dgamma), "C3o", ms=2.5,
+                       label=f"banded runs (rms of {res.measured_dgamma.shape[0]} seeds)")
+    ax[1].set_xlabel(r"strain $\bar\gamma$")
+    ax[1].set_ylabel(r"rms $\delta\gamma$ over streamlines")
+    ax[1].legend(fontsize=7)
+    ax[1].set_title(f"(b) strain heterogeneity (N={res.streamlines}, M={res.elements})", loc="left", fontsize=10)
+    ax[2].semilogy(x, res.banding_linear, "C1-", lw=1, label=r"the seed's linear response ($\eta\dot\gamma$ kept)")
+    if res.measured_banding is not None:
+        ax[2].semilogy(res.measured_strain, res.measured_banding.mean(0), "C3-", lw=1, label="banded runs (mean)")
+    ax[2].set_xlabel(r"strain $\bar\gamma$")
+    ax[2].set_ylabel(r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
+    ax[2].legend(fontsize=7)
+    ax[2].set_title("(c) degree of banding", loc="left", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
 def curve_fit_figure(fit, path):
     """Data and fitted curve of a :class:`jaxyield.fit.CurveFit`, with the residuals."""
     import matplotlib.pyplot as plt

@@ -390,8 +390,21 @@ def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
     strain = jnp.asarray(strain, jnp.float64)
     L = strain.shape[0]
     du = strain[1] - strain[0]
+    u = du * jnp.arange(L, dtype=jnp.float64)
+    sigma = p.G * renewal_moments(p, L, du, n_cells)[0] + p.eta * p.gdot
+    stress = jnp.interp(strain, u, sigma)
+    status = jnp.where(jnp.all(jnp.isfinite(stress)), Status.OK, Status.NONFINITE).astype(jnp.int32)
+    return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(L - 1), status)
+
+
+def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0):
+    """(<l>, <l^2>) over the elements under homogeneous shear, at strains u = du * (0 ..
+    L-1) (the renewal equation of :func:`homogeneous_curves`; sigma = G <l>).  ``scale``
+    multiplies the initial trap depths by (1 + scale), the streamline seed's effect
+    (differentiable: d<l>/d scale is a streamline's response to its seed)."""
     k = p.G
     e0, m0 = trap_law(p, n_cells=n_cells).cells(n_cells)
+    e0 = e0 * (1.0 + scale)
     er = trap_edges(TAIL * p.xg, n_cells)
     mr = exponential_masses(er, 1.0 / p.xg)
     mr = mr / jnp.sum(mr)
@@ -400,7 +413,9 @@ def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
     S0 = _survival(e0, m0, u, p.gdot, p.x, p.tau0, k)
     Sh = _survival(er, mr, half, p.gdot, p.x, p.tau0, k)[1::2]     # S_rho((m + 1/2) du), m = 0 .. L-1
     q = jnp.concatenate([1.0 - Sh[:1], Sh[:-1] - Sh[1:]])            # yields of a cohort m intervals on
-    wgt = (jnp.arange(L) + 0.5) * du * Sh                            # its strain (u - u_j) S_rho(u - u_j)
+    lag_strain = (jnp.arange(L) + 0.5) * du
+    wgt = lag_strain * Sh                                            # its strain (u - u_j) S_rho(u - u_j)
+    wgt2 = lag_strain * wgt
     D0 = jnp.concatenate([jnp.zeros(1), S0[:-1] - S0[1:]])
     idx = jnp.arange(L)
 
@@ -410,15 +425,15 @@ def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
         conv = jnp.sum(jnp.where(past, B * q[jnp.clip(lag, 0, L - 1)], 0.0))
         Bk = (D0[kk] + conv) / (1.0 - q[0])
         B = B.at[kk].set(Bk)
-        born = (idx >= 1) & (lag >= 0)
-        sig = S0[kk] * u[kk] + jnp.sum(jnp.where(born, B * wgt[jnp.clip(lag, 0, L - 1)], 0.0))
-        return B, sig
+        born = jnp.where((idx >= 1) & (lag >= 0), B, 0.0)
+        lg = jnp.clip(lag, 0, L - 1)
+        m1 = S0[kk] * u[kk] + jnp.sum(born * wgt[lg])
+        m2 = S0[kk] * u[kk] ** 2 + jnp.sum(born * wgt2[lg])
+        return B, (m1, m2)
 
-    _, sig = jax.lax.scan(step, jnp.zeros(L), jnp.arange(1, L))
-    sigma = k * jnp.concatenate([jnp.zeros(1), sig]) + p.eta * p.gdot
-    stress = jnp.interp(strain, u, sigma)
-    status = jnp.where(jnp.all(jnp.isfinite(stress)), Status.OK, Status.NONFINITE).astype(jnp.int32)
-    return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(L - 1), status)
+    _, (m1, m2) = jax.lax.scan(step, jnp.zeros(L), jnp.arange(1, L))
+    z = jnp.zeros(1)
+    return jnp.concatenate([z, m1]), jnp.concatenate([z, m2])
 
 
 def _phi2(z):

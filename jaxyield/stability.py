@@ -47,7 +47,8 @@ from . import fluidity as fl
 from ._runtime import compiled, save_grid, x64
 
 __all__ = ["FluidityStability", "fluidity_mode_matrix", "fluidity_si_omega", "fluidity_stability",
-           "diffusive_cutoff", "EPMStability", "epm_slow_curve", "epm_slow_peak", "epm_stability"]
+           "diffusive_cutoff", "EPMStability", "epm_slow_curve", "epm_slow_peak", "epm_stability",
+           "SGRStability", "sgr_stability"]
 
 DEFAULT_CELLS = fl.STREAMLINES["fast"]  # the banded solver's grid: A is what it integrates
 # Kvaerno5 with a Chord iteration of its own tolerances: the default (VeryChord with the
@@ -445,23 +446,21 @@ class EPMStability:
         return np.sqrt(np.mean(np.asarray(a) ** 2, axis=tuple(range(a.ndim - 1))))
 
     def holds_until(self, pred, tol=0.25, start=0.2):
-        """The last strain (from ``start``, before the peak) up to which the measured rms
-        dgamma stays within a factor 1 + tol of ``pred`` (interpolated to the saves)."""
+        """The strain (from ``start``, before the peak) after which the measured rms dgamma
+        leaves the band [1/(1+tol), 1+tol] x ``pred`` for good: the last save within it
+        (so early scatter of a few discrete yields does not end the comparison)."""
         if self.measured_dgamma is None:
             return None
         s = self.measured_strain
         meas = self.rms(self.measured_dgamma)
         want = np.interp(s, self.strain, pred)
         stop = self.strain_peak if self.strain_peak is not None else self.strain[-1]
-        ok = (s >= start) & (s < stop)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bad = ok & ~(np.abs(np.log(meas / want)) <= np.log1p(tol))
-        idx = np.nonzero(ok)[0]
+        idx = np.nonzero((s >= start) & (s < stop))[0]
         if idx.size == 0:
             return None
-        first_bad = np.nonzero(bad)[0]
-        last = s[idx[-1]] if first_bad.size == 0 else s[max(first_bad[0] - 1, idx[0])]
-        return float(last)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            good = np.abs(np.log(meas[idx] / want[idx])) <= np.log1p(tol)
+        return float(s[idx[np.nonzero(good)[0][-1]]]) if good.any() else None
 
     def summary(self):
         p = self.params
@@ -555,5 +554,156 @@ def epm_stability(gdot, ltilde, *, eta=0.05, w=0.05, streamlines=20, elements=40
             out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
             out.measured_strain = save
             out.measured_banding = np.asarray(curves.banding)
+        out.wall_s = time.perf_counter() - t0
+    return out
+
+
+# --------------------------------------------------------------------------- SGR (athermal protocols)
+#
+# The same quasi-static force balance as the EPM's, on SGR's deterministic homogeneous limit
+# (the renewal curve, any gdot).  Every element starts at l = 0, so unlike the EPM there is
+# no initial offset (dgamma(0) = 0): a streamline departs from the mean only through its seed
+# E -> E (1 + delta_n), delta_n = delta sin(2 pi y_n), and through the sampling of its M
+# elements.  sigma_n = Sigma(gamma_n) + delta_n d_s Sigma + noise, d_s Sigma = d<l>/d scale by
+# autodiff through the renewal curve, and Var(noise) = (<l^2> - <l>^2) / M (one element's
+# strain, by the same renewal).  Quasi-static: dgamma_n = -(delta_n d_s Sigma + noise_n)/Sigma'.
+
+
+def _seed_offsets(n, delta):
+    """delta sin(2 pi y_n), y_n = (n + 1/2)/N, minus its mean (what force balance sees)."""
+    d = delta * np.sin(2 * np.pi * (np.arange(n) + 0.5) / n)
+    return d - d.mean()
+
+
+@dataclasses.dataclass
+class SGRStability:
+    """The athermal SGR's quasi-static linear analysis (numpy arrays over ``strain``)."""
+
+    params: object
+    streamlines: int
+    elements: int
+    strain: np.ndarray
+    Sigma: np.ndarray          # the renewal curve [G] (with eta gdot)
+    dSigma: np.ndarray         # d Sigma / d gamma (second-order differences of the smooth curve)
+    dSeed: np.ndarray          # d Sigma / d scale of the initial depths (autodiff through the renewal)
+    var_l: np.ndarray          # one element's strain variance <l^2> - <l>^2
+    strain_peak: float
+    dgamma_seed: np.ndarray    # rms over streamlines of the seed's quasi-static response
+    dgamma_noise: np.ndarray   # rms of the sampling noise's
+    dgamma_linear: np.ndarray  # (N, T) the seed's linear response with eps = eta gdot kept
+    banding_linear: np.ndarray  # (T,) its B = std_n(gdot_n)/gdot (SGR's measure)
+    wall_s: float
+    measured_dgamma: np.ndarray = None
+    measured_strain: np.ndarray = None
+    measured_banding: np.ndarray = None
+
+    rms = EPMStability.rms
+
+    def dgamma_quasistatic(self):
+        return np.sqrt(self.dgamma_seed**2 + self.dgamma_noise**2)
+
+    holds_until = EPMStability.holds_until
+
+    def summary(self):
+        p = self.params
+        eps = float(p.eta * p.gdot)
+        om = -self.dSigma / float(p.eta)
+        dsdt = float(p.gdot) * self.dSigma
+        pos = om > 0
+        scale = float(np.max(np.abs(dsdt)))
+        ann = ANNEALING_SGR[p.protocol]
+        out = dict(model="sgr", protocol=p.protocol, gdot=float(p.gdot), **{ann: float(getattr(p, ann))},
+                   eta=float(p.eta), w=float(p.w), delta=float(p.delta), streamlines=self.streamlines,
+                   elements=self.elements, strain_at_peak=self.strain_peak, peak_stress=float(np.max(self.Sigma)),
+                   omega_max=float(om.max()),
+                   strain_omega_positive=float(self.strain[np.argmax(pos)]) if pos.any() else None,
+                   rel_err_omega_vs_minus_dSigma_dt=(float((np.abs(om + dsdt) / scale)[pos].max())
+                                                     if pos.any() else None),
+                   omega_over_minus_dSigma_dt=1.0 / eps,
+                   predicted_B_max=float(self.banding_linear.max()),
+                   predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
+                   measured_B_max=None, wall_s=self.wall_s)
+        if self.measured_dgamma is not None:
+            out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
+            # from where the prediction reaches 1e-4 (a few yields a streamline: before, the
+            # measured heterogeneity is a handful of discrete events)
+            qs = self.dgamma_quasistatic()
+            start = float(self.strain[np.argmax(qs >= 1e-4)]) if np.any(qs >= 1e-4) else 0.2
+            out["compared_from"] = start
+            for name, pred in (("quasistatic", qs), ("seed", self.dgamma_seed)):
+                h = self.holds_until(pred, start=start)
+                out[f"holds_until_{name}"] = h
+                out[f"distance_to_peak_{name}"] = (None if h is None or self.strain_peak is None
+                                                   else float(self.strain_peak - h))
+        return out
+
+
+ANNEALING_SGR = {"cool": "alpha", "quench": "x0"}
+
+
+def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, eta=0.05, w=0.05, delta=1e-3, streamlines=20,
+                  elements=4000, seeds=4, seed=0, strain_max=None, dstrain=0.0025, banded=False, dt=None,
+                  save_every=0.01):
+    """The athermal SGR's quasi-static linear analysis at (gdot, annealing) for protocol
+    ``cool`` (annealing alpha, from x0) or ``quench`` (annealing x0); an
+    :class:`SGRStability`.  strain_max: default the renewal curve's first peak + 0.3.
+    banded=True also runs the banded ensemble (the paper's scheme, time step dt, default
+    0.05; seeds from ``seed``) recording each streamline's strain at every save."""
+    from . import _ensemble
+    from . import sgr as _sgr
+    from .observables import first_peak
+
+    t0 = time.perf_counter()
+    protocol = V.choice("protocol", protocol, tuple(ANNEALING_SGR))
+    with x64():
+        kw = dict(x0=x0) if protocol == "cool" and x0 is not None else {}
+        p = _sgr.sgr_params(gdot, annealing, protocol=protocol, eta=eta, w=w, delta=delta, **kw)
+        n = V.integer("streamlines", streamlines, lo=3, hi=10_000)
+        m = V.integer("elements", elements, lo=10, hi=10_000_000)
+        seeds = V.integer("seeds", seeds, lo=1, hi=10_000)
+        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+        dstrain = V.number("dstrain", dstrain, lo=1e-5, hi=0.01)
+        if strain_max is None:
+            win = _sgr.default_strain_max(p)
+            L0 = int(round(win / 0.01)) + 1
+            u0 = 0.01 * np.arange(L0)
+            pk = first_peak(u0, np.asarray(_sgr.renewal_moments(p, L0, 0.01)[0]))
+            strain_max = (float(pk[1]) if pk[2] else win) + 0.3
+        strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
+        L = int(math.ceil(strain_max / dstrain)) + 1
+        strain = dstrain * np.arange(L)
+        moments = jax.jit(lambda q, sc: _sgr.renewal_moments(q, L, dstrain, scale=sc))
+        (m1, m2), (dm1, _) = jax.jvp(lambda sc: moments(p, sc), (jnp.float64(0.0),), (jnp.float64(1.0),))
+        m1, m2, dm1 = (np.asarray(a) for a in (m1, m2, dm1))
+        S = p.G * m1
+        slope = np.gradient(S, strain)
+        pk = first_peak(strain, S)
+        gp = float(pk[1]) if pk[2] else None
+        offs = _seed_offsets(n, float(p.delta))
+        rms_off = float(np.sqrt(np.mean(offs**2)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dg_seed = rms_off * np.abs(p.G * dm1) / np.abs(slope)
+            dg_noise = np.sqrt(np.maximum(m2 - m1**2, 0.0) / m * (n - 1) / n) * p.G / np.abs(slope)
+        dF = jnp.asarray(offs[:, None] * (p.G * dm1)[None, :])
+        dgam, rate = (np.asarray(a) for a in jax.jit(_epm_linear)(p, dF, jnp.asarray(strain), jnp.asarray(slope)))
+        with np.errstate(invalid="ignore", over="ignore"):
+            banding = rate.std(axis=0)
+        banding = np.where(np.maximum.accumulate(~(banding < B_CAP)), B_CAP, banding)
+        out = SGRStability(p, n, m, strain, S + float(p.eta * p.gdot), slope, p.G * dm1, m2 - m1**2, gp,
+                           dg_seed, dg_noise, dgam, banding, 0.0)
+        if banded:
+            dt = _sgr.PAPER_DT if dt is None else V.number("dt", dt, lo=0, lo_open=True)
+            _ensemble.check_paper_stability(p, dt)
+            save = np.linspace(0.0, strain[-1], int(math.ceil(strain[-1] / save_every)) + 1)
+            law = _sgr.sgr_law(p)
+            chunk = min(512, n * m)
+            run = jax.jit(jax.vmap(lambda k: _ensemble.solve_paper(p, law, k, jnp.asarray(save), n, m, False, dt,
+                                                                 chunk, lambda q, st: st.gamma)))
+            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+            curves, gam = run(keys)
+            gam = np.concatenate([np.zeros((seeds, 1, n)), np.asarray(gam)], axis=1).transpose(0, 2, 1)
+            out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
+            out.measured_strain = save
+            out.measured_banding = np.sqrt(np.asarray(curves.banding))
         out.wall_s = time.perf_counter() - t0
     return out

@@ -11,6 +11,11 @@ the Fig. 2c/2d fits end to end.
 2. Fig. 2c/2d: jaxyield.fit_overshoot for peak 17.0 and 5.0 over gdot = 1e-5 ... 1e-1
    (5 points a row) from a cold start in this process (compilation included; the
    persistent cache off), then warm: iterations, max |achieved - target| / target, wall.
+3. The same gradient rows for the EPM (ltilde, master equation) and SGR (x0, alpha, tw;
+   renewal curve): the fits' own quantity (first peak, parabola-refined) at 4 points, its
+   forward-mode gradient in the fitted variable theta, and central differences.
+4. Overshoot fits of a row of 4 rates for each of those models (cold, then warm).
+5. A curve fit (fluidity: tw, G, tau0 free) to a 200-point synthetic curve, cold and warm.
 
     python scripts/bench_fit.py [--repeats R] [--out DIR]
 """
@@ -97,6 +102,72 @@ def fig2_rows():
     return rows
 
 
+MODEL_POINTS = {  # (gdot, annealing value) of the gradient rows; the fit rows' targets
+    "epm": ([(1e-4, 0.05), (1e-3, 0.1), (1e-2, 0.2), (1e-1, 0.3)], 1.2, "peak"),
+    "sgr-quench": ([(1e-4, 1.1), (1e-3, 1.5), (1e-2, 2.0), (1e-1, 5.0)], 1.0, "overshoot"),
+    "sgr-cool": ([(1e-4, 1e-4), (1e-3, 1e-3), (1e-2, 1e-2), (1e-1, 1.0)], 1.5, "peak"),
+    "sgr-age": ([(1e-4, 1e4), (1e-3, 1e6), (1e-2, 1e8), (1e-1, 1e10)], 1.0, "overshoot"),
+}
+FIT_GDOT = [1e-4, 1e-3, 1e-2, 1e-1]
+
+
+def model_gradient_rows(repeats):
+    rows = []
+    for model, (pts, _, _) in MODEL_POINTS.items():
+        spec = fit._TARGETS[model]
+        fx = spec.check_fixed({})
+        g = jnp.array([p[0] for p in pts])
+        th = jnp.array([float(spec.to(p[1])) for p in pts])
+        q = lambda a, b: spec.quantity(a, b, jnp.float64(0.0), fx)[0]
+        fwd = jax.jit(jax.vmap(q))
+        jvp = jax.jit(jax.vmap(lambda a, b: jax.jvp(lambda x: q(a, x), (b,), (jnp.float64(1.0),))))
+        h = 1e-4
+        fd = jax.jit(lambda a, b: (jax.vmap(q)(a, b + h) - jax.vmap(q)(a, b - h)) / (2 * h))
+        t_f, ts_f = median_time(fwd, g, th, repeats=repeats)
+        t_j, ts_j = median_time(jvp, g, th, repeats=repeats)
+        err = float(np.max(np.abs(np.asarray(jvp(g, th)[1]) / np.asarray(fd(g, th)) - 1)))
+        rows.append(dict(model=model, parameter=spec.parameter, points=pts, forward_ms=1e3 * t_f,
+                         jvp_ms=1e3 * t_j, ratio=t_j / t_f, max_rel_err_vs_fd=err,
+                         walls_ms=dict(forward=[1e3 * x for x in ts_f], jvp=[1e3 * x for x in ts_j])))
+        log(f"{model}: forward {1e3 * t_f:.1f} ms, value+gradient {1e3 * t_j:.1f} ms (x{t_j / t_f:.2f}), "
+            f"max rel err vs FD {err:.2g}")
+    return rows
+
+
+def model_fit_rows():
+    rows = []
+    for model, (_, target, quantity) in MODEL_POINTS.items():
+        name, _, protocol = model.partition("-")
+        for label in ("cold", "warm"):
+            r = jy.fit_overshoot(name, FIT_GDOT, target, quantity=quantity, protocol=protocol or None)
+            rel = float(np.max(np.abs(r.achieved - r.target) / r.target))
+            rows.append(dict(model=model, run=label, parameter=r.parameter, target=target, quantity=quantity,
+                             wall_s=r.wall_s, compile_s=r.compile_s, max_iterations=int(r.iterations.max()),
+                             max_rel_err=rel, converged=bool(r.converged.all()), value=r.value.tolist()))
+            log(f"fit {model} {quantity} {target} over {FIT_GDOT}, {label}: {r.wall_s:.2f} s (compile "
+                f"{r.compile_s:.2f} s), iterations {r.iterations.tolist()}, max rel err {rel:.2g}")
+    return rows
+
+
+def curve_fit_rows():
+    """fit_curve of tw, G, tau0 to 200 points of a homogeneous curve (the closed form) with
+    additive noise 0.01 (the case tests/test_fit.py checks)."""
+    truth = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
+    free = ("tw", "G", "tau0")
+    strain = np.linspace(0.05, 20.0, 200)
+    clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**truth), jnp.asarray(strain)))
+    noisy = clean + 0.01 * np.random.default_rng(0).standard_normal(clean.size)
+    rows = []
+    for label in ("cold", "warm"):
+        r = jy.fit.fit_curve(strain, noisy, free=free, gdot=truth["gdot"])
+        z = {k: (r.values[k] - truth[k]) / r.std[k] for k in free}
+        rows.append(dict(run=label, wall_s=r.wall_s, iterations=r.iterations, converged=r.converged,
+                         values={k: r.values[k] for k in z}, std=r.std, z=z, rms_residual=r.rms_residual))
+        log(f"curve fit (3 free, 200 points), {label}: {r.wall_s:.2f} s, {r.iterations} iterations, "
+            f"z {', '.join(f'{k} {v:+.2f}' for k, v in z.items())}")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7, help="warm calls per timing (median)")
@@ -105,7 +176,10 @@ def main(argv=None):
     os.makedirs(a.out, exist_ok=True)
     t0 = time.perf_counter()
     fig2 = fig2_rows()  # first: its cold row must include compilation
+    mfit = model_fit_rows()
+    cfit = curve_fit_rows()
     grad, err = gradient_rows(a.repeats)
+    mgrad = model_gradient_rows(a.repeats)
     lines = ["# Fitting benchmark", "", f"`python scripts/bench_fit.py --repeats {a.repeats}`; total {time.perf_counter() - t0:.0f} s.",
              "", f"## Gradient of the homogeneous peak with respect to log tw (fluidity, {len(POINTS)} points "
              f"{POINTS}, one vmapped batch; median of {a.repeats} warm calls)", "",
@@ -118,8 +192,27 @@ def main(argv=None):
     for r in fig2:
         lines.append(f"| {r['run']} | {r['wall_s']:.2f} | {r['compile_s']:.2f} | {r['max_iterations']} | "
                      f"{r['max_rel_err']:.2g} | {r['converged']} |")
+    lines += ["", "## Gradient of the EPM's and SGR's first peak in the fitted variable theta (forward mode, "
+              f"4 points a model, one vmapped batch; median of {a.repeats} warm calls)", "",
+              "| model | parameter | points (gdot, value) | forward ms | value + gradient ms | / forward | "
+              "max rel. err. vs central FD |", "|---|---|---|---|---|---|---|"]
+    for r in mgrad:
+        lines.append(f"| {r['model']} | {r['parameter']} | {r['points']} | {r['forward_ms']:.1f} | {r['jvp_ms']:.1f} | "
+                     f"{r['ratio']:.2f} | {r['max_rel_err_vs_fd']:.2g} |")
+    lines += ["", f"## Overshoot fits, EPM and SGR (gdot = {FIT_GDOT})", "",
+              "| model | quantity = target | run | wall s | compile s | max iterations | max rel. err. | converged |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in mfit:
+        lines.append(f"| {r['model']} ({r['parameter']}) | {r['quantity']} = {r['target']} | {r['run']} | {r['wall_s']:.2f} | "
+                     f"{r['compile_s']:.2f} | {r['max_iterations']} | {r['max_rel_err']:.2g} | {r['converged']} |")
+    lines += ["", "## Curve fit (fluidity; tw, G, tau0 free; 200 points, noise std 0.01)", "",
+              "| run | wall s | iterations | converged | (fit - truth) / std: tw, G, tau0 |", "|---|---|---|---|---|"]
+    for r in cfit:
+        lines.append(f"| {r['run']} | {r['wall_s']:.2f} | {r['iterations']} | {r['converged']} | "
+                     f"{r['z']['tw']:+.2f}, {r['z']['G']:+.2f}, {r['z']['tau0']:+.2f} |")
     write_report(os.path.join(a.out, "bench_fit.md"), "\n".join(lines) + "\n",
-                 dict(gradient=grad, fig2=fig2, points=POINTS, fd_rel_err=err.tolist()))
+                 dict(gradient=grad, fig2=fig2, points=POINTS, fd_rel_err=err.tolist(), model_gradient=mgrad,
+                      model_fits=mfit, curve_fit=cfit))
     print("\n".join(lines))
 
 

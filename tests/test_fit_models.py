@@ -122,7 +122,7 @@ def test_epm_fit_through_the_cli(capsys):
 @pytest.mark.slow
 def test_sgr_quench_fit_against_the_renewal_curve(capsys):
     """x0 giving overshoot 1.0 at gdot = 1e-2: met to 1e-6; the renewal curve at the fitted
-    x0 on a 2x finer grid, minus the closed-form steady stress, within 2e-4; CLI JSON."""
+    x0 on a 4x finer grid, minus the closed-form steady stress, within 5e-4; CLI JSON."""
     assert cli.main(["fit", "overshoot", "--model", "sgr", "--protocol", "quench", "--gdot", "1e-2",
                      "--target", "1.0", "--quantity", "overshoot", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -133,7 +133,7 @@ def test_sgr_quench_fit_against_the_renewal_curve(capsys):
         u = 0.0025 * np.arange(int(round(fit.SGR_STRAIN["quench"] / 0.0025)) + 1)
         peak = first_peak(u, np.asarray(sgr.homogeneous_curves(p, jnp.asarray(u)).stress))[0]
         over = peak - float(sgr.steady_stress(p))
-    assert abs(over - 1.0) < 2e-4
+    assert abs(over - 1.0) < 5e-4
 
 
 @pytest.mark.slow
