@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes clean
+.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
 
 venv: $(STAMP)
 
@@ -66,7 +66,16 @@ figures-sgr-planes: $(STAMP)
 bench-sgr: $(STAMP)
 	$(BIN)/python scripts/bench_sgr.py --out out
 
-# the overshoot gradient's cost against the forward solve, and the Fig. 2c/2d fits
+# linear stability against the nonlinear runs: fluidity (Fig. 3's plane, the cutoff) and the
+# athermal EPM and SGR (slow-shear force balance against each streamline's strain)
+figures-stability: $(STAMP)
+	$(BIN)/python scripts/fig_stability.py --out out
+	$(BIN)/python scripts/fig_stability_epm.py --out out
+	$(BIN)/jaxyield stability sgr --protocol quench --gdot 1e-2 --x0 1.5 --banded --plot out/stability_sgr_quench.png --json
+	$(BIN)/jaxyield stability sgr --protocol cool --gdot 1e-2 --alpha 1e-2 --banded --plot out/stability_sgr_cool.png --json
+
+# the overshoot gradient's cost against the forward solve, the Fig. 2c/2d fits, the EPM's and
+# SGR's gradients and fits, and a curve fit
 bench-fit: $(STAMP)
 	$(BIN)/python scripts/bench_fit.py --out out
 

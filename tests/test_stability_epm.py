@@ -97,3 +97,19 @@ def test_cli_stability_epm_json_and_refusals(capsys, tmp_path):
     for bad in (["--ltilde", "0"], ["--ltilde", "x"], ["--ltilde", "0.1", "--elements", "3"],
                 ["--ltilde", "0.1", "--gdot", "-1"]):
         assert cli.main(base + bad) == 2
+
+
+@pytest.mark.slow
+def test_figure_script_quick(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, os.path.join(root, "scripts", "fig_stability_epm.py"), "--quick", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, MPLBACKEND="Agg"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads((tmp_path / "stability_epm.json").read_text())
+    assert len(out["points"]) == 2 and all(p["measured_B_max"] > 1 for p in out["points"])
+    assert (tmp_path / "stability_epm.png").stat().st_size > 10_000
