@@ -137,42 +137,25 @@ def _sweep_parsers(sub):
     fp.add_argument("--seeds", default="4", help="banded realisations (default 4)")
     fp.add_argument("--seed", default="0", help="base random seed of the banded runs")
     fp.add_argument("--streamlines", default=None, help="cells of the banded runs (default 300)")
-    fp.add_argument("--json", action="store_true", help="print one JSON object")
-    fp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
-    fp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
-    fp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    _report_args(fp)
     ep = sm.add_parser("epm", help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes")
     ep.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
     ep.add_argument("--ltilde", required=True, help="width of the initial strain distribution (> 0)")
-    ep.add_argument("--eta", default="0.05", help="solvent viscosity (default 0.05)")
-    ep.add_argument("--w", default="0.05", help="coupling strength of the banded runs (default 0.05)")
-    ep.add_argument("--streamlines", default="20", help="streamlines N (default 20)")
-    ep.add_argument("--elements", default="4000", help="elements per streamline M (default 4000)")
-    ep.add_argument("--seeds", default="4", help="realisations (default 4)")
-    ep.add_argument("--seed", default="0", help="base random seed")
+    _ensemble_args(ep, (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength of the banded runs")))
     ep.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
     ep.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
-    ep.add_argument("--json", action="store_true", help="print one JSON object")
-    ep.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
-    ep.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
-    ep.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    _report_args(ep)
     gp = sm.add_parser("sgr", help="athermal SGR (cool, quench): quasi-static force balance on the renewal curve")
     gp.add_argument("--protocol", default="quench", help="cool or quench (default quench)")
     gp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
     gp.add_argument("--x0", default=None, help="equilibrium temperature of the start (quench: its annealing)")
     gp.add_argument("--alpha", default=None, help="cooling rate (cool)")
-    for name, default, what in (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength"),
-                                ("delta", "1e-3", "seed amplitude of the trap depths"),
-                                ("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M"),
-                                ("seeds", "4", "realisations"), ("seed", "0", "base random seed")):
-        gp.add_argument("--" + name, default=default, help=f"{what} (default {default})")
+    _ensemble_args(gp, (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength"),
+                        ("delta", "1e-3", "seed amplitude of the trap depths")))
     gp.add_argument("--strain-max", default=None, help="window (default: the renewal curve's peak + 0.3)")
     gp.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
     gp.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
-    gp.add_argument("--json", action="store_true", help="print one JSON object")
-    gp.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
-    gp.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
-    gp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    _report_args(gp)
     ft = sub.add_parser("fit", help="gradient-based fits (optax)")
     fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
     fo = fs.add_parser("overshoot", help="the annealing giving a target homogeneous peak or overshoot")
@@ -201,6 +184,22 @@ def _sweep_parsers(sub):
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
+
+
+def _ensemble_args(p, own):
+    """A stability subcommand's model flags ``own`` ((name, default, what), ...) and the
+    ensemble's sizes and seeds."""
+    for name, default, what in own + (("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M"),
+                                      ("seeds", "4", "realisations"), ("seed", "0", "base random seed")):
+        p.add_argument("--" + name, default=default, help=f"{what} (default {default})")
+
+
+def _report_args(p):
+    """--json, --plot and the compilation-cache flags of a stability subcommand."""
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
+    p.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
 
 
 def _entry_models():

@@ -238,32 +238,38 @@ def stability_figure(res, path):
     return path
 
 
-def epm_stability_figure(res, path):
-    """Three panels of a :class:`jaxyield.stability.EPMStability`: (a) the slow-shear
-    Sigma and its autodiff slope; (b) the rms strain heterogeneity, predicted (the SI's
-    dgamma(0)/d_gamma Sigma, with the yields' noise, each realisation's linear response)
-    against the banded runs' (when there are any); (c) B, predicted and measured.  Written
-    to ``path``."""
+def _slow_shear_panels(res, curves, title):
+    """(plt, fig, axes) of the athermal stability figures: panel (a) Sigma and the given
+    (y, style, label) curves against strain, the peak marked in every panel."""
     import matplotlib
 
     matplotlib.use(matplotlib.get_backend())
     import matplotlib.pyplot as plt
 
-    s = res.summary()
-    x = res.strain
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax[0].plot(x, res.Sigma, "k-", lw=1.2, label=r"$\Sigma(\bar\gamma)$, slow shear")
-    ax[0].plot(x, res.dSigma, "C0--", label=r"$\partial_\gamma\Sigma$ (autodiff)")
+    for y, style, label in curves:
+        ax[0].plot(res.strain, y, style, lw=1.2 if style == "k-" else 1.0, label=label)
     ax[0].axhline(0.0, color="0.7", lw=0.8)
     if res.strain_peak is not None:
         for a in ax:
             a.axvline(res.strain_peak, color="0.6", lw=0.8, ls=":")
     ax[0].set_xlabel(r"strain $\bar\gamma$")
     ax[0].legend(fontsize=7)
-    ax[0].set_title(f"(a) gdot={s['gdot']:g}, ltilde={s['ltilde']:g}", loc="left", fontsize=10)
-    ax[1].semilogy(x, res.dgamma_si, "C1--", label=r"SI: $\delta\gamma(0)/\partial_\gamma\Sigma$")
-    ax[1].semilogy(x, res.dgamma_noise, "C2:", lw=2, label="with the yields' binomial noise")
-    ax[1].semilogy(x, res.rms(res.dgamma_linear), "k-", lw=1, label=r"linear response ($\eta\dot\gamma$ kept)")
+    ax[0].set_title(title, loc="left", fontsize=10)
+    return plt, fig, ax
+
+
+def _save(plt, fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def _heterogeneity_panels(res, ax, predictions, b_pred, b_label, b_ylabel):
+    """Panels (b) rms dgamma (predicted curves, then the banded runs') and (c) B."""
+    for y, style, label in predictions:
+        ax[1].semilogy(res.strain, y, style, lw=1, label=label)
     if res.measured_dgamma is not None:
         ax[1].semilogy(res.measured_strain, res.rms(res.measured_dgamma), "C3o", ms=2.5,
                        label=f"banded runs (rms of {res.measured_dgamma.shape[0]} seeds)")
@@ -271,17 +277,32 @@ def epm_stability_figure(res, path):
     ax[1].set_ylabel(r"rms $\delta\gamma$ over streamlines")
     ax[1].legend(fontsize=7)
     ax[1].set_title(f"(b) strain heterogeneity (N={res.streamlines}, M={res.elements})", loc="left", fontsize=10)
-    ax[2].semilogy(x, np.minimum(res.banding_linear.mean(0), 1e3), "k-", lw=1, label="linear response (mean)")
+    ax[2].semilogy(res.strain, b_pred, "k-", lw=1, label=b_label)
     if res.measured_banding is not None:
         ax[2].semilogy(res.measured_strain, res.measured_banding.mean(0), "C3-", lw=1, label="banded runs (mean)")
     ax[2].set_xlabel(r"strain $\bar\gamma$")
-    ax[2].set_ylabel(r"$B=\mathrm{var}_y(\dot\gamma)/\bar{\dot\gamma}^2$")
+    ax[2].set_ylabel(b_ylabel)
     ax[2].legend(fontsize=7)
     ax[2].set_title("(c) degree of banding", loc="left", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+
+
+def epm_stability_figure(res, path):
+    """Three panels of a :class:`jaxyield.stability.EPMStability`: (a) the slow-shear
+    Sigma and its autodiff slope; (b) the rms strain heterogeneity, predicted (the SI's
+    dgamma(0)/d_gamma Sigma, with the yields' noise, each realisation's linear response)
+    against the banded runs' (when there are any); (c) B, predicted and measured.  Written
+    to ``path``."""
+    s = res.summary()
+    plt, fig, ax = _slow_shear_panels(
+        res, [(res.Sigma, "k-", r"$\Sigma(\bar\gamma)$, slow shear"),
+              (res.dSigma, "C0--", r"$\partial_\gamma\Sigma$ (autodiff)")],
+        f"(a) gdot={s['gdot']:g}, ltilde={s['ltilde']:g}")
+    _heterogeneity_panels(res, ax, [(res.dgamma_si, "C1--", r"SI: $\delta\gamma(0)/\partial_\gamma\Sigma$"),
+                                    (res.dgamma_noise, "C2:", "with the yields' binomial noise"),
+                                    (res.rms(res.dgamma_linear), "k-", r"linear response ($\eta\dot\gamma$ kept)")],
+                          np.minimum(res.banding_linear.mean(0), 1e3), "linear response (mean)",
+                          r"$B=\mathrm{var}_y(\dot\gamma)/\bar{\dot\gamma}^2$")
+    return _save(plt, fig, path)
 
 
 def sgr_stability_figure(res, path):
@@ -289,45 +310,17 @@ def sgr_stability_figure(res, path):
     and its slope; (b) the rms strain heterogeneity, predicted (the seed's and the
     sampling noise's quasi-static responses) against the banded runs'; (c) B, the seed's
     linear response against the runs'.  Written to ``path``."""
-    import matplotlib
-
-    matplotlib.use(matplotlib.get_backend())
-    import matplotlib.pyplot as plt
-
     s = res.summary()
-    x = res.strain
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax[0].plot(x, res.Sigma, "k-", lw=1.2, label=r"$\Sigma(\bar\gamma)$, renewal curve")
-    ax[0].plot(x, res.dSigma, "C0--", label=r"$\partial_\gamma\Sigma$")
-    ax[0].plot(x, res.dSeed, "C1:", label=r"$\partial\Sigma/\partial s$ (seed, autodiff)")
-    ax[0].axhline(0.0, color="0.7", lw=0.8)
-    if res.strain_peak is not None:
-        for a in ax:
-            a.axvline(res.strain_peak, color="0.6", lw=0.8, ls=":")
-    ax[0].set_xlabel(r"strain $\bar\gamma$")
-    ax[0].legend(fontsize=7)
     ann = "x0" if s["protocol"] == "quench" else "alpha"
-    ax[0].set_title(f"(a) SGR {s['protocol']}, gdot={s['gdot']:g}, {ann}={s[ann]:g}", loc="left", fontsize=10)
-    ax[1].semilogy(x, res.dgamma_quasistatic(), "k-", lw=1, label="quasi-static: seed and sampling noise")
-    ax[1].semilogy(x, res.dgamma_seed, "C1--", label=r"the seed alone ($\delta$ sin $2\pi y$)")
-    if res.measured_dgamma is not None:
-        ax[1].semilogy(res.measured_strain, res.rms(res.measured_dgamma), "C3o", ms=2.5,
-                       label=f"banded runs (rms of {res.measured_dgamma.shape[0]} seeds)")
-    ax[1].set_xlabel(r"strain $\bar\gamma$")
-    ax[1].set_ylabel(r"rms $\delta\gamma$ over streamlines")
-    ax[1].legend(fontsize=7)
-    ax[1].set_title(f"(b) strain heterogeneity (N={res.streamlines}, M={res.elements})", loc="left", fontsize=10)
-    ax[2].semilogy(x, res.banding_linear, "C1-", lw=1, label=r"the seed's linear response ($\eta\dot\gamma$ kept)")
-    if res.measured_banding is not None:
-        ax[2].semilogy(res.measured_strain, res.measured_banding.mean(0), "C3-", lw=1, label="banded runs (mean)")
-    ax[2].set_xlabel(r"strain $\bar\gamma$")
-    ax[2].set_ylabel(r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
-    ax[2].legend(fontsize=7)
-    ax[2].set_title("(c) degree of banding", loc="left", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    plt, fig, ax = _slow_shear_panels(
+        res, [(res.Sigma, "k-", r"$\Sigma(\bar\gamma)$, renewal curve"), (res.dSigma, "C0--", r"$\partial_\gamma\Sigma$"),
+              (res.dSeed, "C1:", r"$\partial\Sigma/\partial s$ (seed, autodiff)")],
+        f"(a) SGR {s['protocol']}, gdot={s['gdot']:g}, {ann}={s[ann]:g}")
+    _heterogeneity_panels(res, ax, [(res.dgamma_quasistatic(), "k-", "quasi-static: seed and sampling noise"),
+                                    (res.dgamma_seed, "C1--", r"the seed alone ($\delta$ sin $2\pi y$)")],
+                          res.banding_linear, r"the seed's linear response ($\eta\dot\gamma$ kept)",
+                          r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
+    return _save(plt, fig, path)
 
 
 def curve_fit_figure(fit, path):
