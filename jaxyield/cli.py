@@ -23,7 +23,7 @@
         [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
-    jaxyield fit curve --model fluidity --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
+    jaxyield fit curve --model fluidity|epm --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
         [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
     jaxyield --version
 
@@ -172,9 +172,10 @@ def _sweep_parsers(sub):
     fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
     fo.add_argument("--json", action="store_true", help="print one JSON object")
     fc = fs.add_parser("curve", help="model parameters fitted to a measured stress-strain curve")
-    fc.add_argument("--model", required=True, help="fluidity (its homogeneous curve)")
+    fc.add_argument("--model", required=True, help="fluidity or epm (its homogeneous curve)")
     fc.add_argument("--data", required=True, help="CSV of strain,stress rows (or a file written by run --out .csv)")
-    fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (tw, eta, G, tau0, gdot)")
+    fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (fluidity: tw, eta, G, tau0, "
+                                                   "gdot; epm: ltilde, eta, tau0, gdot)")
     fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
     fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
     fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")

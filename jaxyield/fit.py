@@ -404,7 +404,11 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
 # bounds (a sigmoid reparametrisation: the optimiser's variable is unbounded)
 CURVE_PARAMS = {"fluidity": dict(tw=(1e-3, 1e30), eta=(1e-6, 10.0), G=(1e-6, 1e6), tau0=(1e-6, 1e6),
                                  gdot=(1e-12, 10.0))}
-CURVE_DEFAULTS = {"fluidity": dict(eta=0.05, G=1.0, tau0=1.0)}
+CURVE_PARAMS["epm"] = dict(ltilde=(1e-3, 3.0), eta=(1e-6, 10.0), tau0=(1e-6, 1e6), gdot=(1e-12, 10.0))
+CURVE_DEFAULTS = {"fluidity": dict(eta=0.05, G=1.0, tau0=1.0), "epm": dict(eta=0.05, tau0=1.0)}
+# the parameter a free start is scanned for (when init does not give it), and its scan
+CURVE_SCAN = {"fluidity": ("tw", np.logspace(0.0, 20.0, 41)), "epm": ("ltilde", np.logspace(-2.5, 0.4, 30))}
+CURVE_START = {"tw": 1e6, "ltilde": 0.1}
 
 
 def _fl_curve(values, strain):
@@ -419,6 +423,22 @@ def _fl_curve(values, strain):
         stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE), max_steps=20_000, throw=False,
         adjoint=dfx.ForwardMode())
     return sol.ys[0] + p.eta * p.gdot, sol.result == dfx.RESULTS.successful
+
+
+def _epm_curve(values, strain, cap):
+    """Homogeneous EPM Sigma [G] (the master equation, solved to the static strain ``cap``)
+    at the strains, for the parameter dict (gdot, ltilde, eta, tau0); differentiable."""
+    u, sig = master_equation_curve(values["gdot"], values["ltilde"], cap, eta=values["eta"], tau0=values["tau0"])
+    out = jnp.interp(strain, u, sig)
+    return out, jnp.all(jnp.isfinite(out))
+
+
+def _curve_fn(model, strain):
+    """(curve(values, strain) -> (Sigma, ok), its static key) of a curve model."""
+    if model == "epm":
+        cap = float(np.ceil(float(np.max(strain)) + 1e-9))
+        return (lambda v, s: _epm_curve(v, s, cap)), cap
+    return _fl_curve, None
 
 
 @dataclasses.dataclass
@@ -491,10 +511,12 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
     """Fit the free parameters of the model's homogeneous curve to (strain, stress) by
     least squares (optax L-BFGS on log parameters within CURVE_PARAMS' bounds); returns a
     :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
-    Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  fixed: the
-    other parameters (fluidity: gdot is required, free or fixed; eta, G, tau0 default to
-    the model's).  init: starting values of free parameters (default: tw the best of a
-    scan over 1 ... 1e20, the others their defaults)."""
+    Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  Models:
+    fluidity (the diffrax solve; tw, eta, G, tau0, gdot) and epm (the master equation;
+    ltilde, eta, tau0, gdot).  fixed: the other parameters (gdot is required, free or
+    fixed; the rest default to the model's).  init: starting values of free parameters
+    (default: tw, or the EPM's ltilde, the best of a scan (CURVE_SCAN), the others their
+    defaults)."""
     if model not in CURVE_PARAMS:
         raise ValueError(f"model must be one of {', '.join(CURVE_PARAMS)} for fit curve (got {model!r})")
     bounds = CURVE_PARAMS[model]
@@ -528,26 +550,29 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
     with x64():
         # starting values: init, else the defaults; a free tw without init starts from the
         # best of a scan of log tw (TW_SCAN) with the others at their starting values
-        start = {k: float(init[k]) if k in init else float(CURVE_DEFAULTS[model].get(k, 1e6 if k == "tw" else 1.0))
+        start = {k: float(init[k]) if k in init else float(CURVE_DEFAULTS[model].get(k, CURVE_START.get(k, 1.0)))
                  for k in free}
         if "gdot" in free and "gdot" not in init:
             raise ValueError("init must give gdot when gdot is free")
-        scan = free.index("tw") if ("tw" in free and "tw" not in init) else -1
+        scan_name, scan_values = CURVE_SCAN[model]
+        scan = free.index(scan_name) if (scan_name in free and scan_name not in init) else -1
         lo = np.log([bounds[k][0] for k in free])
         hi = np.log([bounds[k][1] for k in free])
         x0 = np.log([start[k] for k in free])
         z0 = np.log((x0 - lo) / (hi - x0))  # inverse of the sigmoid map
         fx = {k: jnp.float64(v) for k, v in values.items()}
         S, Y = jnp.asarray(strain), jnp.asarray(stress)
-        scale = float(np.mean(stress**2))
-        exe, comp = compiled(f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan),
-                             lambda z, s, y, f: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, scale, scan),
-                             jnp.asarray(z0), S, Y, fx)
-        z, it, loss, ok, gnorm = exe(jnp.asarray(z0), S, Y, fx)
+        scale = jnp.float64(np.mean(stress**2))
+        curve, ckey = _curve_fn(model, strain)
+        exe, comp = compiled(f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan, ckey),
+                             lambda z, s, y, f, sc: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, sc, scan,
+                                                                 curve, scan_values),
+                             jnp.asarray(z0), S, Y, fx, scale)
+        z, it, loss, ok, gnorm = exe(jnp.asarray(z0), S, Y, fx, scale)
         logs = lo + (hi - lo) * jax.nn.sigmoid(z)
         vals = dict(values, **{k: float(np.exp(v)) for k, v in zip(free, np.asarray(logs))})
-        post, comp2 = compiled(f"fit-curve-{model}-post", (free, strain.size), lambda lg, s, y, f: _curve_post(
-            lg, s, y, f, free), jnp.asarray(logs), S, Y, fx)
+        post, comp2 = compiled(f"fit-curve-{model}-post", (free, strain.size, ckey), lambda lg, s, y, f: _curve_post(
+            lg, s, y, f, free, curve), jnp.asarray(logs), S, Y, fx)
         pred, solved, H = (np.asarray(a) for a in post(jnp.asarray(logs), S, Y, fx))
         r = pred - stress
         n, k = strain.size, len(free)
@@ -567,35 +592,37 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
                     bool(ok) and bool(solved), float(loss), strain, stress, pred, wall)
 
 
-def _curve_post(logs, strain, stress, fixed, free):
+def _curve_post(logs, strain, stress, fixed, free, curve=_fl_curve):
     """The fitted curve, whether its solve succeeded, and the Hessian of 0.5 sum r^2 in the
     free parameters' logs (forward over forward mode through the solve)."""
     def values(lg):
         return dict(fixed, **{name: jnp.exp(lg[i]) for i, name in enumerate(free)})
 
     def half_sse(lg):
-        return 0.5 * jnp.sum((_fl_curve(values(lg), strain)[0] - stress) ** 2)
+        return 0.5 * jnp.sum((curve(values(lg), strain)[0] - stress) ** 2)
 
-    pred, ok = _fl_curve(values(logs), strain)
+    pred, ok = curve(values(logs), strain)
     return pred, ok, jax.jacfwd(jax.jacfwd(half_sse))(logs)
 
 
-TW_SCAN = np.logspace(0.0, 20.0, 41)
+TW_SCAN = CURVE_SCAN["fluidity"][1]
 
 
-def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale, scan=-1):
+def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale, scan=-1, curve=_fl_curve,
+                 scan_values=TW_SCAN):
     """L-BFGS on z (theta = lo + (hi - lo) sigmoid(z), theta = log value) of
-    0.5 mean(r^2) / mean(stress^2); stops when |grad| <= gtol or after max_iter.  scan >=
-    0: first set z[scan] (tw's) to the best of TW_SCAN."""
+    0.5 mean(r^2) / scale (scale: mean(stress^2), an argument, not baked into the
+    compiled code); stops when |grad| <= gtol or after max_iter.  scan >= 0: first set
+    z[scan] to the best of scan_values."""
     lo, hi = jnp.asarray(lo), jnp.asarray(hi)
 
     def model(z, s, f):
         logs = lo + (hi - lo) * jax.nn.sigmoid(z)
         v = dict(f, **{name: jnp.exp(logs[i]) for i, name in enumerate(free)})
-        return 0.5 * jnp.mean((_fl_curve(v, s)[0] - stress) ** 2) / scale
+        return 0.5 * jnp.mean((curve(v, s)[0] - stress) ** 2) / scale
 
     if scan >= 0:
-        zs = jnp.log((np.log(TW_SCAN) - lo[scan]) / (hi[scan] - np.log(TW_SCAN)))
+        zs = jnp.log((np.log(scan_values) - lo[scan]) / (hi[scan] - np.log(scan_values)))
         losses = jax.vmap(lambda zz: model(z0.at[scan].set(zz), strain, fixed))(zs)
         z0 = z0.at[scan].set(zs[jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))])
     q = forward_grad(model)

@@ -151,3 +151,32 @@ def test_sgr_cool_and_age_fits(protocol, target, quantity):
             q = first_peak(u, np.asarray(sgr.homogeneous_curves(p, jnp.asarray(u)).stress))[0]
             q -= float(sgr.steady_stress(p)) if quantity == "overshoot" else 0.0
         assert abs(q - target) < 3e-3 * target, (name, g, v, q)
+
+
+def _epm_data(noise, key=0):
+    """200 points of a master-equation curve on a 4x finer grid than the fits' (an
+    independent discretisation), gdot = 1e-3, ltilde = 0.12, with additive noise."""
+    with x64():
+        u, s = master_equation_curve(1e-3, 0.12, 4.0, eta=0.05, tau0=1.0, n_per_lc=4000)
+    strain = np.linspace(0.02, 4.0, 200)
+    clean = np.interp(strain, np.asarray(u), np.asarray(s))
+    return strain, clean + noise * np.random.default_rng(key).standard_normal(strain.size)
+
+
+def test_epm_curve_fit_recovers_ltilde():
+    """Without noise ltilde to the grids' O(h^2) (measured 2e-5 relative); with noise 0.005
+    within 3 of its reported standard deviations, and the residual at the noise level."""
+    r = fit.fit_curve(*_epm_data(0.0), model="epm", free=("ltilde",), gdot=1e-3)
+    assert r.converged and abs(r.values["ltilde"] / 0.12 - 1) < 1e-4 and r.rms_residual < 1e-5
+    for key in range(2):
+        r = fit.fit_curve(*_epm_data(0.005, key), model="epm", free=("ltilde",), gdot=1e-3)
+        assert r.converged and abs(r.rms_residual - 0.005) < 0.001
+        assert abs(r.values["ltilde"] - 0.12) < 3 * r.std["ltilde"] and r.rel_std["ltilde"] < 0.01
+
+
+@pytest.mark.slow
+def test_epm_curve_fit_two_parameters():
+    r = fit.fit_curve(*_epm_data(0.005), model="epm", free=("ltilde", "tau0"), gdot=1e-3)
+    assert r.converged
+    for k, v in (("ltilde", 0.12), ("tau0", 1.0)):
+        assert abs(r.values[k] - v) < 3 * r.std[k], (k, r.values[k], r.std[k])
