@@ -116,12 +116,10 @@ def forward_grad(fn):
     return f
 
 
-# --------------------------------------------------------------------------- registry of fits
-
 # --------------------------------------------------------------------------- EPM and SGR
 
 # The EPM's and SGR's deterministic homogeneous curves come on strain grids (the master
-# equation's h = l_c/1000; the renewal curve's EPM_DSTRAIN-like spacing below); their
+# equation's h = l_c/1000; the renewal curve's SGR_DSTRAIN below); their
 # overshoot is the curve's first local maximum refined by a parabola (first_peak), a
 # smooth function of the parameters (gradients by forward mode through the solve).
 EPM_STRAIN = 3.0     # the EPM's first peak lies before l_c + a few 1/k (l_c = sqrt 2)
@@ -131,14 +129,19 @@ SGR_DSTRAIN = {"age": 0.005, "cool": 0.01, "quench": 0.01}
 SGR_STRAIN = {"age": 8.0, "cool": 8.0, "quench": 16.0}  # windows past the first peak over the fit ranges
 
 
+def _grid_quantity(strain, sig, ss, over):
+    """(first peak - over * ss, found) of a curve on a grid: found when it has a first
+    peak standing above the steady stress ss by more than round-off (always, for over = 0)."""
+    peak, _, found = first_peak(strain, sig)
+    found = found & (peak - ss > 1e-9 * ss)
+    return peak - over * ss, found | (over == 0)
+
+
 def _epm_quantity(gdot, theta, over, fixed):
     """EPM: (peak - over * steady stress, found) of the master-equation curve at
     ltilde = exp(-theta) (theta grows with annealing)."""
     strain, sig = master_equation_curve(gdot, jnp.exp(-theta), EPM_STRAIN, eta=fixed["eta"], tau0=fixed["tau0"])
-    peak, _, found = first_peak(strain, sig)
-    ss = steady_stress_renewal(gdot, eta=fixed["eta"], tau0=fixed["tau0"])
-    found = found & (peak - ss > 1e-9 * ss)
-    return peak - over * ss, found | (over == 0)
+    return _grid_quantity(strain, sig, steady_stress_renewal(gdot, eta=fixed["eta"], tau0=fixed["tau0"]), over)
 
 
 def _sgr_quantity(protocol):
@@ -156,10 +159,8 @@ def _sgr_quantity(protocol):
                            **to_params(theta, fixed))
         strain = du * jnp.arange(n, dtype=jnp.float64)
         sig = _sgr.homogeneous_curves(p, strain).stress
-        peak, _, found = first_peak(strain, sig)
-        ss = _sgr.steady_stress(p, n_points=2001)  # converged to 1e-5 there (exponential integration)
-        found = found & (peak - ss > 1e-9 * ss)
-        return peak - over * ss, found | (over == 0)
+        # the steady stress converged to 1e-5 at 2001 points (exponential integration)
+        return _grid_quantity(strain, sig, _sgr.steady_stress(p, n_points=2001), over)
 
     return q
 
@@ -231,7 +232,7 @@ _TARGETS = {
 
 def fit_models():
     """The names fit_overshoot takes (SGR: ``sgr`` with a protocol, or ``sgr-<protocol>``)."""
-    return ("fluidity", "epm", "sgr")
+    return tuple(dict.fromkeys(name.partition("-")[0] for name in _TARGETS))
 
 
 def _target(model, protocol=None):

@@ -391,17 +391,18 @@ def homogeneous_curves(p: SGRParams, strain, n_cells=N_CELLS):
     L = strain.shape[0]
     du = strain[1] - strain[0]
     u = du * jnp.arange(L, dtype=jnp.float64)
-    sigma = p.G * renewal_moments(p, L, du, n_cells)[0] + p.eta * p.gdot
+    sigma = p.G * renewal_moments(p, L, du, n_cells, second=False)[0] + p.eta * p.gdot
     stress = jnp.interp(strain, u, sigma)
     status = jnp.where(jnp.all(jnp.isfinite(stress)), Status.OK, Status.NONFINITE).astype(jnp.int32)
     return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(L - 1), status)
 
 
-def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0):
+def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0, second=True):
     """(<l>, <l^2>) over the elements under homogeneous shear, at strains u = du * (0 ..
     L-1) (the renewal equation of :func:`homogeneous_curves`; sigma = G <l>).  ``scale``
     multiplies the initial trap depths by (1 + scale), the streamline seed's effect
-    (differentiable: d<l>/d scale is a streamline's response to its seed)."""
+    (differentiable: d<l>/d scale is a streamline's response to its seed).  second=False
+    (static): <l> only (<l^2> is None), a third less work."""
     k = p.G
     e0, m0 = trap_law(p, n_cells=n_cells).cells(n_cells)
     e0 = e0 * (1.0 + scale)
@@ -415,7 +416,6 @@ def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0):
     q = jnp.concatenate([1.0 - Sh[:1], Sh[:-1] - Sh[1:]])            # yields of a cohort m intervals on
     lag_strain = (jnp.arange(L) + 0.5) * du
     wgt = lag_strain * Sh                                            # its strain (u - u_j) S_rho(u - u_j)
-    wgt2 = lag_strain * wgt
     D0 = jnp.concatenate([jnp.zeros(1), S0[:-1] - S0[1:]])
     idx = jnp.arange(L)
 
@@ -428,12 +428,12 @@ def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0):
         born = jnp.where((idx >= 1) & (lag >= 0), B, 0.0)
         lg = jnp.clip(lag, 0, L - 1)
         m1 = S0[kk] * u[kk] + jnp.sum(born * wgt[lg])
-        m2 = S0[kk] * u[kk] ** 2 + jnp.sum(born * wgt2[lg])
+        m2 = S0[kk] * u[kk] ** 2 + jnp.sum(born * lag_strain[lg] * wgt[lg]) if second else None
         return B, (m1, m2)
 
     _, (m1, m2) = jax.lax.scan(step, jnp.zeros(L), jnp.arange(1, L))
     z = jnp.zeros(1)
-    return jnp.concatenate([z, m1]), jnp.concatenate([z, m2])
+    return jnp.concatenate([z, m1]), (jnp.concatenate([z, m2]) if second else None)
 
 
 def _phi2(z):

@@ -419,8 +419,44 @@ def _epm_linear(p, dF, strain, slope):
     return dgam, rate
 
 
+def _freeze_at_cap(banding, dgam):
+    """B (..., T) and the linear dgamma (..., N, T) frozen from where B first reaches
+    B_CAP (the linear theory holds for B << 1; past it the mode only grows by e^{many})."""
+    capped = np.maximum.accumulate(~(banding < B_CAP), axis=-1)
+    first = np.where(capped.any(axis=-1), np.argmax(capped, axis=-1), banding.shape[-1] - 1)
+    frozen = np.take_along_axis(dgam, first[..., None, None] * np.ones(dgam.shape[:-1] + (1,), int), axis=-1)
+    return np.where(capped, B_CAP, banding), np.where(capped[..., None, :], frozen, dgam)
+
+
+class _MeasuredHeterogeneity:
+    """Comparisons of a slow-shear analysis with its banded runs (measured_dgamma,
+    measured_strain, strain, strain_peak)."""
+
+    @staticmethod
+    def rms(a):
+        """rms over every axis but the last (seeds, streamlines)."""
+        return np.sqrt(np.mean(np.asarray(a) ** 2, axis=tuple(range(a.ndim - 1))))
+
+    def holds_until(self, pred, tol=0.25, start=0.2):
+        """The strain (from ``start``, before the peak) after which the measured rms dgamma
+        leaves the band [1/(1+tol), 1+tol] x ``pred`` for good: the last save within it
+        (so early scatter of a few discrete yields does not end the comparison)."""
+        if self.measured_dgamma is None:
+            return None
+        s = self.measured_strain
+        meas = self.rms(self.measured_dgamma)
+        want = np.interp(s, self.strain, pred)
+        stop = self.strain_peak if self.strain_peak is not None else self.strain[-1]
+        idx = np.nonzero((s >= start) & (s < stop))[0]
+        if idx.size == 0:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            good = np.abs(np.log(meas[idx] / want[idx])) <= np.log1p(tol)
+        return float(s[idx[np.nonzero(good)[0][-1]]]) if good.any() else None
+
+
 @dataclasses.dataclass
-class EPMStability:
+class EPMStability(_MeasuredHeterogeneity):
     """The slow-shear linear analysis of the athermal EPM (numpy arrays over ``strain``,
     the mean strain 0 ... l_c)."""
 
@@ -441,26 +477,6 @@ class EPMStability:
     measured_dgamma: np.ndarray = None   # (seeds, N, T') from the banded runs (paper scheme)
     measured_strain: np.ndarray = None
     measured_banding: np.ndarray = None  # (seeds, T') B of the banded runs
-
-    def rms(self, a):
-        return np.sqrt(np.mean(np.asarray(a) ** 2, axis=tuple(range(a.ndim - 1))))
-
-    def holds_until(self, pred, tol=0.25, start=0.2):
-        """The strain (from ``start``, before the peak) after which the measured rms dgamma
-        leaves the band [1/(1+tol), 1+tol] x ``pred`` for good: the last save within it
-        (so early scatter of a few discrete yields does not end the comparison)."""
-        if self.measured_dgamma is None:
-            return None
-        s = self.measured_strain
-        meas = self.rms(self.measured_dgamma)
-        want = np.interp(s, self.strain, pred)
-        stop = self.strain_peak if self.strain_peak is not None else self.strain[-1]
-        idx = np.nonzero((s >= start) & (s < stop))[0]
-        if idx.size == 0:
-            return None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            good = np.abs(np.log(meas[idx] / want[idx])) <= np.log1p(tol)
-        return float(s[idx[np.nonzero(good)[0][-1]]]) if good.any() else None
 
     def summary(self):
         p = self.params
@@ -532,12 +548,12 @@ def epm_stability(gdot, ltilde, *, eta=0.05, w=0.05, streamlines=20, elements=40
         dgam, rate = (np.asarray(a) for a in lin(keys))
         with np.errstate(invalid="ignore", over="ignore"):
             banding = rate.var(axis=1)   # the EPM's B: var_n(gdot_n) / gdot^2
-        # frozen at B_CAP once it gets there (the linear theory holds for B << 1); over the
-        # first 20 eps of strain the initial offsets relax (rates ~ dF/eps): not banding, so
-        # those points take the value after them (the ensemble's readout does the same)
-        banding = np.where(np.maximum.accumulate(~(banding < B_CAP), axis=-1), B_CAP, banding)
+        # over the first 20 eps of strain the initial offsets relax (rates ~ dF/eps): not
+        # banding, so those points take the value after them (the ensemble's readout does
+        # the same); then frozen at B_CAP
         j0 = min(int(np.searchsorted(np.asarray(strain), 20.0 * float(p.eta * p.gdot))), banding.shape[1] - 1)
         banding[:, :j0] = banding[:, j0:j0 + 1]
+        banding, dgam = _freeze_at_cap(banding, dgam)
         ms, msig = master_equation_curve(p.gdot, p.ltilde, 3.0, eta=p.eta)
         mpk = first_peak(np.asarray(ms), np.asarray(msig))
         out = EPMStability(p, n, m, np.asarray(strain), S + float(p.eta * p.gdot), d1, d2, gp, dg_si, dg_noise,
@@ -576,7 +592,7 @@ def _seed_offsets(n, delta):
 
 
 @dataclasses.dataclass
-class SGRStability:
+class SGRStability(_MeasuredHeterogeneity):
     """The athermal SGR's quasi-static linear analysis (numpy arrays over ``strain``)."""
 
     params: object
@@ -597,12 +613,8 @@ class SGRStability:
     measured_strain: np.ndarray = None
     measured_banding: np.ndarray = None
 
-    rms = EPMStability.rms
-
     def dgamma_quasistatic(self):
         return np.sqrt(self.dgamma_seed**2 + self.dgamma_noise**2)
-
-    holds_until = EPMStability.holds_until
 
     def summary(self):
         p = self.params
@@ -667,7 +679,7 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, eta=0.05, w=0.
             win = _sgr.default_strain_max(p)
             L0 = int(round(win / 0.01)) + 1
             u0 = 0.01 * np.arange(L0)
-            pk = first_peak(u0, np.asarray(_sgr.renewal_moments(p, L0, 0.01)[0]))
+            pk = first_peak(u0, np.asarray(_sgr.renewal_moments(p, L0, 0.01, second=False)[0]))
             strain_max = (float(pk[1]) if pk[2] else win) + 0.3
         strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
         L = int(math.ceil(strain_max / dstrain)) + 1
@@ -688,7 +700,7 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, eta=0.05, w=0.
         dgam, rate = (np.asarray(a) for a in jax.jit(_epm_linear)(p, dF, jnp.asarray(strain), jnp.asarray(slope)))
         with np.errstate(invalid="ignore", over="ignore"):
             banding = rate.std(axis=0)
-        banding = np.where(np.maximum.accumulate(~(banding < B_CAP)), B_CAP, banding)
+        banding, dgam = _freeze_at_cap(banding, dgam)
         out = SGRStability(p, n, m, strain, S + float(p.eta * p.gdot), slope, p.G * dm1, m2 - m1**2, gp,
                            dg_seed, dg_noise, dgam, banding, 0.0)
         if banded:
