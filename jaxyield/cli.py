@@ -19,7 +19,7 @@
         [--json] [--plot FILE]
     jaxyield stability epm --gdot G --ltilde L [--eta E] [--w W] [--streamlines N] [--elements M]
         [--seeds K] [--seed S] [--banded [--dt DT]] [--json] [--plot FILE]
-    jaxyield stability sgr --protocol cool|quench --gdot G (--x0 X0 | --alpha A [--x0 X0]) [--delta D]
+    jaxyield stability sgr --protocol age|cool|quench --gdot G (--tw T [--x X] | --x0 X0 | --alpha A [--x0 X0]) [--delta D]
         [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
@@ -145,9 +145,12 @@ def _sweep_parsers(sub):
     ep.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
     ep.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
     _report_args(ep)
-    gp = sm.add_parser("sgr", help="athermal SGR (cool, quench): quasi-static force balance on the renewal curve")
-    gp.add_argument("--protocol", default="quench", help="cool or quench (default quench)")
+    gp = sm.add_parser("sgr", help="SGR: athermal (cool, quench) quasi-static force balance on the renewal curve; "
+                                   "thermal ageing (age) by the tangent of the cohort form")
+    gp.add_argument("--protocol", default="quench", help="age, cool or quench (default quench)")
     gp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+    gp.add_argument("--tw", default=None, help="ageing time (age)")
+    gp.add_argument("--x", default=None, help="noise temperature of ageing and shear (age; default 0.3)")
     gp.add_argument("--x0", default=None, help="equilibrium temperature of the start (quench: its annealing)")
     gp.add_argument("--alpha", default=None, help="cooling rate (cool)")
     _ensemble_args(gp, (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength"),
@@ -378,10 +381,20 @@ def _stability_sgr(a):
 
     num = lambda name, v: None if v is None else _number_arg(name, v)
     protocol = a.protocol
-    if protocol not in ("cool", "quench"):
-        raise ValueError(f"protocol must be cool or quench for stability sgr (got {protocol!r}; "
-                         "thermal ageing is not analysed yet)")
-    if protocol == "quench":
+    if protocol not in ("age", "cool", "quench"):
+        raise ValueError(f"protocol must be age, cool or quench (got {protocol!r})")
+    if protocol != "age":
+        for name in ("tw", "x"):
+            if getattr(a, name) is not None:
+                raise ValueError(f"{name} does not apply to protocol {protocol}")
+    if protocol == "age":
+        for name in ("alpha", "x0"):
+            if getattr(a, name) is not None:
+                raise ValueError(f"{name} does not apply to protocol age (its parameters: x, tw)")
+        if a.tw is None:
+            raise ValueError("protocol age needs --tw")
+        annealing, x0 = num("tw", a.tw), None
+    elif protocol == "quench":
         if a.alpha is not None:
             raise ValueError("alpha does not apply to protocol quench")
         if a.x0 is None:
@@ -391,7 +404,7 @@ def _stability_sgr(a):
         if a.alpha is None:
             raise ValueError("protocol cool needs --alpha")
         annealing, x0 = num("alpha", a.alpha), num("x0", a.x0)
-    res = sgr_stability(num("gdot", a.gdot), annealing, protocol=protocol, x0=x0, eta=num("eta", a.eta),
+    res = sgr_stability(num("gdot", a.gdot), annealing, protocol=protocol, x0=x0, x=num("x", a.x), eta=num("eta", a.eta),
                         w=num("w", a.w), delta=num("delta", a.delta),
                         streamlines=_int_arg("streamlines", a.streamlines, lo=3),
                         elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
@@ -400,8 +413,12 @@ def _stability_sgr(a):
     s = res.summary()
     if not _figure_and_json(a, "sgr_stability_figure", res, s):
         print(f"sgr stability ({protocol}) gdot={s['gdot']:g} (N={s['streamlines']}, M={s['elements']})")
-        for key in ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_max", "measured_B_max",
-                    "holds_until_quasistatic", "distance_to_peak_quasistatic", "wall_s"):
+        keys = (("strain_at_peak", "omega_over_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
+                 "predicted_B_at_peak", "predicted_B_max", "measured_B_max", "holds_until_linear", "wall_s")
+                if protocol == "age" else
+                ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_max", "measured_B_max",
+                 "holds_until_quasistatic", "distance_to_peak_quasistatic", "wall_s"))
+        for key in keys:
             print(f"  {key:38s} {_fmt(s.get(key))}")
     return 0
 

@@ -309,7 +309,10 @@ def sgr_stability_figure(res, path):
     """Three panels of a :class:`jaxyield.stability.SGRStability`: (a) the renewal curve
     and its slope; (b) the rms strain heterogeneity, predicted (the seed's and the
     sampling noise's quasi-static responses) against the banded runs'; (c) B, the seed's
-    linear response against the runs'.  Written to ``path``."""
+    linear response against the runs'.  Written to ``path``.  (Thermal ageing:
+    :func:`sgr_ageing_stability_figure`.)"""
+    if hasattr(res, "omega_factor"):
+        return sgr_ageing_stability_figure(res, path)
     s = res.summary()
     ann = "x0" if s["protocol"] == "quench" else "alpha"
     plt, fig, ax = _slow_shear_panels(
@@ -320,6 +323,30 @@ def sgr_stability_figure(res, path):
                                     (res.dgamma_seed, "C1--", r"the seed alone ($\delta$ sin $2\pi y$)")],
                           res.banding_linear, r"the seed's linear response ($\eta\dot\gamma$ kept)",
                           r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
+    return _save(plt, fig, path)
+
+
+def sgr_ageing_stability_figure(res, path):
+    """Three panels of a :class:`jaxyield.stability.SGRAgeingStability`: (a) the base
+    state's Sigma, with the mode's growth rate omega against c (-d_t Sigma) on a second
+    axis (c fitted over the drop); (b) the rms strain heterogeneity, predicted (seed,
+    sampling noise) against the banded runs'; (c) B, predicted and measured."""
+    s = res.summary()
+    plt, fig, ax = _slow_shear_panels(res, [(res.Sigma, "k-", r"$\Sigma(\bar\gamma)$, cohort form")],
+                                      f"(a) SGR age, gdot={s['gdot']:g}, tw={s['tw']:g}, x={s['x']:g}")
+    tw_ax = ax[0].twinx()
+    c = s["omega_over_minus_dSigma_dt"] or 1.0
+    tw_ax.plot(res.strain, res.omega, "C0-", lw=1, label=r"$\omega=d\ln|\delta\dot\gamma|/dt$ (tangent)")
+    tw_ax.plot(res.strain, c * res.minus_dSigma_dt, "C1--", lw=1, label=rf"${c:.3g}\times(-\partial_t\Sigma)$")
+    tw_ax.plot(res.strain, res.minus_dSigma_dt, "C1:", lw=1, label=r"$-\partial_t\Sigma$ (the SI's $\omega$)")
+    lo = min(0.0, float(np.nanmin(c * res.minus_dSigma_dt)))
+    tw_ax.set_ylim(1.5 * lo, 1.5 * max(float(np.nanmax(c * res.minus_dSigma_dt)), 1e-12))
+    tw_ax.set_ylabel(r"rate [$1/\tau_0$]")
+    tw_ax.legend(fontsize=7, loc="lower right")
+    _heterogeneity_panels(res, ax, [(res.dgamma_linear(), "k-", "linear: seed and sampling noise"),
+                                    (res.dgamma_seed, "C1--", r"the seed alone ($\delta$ sin $2\pi y$)"),
+                                    (res.dgamma_noise, "C2:", "sampling noise (linear noise approx.)")],
+                          res.banding_linear, "linear (seed and noise)", r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
     return _save(plt, fig, path)
 
 

@@ -436,6 +436,75 @@ def renewal_moments(p: SGRParams, L, du, n_cells=N_CELLS, scale=0.0, second=True
     return jnp.concatenate([z, m1]), (jnp.concatenate([z, m2]) if second else None)
 
 
+class CohortState(eqx.Module):
+    """Homogeneous SGR at x > 0 under any strain history, by birth cohort: surviving
+    masses of the initial elements on their E cells (``S0``) and of the elements born in
+    step j on rho's cells (``Sr[j]``), each cohort's strain at birth (``born``), the strain
+    ``gamma`` and the seed ``scale`` (initial depths E (1 + scale)).  All float64 leaves,
+    so jax.jvp carries a perturbation of any of them (a streamline's heterogeneity)."""
+
+    S0: jax.Array
+    Sr: jax.Array
+    born: jax.Array
+    gamma: jax.Array
+    scale: jax.Array
+
+
+def cohort_solver(p: SGRParams, L, n_cells=512):
+    """(init, step, stress) of the cohort form of the homogeneous thermal SGR for up to L
+    steps (static).  ``init(scale)``: the protocol's law of E, l = 0.  ``step(state, j,
+    dgamma, dt)``: step j (0-based) of strain dgamma in time dt [tau0]; each element
+    survives exp(-r dt), r at the step's mid strain (midpoint rule in time), and the
+    elements born during the step (at a constant rate Y, fixed by conservation of mass,
+    their own hops within the step exact as in :func:`relax_traps`) form cohort j, born at
+    the mid strain.  ``stress(state)`` = G <l> [G].  Unlike the renewal curve the rate may
+    vary from step to step: it is the base state of a streamline whose strain history is
+    perturbed."""
+    k, x, tau0 = p.G, p.x, p.tau0
+    e0_edges, m0 = trap_law(p, n_cells=n_cells).cells(n_cells)
+    e0 = 0.5 * (e0_edges[1:] + e0_edges[:-1])
+    er_edges = trap_edges(TAIL * p.xg, n_cells)
+    er = 0.5 * (er_edges[1:] + er_edges[:-1])
+    mr = exponential_masses(er_edges, 1.0 / p.xg)
+    mr = mr / jnp.sum(mr)
+    xs = jnp.where(x > 0, x, 1.0)
+
+    def rate(E, l):
+        return jnp.exp(jnp.minimum(-(E - 0.5 * k * l * l) / xs, 0.0)) / tau0
+
+    def init(scale=0.0):
+        z = jnp.zeros((), jnp.float64)
+        return CohortState(m0, jnp.zeros((L, m0.shape[0])), jnp.zeros(L), z, z + scale)
+
+    def step(st: CohortState, j, dgamma, dt):
+        mid = st.gamma + 0.5 * dgamma
+        q0 = -jnp.expm1(-rate(e0 * (1.0 + st.scale), mid) * dt)      # yield probabilities in the step
+        qr = -jnp.expm1(-rate(er[None, :], (mid - st.born)[:, None]) * dt)
+        lost = jnp.sum(st.S0 * q0) + jnp.sum(st.Sr * qr)
+        gain = mr * _phi(rate(er, 0.25 * dgamma) * dt)                # rho (1 - e^{-r dt})/(r dt)
+        Sr = (st.Sr * (1.0 - qr)).at[j].set(gain * (lost / jnp.sum(gain)))
+        return CohortState(st.S0 * (1.0 - q0), Sr, st.born.at[j].set(mid), st.gamma + dgamma, st.scale)
+
+    def stress(st: CohortState):
+        return k * (jnp.sum(st.S0) * st.gamma + jnp.sum(jnp.sum(st.Sr, axis=1) * (st.gamma - st.born)))
+
+    return init, step, stress
+
+
+def cohort_curve(p: SGRParams, L, du, n_cells=512):
+    """The cohort form's stress (L,) at strains du * (0 .. L-1) under steady shear p.gdot
+    (an independent discretisation of the renewal curve, in time rather than in strain)."""
+    init, step, stress = cohort_solver(p, L, n_cells)
+    dt = du / p.gdot
+
+    def body(st, j):
+        st = step(st, j, du, dt)
+        return st, stress(st)
+
+    _, sig = jax.lax.scan(body, init(), jnp.arange(L - 1))
+    return jnp.concatenate([jnp.zeros(1), sig])
+
+
 def _phi2(z):
     """int_0^1 s e^{-z s} ds = (1 - (1 + z) e^{-z}) / z^2, and 1/2 - z/3 near z = 0."""
     zs = jnp.where(z > 1e-4, z, 1.0)

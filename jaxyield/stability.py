@@ -48,7 +48,7 @@ from ._runtime import compiled, save_grid, x64
 
 __all__ = ["FluidityStability", "fluidity_mode_matrix", "fluidity_si_omega", "fluidity_stability",
            "diffusive_cutoff", "EPMStability", "epm_slow_curve", "epm_slow_peak", "epm_stability",
-           "SGRStability", "sgr_stability"]
+           "SGRStability", "sgr_stability", "SGRAgeingStability", "sgr_ageing_stability"]
 
 DEFAULT_CELLS = fl.STREAMLINES["fast"]  # the banded solver's grid: A is what it integrates
 # Kvaerno5 with a Chord iteration of its own tolerances: the default (VeryChord with the
@@ -653,20 +653,32 @@ class SGRStability(_MeasuredHeterogeneity):
 ANNEALING_SGR = {"cool": "alpha", "quench": "x0"}
 
 
-def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, eta=0.05, w=0.05, delta=1e-3, streamlines=20,
-                  elements=4000, seeds=4, seed=0, strain_max=None, dstrain=0.0025, banded=False, dt=None,
-                  save_every=0.01):
-    """The athermal SGR's quasi-static linear analysis at (gdot, annealing) for protocol
-    ``cool`` (annealing alpha, from x0) or ``quench`` (annealing x0); an
-    :class:`SGRStability`.  strain_max: default the renewal curve's first peak + 0.3.
-    banded=True also runs the banded ensemble (the paper's scheme, time step dt, default
-    0.05; seeds from ``seed``) recording each streamline's strain at every save."""
-    from . import _ensemble
+def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.05, w=0.05, delta=1e-3,
+                  streamlines=20, elements=4000, seeds=4, seed=0, strain_max=None, dstrain=None, banded=False,
+                  dt=None, save_every=0.01, noise_samples=16, n_cells=256):
+    """The SGR's linear analysis at (gdot, annealing).  Protocols ``cool`` (annealing
+    alpha, from x0) and ``quench`` (annealing x0): the athermal quasi-static analysis, an
+    :class:`SGRStability` (strain_max: default the renewal curve's first peak + 0.3;
+    dstrain default 0.0025).  Protocol ``age`` (annealing tw, at temperature x, default
+    0.3): the tangent of the cohort form along steady shear, an
+    :class:`SGRAgeingStability` (see :func:`sgr_ageing_stability`).  banded=True also runs
+    the banded ensemble (the paper's scheme, time step dt, default 0.05; seeds from
+    ``seed``) recording each streamline's strain at every save."""
     from . import sgr as _sgr
     from .observables import first_peak
 
     t0 = time.perf_counter()
-    protocol = V.choice("protocol", protocol, tuple(ANNEALING_SGR))
+    protocol = V.choice("protocol", protocol, ("age",) + tuple(ANNEALING_SGR))
+    if protocol == "age":
+        if x0 is not None:
+            raise ValueError("x0 does not apply to protocol age (its parameters: x, tw)")
+        return sgr_ageing_stability(gdot, annealing, x=x, eta=eta, w=w, delta=delta, streamlines=streamlines,
+                                    elements=elements, seeds=seeds, seed=seed, strain_max=strain_max,
+                                    dstrain=0.02 if dstrain is None else dstrain, banded=banded, dt=dt,
+                                    save_every=save_every, noise_samples=noise_samples, n_cells=n_cells)
+    if x is not None:
+        raise ValueError(f"x does not apply to protocol {protocol} (sheared at x = 0)")
+    dstrain = 0.0025 if dstrain is None else dstrain
     with x64():
         kw = dict(x0=x0) if protocol == "cool" and x0 is not None else {}
         p = _sgr.sgr_params(gdot, annealing, protocol=protocol, eta=eta, w=w, delta=delta, **kw)
@@ -704,18 +716,238 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, eta=0.05, w=0.
         out = SGRStability(p, n, m, strain, S + float(p.eta * p.gdot), slope, p.G * dm1, m2 - m1**2, gp,
                            dg_seed, dg_noise, dgam, banding, 0.0)
         if banded:
-            dt = _sgr.PAPER_DT if dt is None else V.number("dt", dt, lo=0, lo_open=True)
-            _ensemble.check_paper_stability(p, dt)
-            save = np.linspace(0.0, strain[-1], int(math.ceil(strain[-1] / save_every)) + 1)
-            law = _sgr.sgr_law(p)
-            chunk = min(512, n * m)
-            run = jax.jit(jax.vmap(lambda k: _ensemble.solve_paper(p, law, k, jnp.asarray(save), n, m, False, dt,
-                                                                 chunk, lambda q, st: st.gamma)))
-            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-            curves, gam = run(keys)
-            gam = np.concatenate([np.zeros((seeds, 1, n)), np.asarray(gam)], axis=1).transpose(0, 2, 1)
-            out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
-            out.measured_strain = save
-            out.measured_banding = np.sqrt(np.asarray(curves.banding))
+            _sgr_banded(out, p, strain[-1], n, m, seeds, seed, dt, save_every)
+        out.wall_s = time.perf_counter() - t0
+    return out
+
+
+def _sgr_banded(out, p, strain_end, n, m, seeds, seed, dt, save_every):
+    """Banded runs of ``p`` (the paper's scheme, time step dt, default 0.05; keys from
+    ``seed``) recording each streamline's strain at every save: out.measured_*."""
+    from . import _ensemble
+    from . import sgr as _sgr
+
+    dt = _sgr.PAPER_DT if dt is None else V.number("dt", dt, lo=0, lo_open=True)
+    _ensemble.check_paper_stability(p, dt)
+    save = np.linspace(0.0, strain_end, int(math.ceil(strain_end / save_every)) + 1)
+    law = _sgr.sgr_law(p)
+    chunk = min(512, n * m)
+    run = jax.jit(jax.vmap(lambda k: _ensemble.solve_paper(p, law, k, jnp.asarray(save), n, m, False, dt,
+                                                         chunk, lambda q, st: st.gamma)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    curves, gam = run(keys)
+    gam = np.concatenate([np.zeros((seeds, 1, n)), np.asarray(gam)], axis=1).transpose(0, 2, 1)
+    out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
+    out.measured_strain = save
+    out.measured_banding = np.sqrt(np.asarray(curves.banding))
+
+
+# --------------------------------------------------------------------------- SGR, thermal ageing
+#
+# At x > 0 the stress depends on the strain-rate history, not on strain alone, so the
+# quasi-static balance above does not apply.  The base state is the cohort form of the
+# homogeneous SGR (:func:`jaxyield.sgr.cohort_solver`, steps of strain du at gdot), and a
+# streamline's deviation is its tangent (jax.linearize of the step): in each step the tangent
+# state moves by the step's Jacobian, the streamline's extra strain increment d_dgamma enters
+# through the step's derivative in dgamma, and force balance at the end of the step,
+# d_sigma + eta d_gdot = 0 (d_gdot = d_dgamma/dt), fixes d_dgamma (implicit, so dt >> eta is
+# fine).  Sources: the seed (the tangent of the initial depths' scale, 1 per unit delta_n)
+# and the sampling of M elements, in the linear noise approximation: the initial law's
+# multinomial noise, and in each step the binomial noise of each cell's yields and the
+# multinomial noise of where the reborn elements land (mass-conserving; K realisations,
+# the same linear system).  Not included: the (-1, +2, -1) coupling (w), a diffusion the
+# mode pi feels only at order w.
+
+
+def _sgr_thermal_linear(p, L, du, n_cells, m, keys):
+    """Base stress (L,), the seed's d_dgamma per unit scale (L-1,) and the noise
+    realisations' d_dgamma (K, L-1) along the steady-shear base state (keys (K,))."""
+    from . import sgr as _sgr
+
+    init, step, stress = _sgr.cohort_solver(p, L, n_cells)
+    dt = du / p.gdot
+    st0 = init()
+    zero = jax.tree_util.tree_map(jnp.zeros_like, st0)
+    f64 = lambda v: jnp.asarray(v, jnp.float64)
+
+    def body(carry, j):
+        st, dseed, dnoise, keys = carry
+        st1, f = jax.linearize(lambda s, d: step(s, j, d, dt), st, f64(du))
+        sig1, fs = jax.linearize(stress, st1)
+        b_st = f(zero, f64(1.0))
+        b = fs(b_st)
+
+        def balance(a_st):
+            dd = -fs(a_st) / (b + p.eta / dt)
+            return jax.tree_util.tree_map(lambda u, v: u + dd * v, a_st, b_st), dd
+
+        dseed, dd_seed = balance(f(dseed, f64(0.0)))
+        q0 = 1.0 - st1.S0 / jnp.where(st.S0 > 0, st.S0, 1.0)    # yield probabilities of the step
+        qr = (1.0 - st1.Sr / jnp.where(st.Sr > 0, st.Sr, 1.0)).at[j].set(0.0)
+        g = st1.Sr[j] / jnp.maximum(jnp.sum(st1.Sr[j]), 1e-300)   # where the reborn land
+        sg, n_born = jnp.sqrt(g), jnp.sum(st1.Sr[j])
+
+        def one(dn, key):
+            key, k0, kr, kb = jax.random.split(key, 4)
+            x0 = jnp.sqrt(jnp.maximum(st.S0 * q0 * (1 - q0), 0.0) / m) * jax.random.normal(k0, q0.shape)
+            xr = jnp.sqrt(jnp.maximum(st.Sr * qr * (1 - qr), 0.0) / m) * jax.random.normal(kr, qr.shape)
+            zb = jax.random.normal(kb, g.shape)
+            births = (jnp.sum(x0) + jnp.sum(xr)) * g + jnp.sqrt(n_born / m) * (sg * zb - g * jnp.sum(sg * zb))
+            a_st = f(dn, f64(0.0))
+            a_st = dataclasses.replace(a_st, S0=a_st.S0 - x0, Sr=(a_st.Sr - xr).at[j].add(births))
+            dn, dd = balance(a_st)
+            return dn, dd, key
+
+        dnoise, dd_noise, keys = jax.vmap(one)(dnoise, keys)
+        return (st1, dseed, dnoise, keys), (sig1, dd_seed, dd_noise)
+
+    dseed0 = dataclasses.replace(zero, scale=f64(1.0))
+    split = jax.vmap(jax.random.split)(keys)
+    z0 = jax.vmap(lambda k: jax.random.normal(k, st0.S0.shape))(split[:, 0])
+    sm = jnp.sqrt(st0.S0)
+    dS0 = (sm * z0 - st0.S0 * jnp.sum(sm * z0, axis=1, keepdims=True)) / jnp.sqrt(m)   # multinomial, / M
+    dnoise0 = jax.vmap(lambda d: dataclasses.replace(zero, S0=d))(dS0)
+    _, (sig, dd_seed, dd_noise) = jax.lax.scan(body, (st0, dseed0, dnoise0, split[:, 1]), jnp.arange(L - 1))
+    return jnp.concatenate([jnp.zeros(1), sig]), dd_seed, dd_noise.T
+
+
+@dataclasses.dataclass
+class SGRAgeingStability(_MeasuredHeterogeneity):
+    """The thermal SGR's linear analysis after ageing (numpy arrays over ``strain``, the
+    ends of the cohort form's steps; rates in 1/tau0)."""
+
+    params: object
+    streamlines: int
+    elements: int
+    noise_samples: int
+    strain: np.ndarray
+    Sigma: np.ndarray            # the base state's stress + eta gdot [G]
+    minus_dSigma_dt: np.ndarray  # -d_t Sigma [G/tau0]
+    response: np.ndarray         # d_gdot per unit seed scale (the tangent with force balance)
+    omega: np.ndarray            # d log|response| / dt
+    dgamma_seed: np.ndarray      # rms over streamlines of the seed's d_gamma
+    dgamma_noise: np.ndarray     # rms of the sampling noise's d_gamma (linear noise approximation)
+    banding_linear: np.ndarray   # predicted B = std_n(gdot_n)/gdot, seed and noise, frozen at B_CAP
+    banding_seed: np.ndarray     # the seed's part alone
+    strain_peak: float
+    wall_s: float
+    measured_dgamma: np.ndarray = None
+    measured_strain: np.ndarray = None
+    measured_banding: np.ndarray = None
+
+    def dgamma_linear(self):
+        return np.sqrt(self.dgamma_seed**2 + self.dgamma_noise**2)
+
+    def drop(self):
+        """(i_peak, i_grow): the stress peak and, after it, the largest |response| (the
+        end of the linear growth over the drop; later the mode decays as the stress
+        levels off)."""
+        ip = int(np.argmax(self.Sigma))
+        return ip, ip + int(np.argmax(np.abs(self.response[ip:])))
+
+    def omega_factor(self):
+        """c in omega = c (-d_t Sigma), least squares from the peak to the largest growth."""
+        ip, im = self.drop()
+        a, b = self.minus_dSigma_dt[ip:im + 1], self.omega[ip:im + 1]
+        return float(np.sum(a * b) / np.sum(a * a)) if im > ip else None
+
+    def summary(self):
+        p = self.params
+        pos = self.omega > 0
+        scale = float(np.max(np.abs(self.minus_dSigma_dt)))
+        ip, im = self.drop()
+        dS = float(self.Sigma[ip] - self.Sigma[im])
+        growth = float(np.log(abs(self.response[im]) / abs(self.response[ip]))) if im > ip else None
+        c = self.omega_factor()
+        out = dict(model="sgr", protocol="age", gdot=float(p.gdot), tw=float(p.tw), x=float(p.x), eta=float(p.eta),
+                   w=float(p.w), delta=float(p.delta), streamlines=self.streamlines, elements=self.elements,
+                   noise_samples=self.noise_samples, strain_at_peak=self.strain_peak,
+                   peak_stress=float(self.Sigma[ip]),
+                   omega_max=float(self.omega.max()),
+                   strain_omega_positive=float(self.strain[np.argmax(pos)]) if pos.any() else None,
+                   rel_err_omega_vs_minus_dSigma_dt=(float((np.abs(self.omega - self.minus_dSigma_dt) / scale)[pos].max())
+                                                     if pos.any() else None),
+                   omega_over_minus_dSigma_dt=c,
+                   rel_err_omega_vs_c_minus_dSigma_dt=(
+                       float(np.max(np.abs(self.omega - c * self.minus_dSigma_dt)[ip:im + 1]) / (c * scale))
+                       if c else None),
+                   strain_at_max_growth=float(self.strain[im]), stress_drop=dS, log_growth_over_drop=growth,
+                   log_growth_per_unit_drop=growth / dS if growth is not None and dS > 0 else None,
+                   predicted_B_max=float(self.banding_linear.max()),
+                   predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
+                   predicted_B_at_peak=float(self.banding_linear[ip]),
+                   measured_B_max=None, wall_s=self.wall_s)
+        if self.measured_dgamma is not None:
+            out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
+            out["measured_B_at_peak"] = float(np.mean(np.interp(self.strain[ip], self.measured_strain,
+                                                                np.mean(self.measured_banding, axis=0))))
+            qs = self.dgamma_linear()
+            start = float(self.strain[np.argmax(qs >= 1e-4)]) if np.any(qs >= 1e-4) else 0.2
+            out["compared_from"] = start
+            h = self.holds_until(qs, start=start)
+            out["holds_until_linear"] = h
+            out["distance_to_peak_linear"] = None if h is None or self.strain_peak is None else float(self.strain_peak - h)
+        return out
+
+
+def sgr_ageing_stability(gdot, tw, *, x=None, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=4000,
+                         seeds=4, seed=0, strain_max=None, dstrain=0.02, banded=False, dt=None, save_every=0.01,
+                         noise_samples=16, n_cells=256):
+    """Linear stability of the thermal SGR (protocol ``age``: aged for tw at x, sheared at
+    x, default 0.3) along its homogeneous base state: the tangent of the cohort form
+    (steps of strain ``dstrain``, ``n_cells`` cells in E) with force balance, from the seed
+    delta sin(2 pi y) and from the sampling noise of M = ``elements`` elements a streamline
+    (``noise_samples`` realisations of the linear noise approximation).  strain_max:
+    default the renewal curve's first peak + 1.5 (past the drop).  An
+    :class:`SGRAgeingStability`."""
+    from . import sgr as _sgr
+    from .observables import first_peak
+
+    t0 = time.perf_counter()
+    with x64():
+        p = _sgr.sgr_params(gdot, tw, protocol="age", x=x, eta=eta, w=w, delta=delta)
+        if not float(p.x) > 0:
+            raise ValueError("x must be > 0 for the thermal analysis of protocol age (got 0)")
+        n = V.integer("streamlines", streamlines, lo=3, hi=10_000)
+        m = V.integer("elements", elements, lo=10, hi=10_000_000)
+        seeds = V.integer("seeds", seeds, lo=1, hi=10_000)
+        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
+        K = V.integer("noise_samples", noise_samples, lo=2, hi=4096)
+        n_cells = V.integer("n_cells", n_cells, lo=16, hi=8192)
+        du = V.number("dstrain", dstrain, lo=1e-4, hi=0.1)
+        if strain_max is None:
+            win = _sgr.default_strain_max(p)
+            L0 = int(round(win / 0.01)) + 1
+            pk = first_peak(0.01 * np.arange(L0), np.asarray(_sgr.renewal_moments(p, L0, 0.01, second=False)[0]))
+            strain_max = (float(pk[1]) if pk[2] else win) + 1.5
+        strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
+        L = int(math.ceil(strain_max / du)) + 1
+        keys = jax.random.split(jax.random.PRNGKey(seed + 7919), K)
+        exe, _ = compiled("sgr-age-stability", (L, du, n_cells, K),
+                          lambda q, ks, mm: _sgr_thermal_linear(q, L, du, n_cells, mm, ks), p, keys,
+                          jnp.float64(m))
+        sig, dd_seed, dd_noise = (np.asarray(a) for a in exe(p, keys, jnp.float64(m)))
+        dtime = du / float(p.gdot)
+        strain = du * np.arange(1, L)
+        S = sig[1:] + float(p.eta * p.gdot)
+        R = dd_seed / dtime
+        with np.errstate(divide="ignore"):
+            omega = np.gradient(np.log(np.abs(R)), strain) * float(p.gdot)
+        mdsdt = -np.gradient(S, strain) * float(p.gdot)
+        offs = _seed_offsets(n, float(p.delta))
+        rms_off = float(np.sqrt(np.mean(offs**2)))
+        frac = (n - 1) / n
+        var_rate = np.mean((dd_noise / dtime) ** 2, axis=0) * frac
+        b_seed = rms_off * np.abs(R) / float(p.gdot)
+        banding = np.sqrt(b_seed**2 + var_rate / float(p.gdot) ** 2)
+        capped = np.maximum.accumulate(~(banding < B_CAP))
+        banding = np.where(capped, B_CAP, banding)
+        dg_seed = rms_off * np.abs(np.cumsum(dd_seed))
+        dg_noise = np.sqrt(np.mean(np.cumsum(dd_noise, axis=1) ** 2, axis=0) * frac)
+        pk = first_peak(strain, S)
+        out = SGRAgeingStability(p, n, m, K, strain, S, mdsdt, R, omega, dg_seed, dg_noise, banding,
+                                 np.minimum(b_seed, B_CAP), float(pk[1]) if pk[2] else None, 0.0)
+        if banded:
+            _sgr_banded(out, p, strain[-1], n, m, seeds, seed, dt, save_every)
         out.wall_s = time.perf_counter() - t0
     return out

@@ -88,6 +88,97 @@ def test_cli_stability_sgr_json_and_refusals(capsys, tmp_path):
     assert out["model"] == "sgr" and out["protocol"] == "cool" and out["measured_B_max"] is None
     assert (tmp_path / "s.png").stat().st_size > 10_000
     base = ["stability", "sgr", "--gdot", "1e-2"]
-    for bad in (["--protocol", "age", "--x0", "2"], ["--protocol", "quench"], ["--protocol", "quench", "--x0", "0.9"],
+    for bad in (["--protocol", "bogus", "--x0", "2"], ["--protocol", "quench"], ["--protocol", "quench", "--x0", "0.9"],
                 ["--protocol", "quench", "--x0", "2", "--alpha", "1"], ["--protocol", "cool"]):
         assert cli.main(base + bad) == 2
+
+
+# ------------------------------------------------------------------ thermal ageing (cohort form)
+
+def test_cohort_form_converges_to_the_renewal_curve():
+    """The cohort form (steps in time, any rate history) against the renewal curve (steps
+    in strain, steady shear only) at x = 0.3, t_w = 1e4, gdot = 1e-2: two independent
+    discretisations; the gap shrinks as the step is halved and is below 2e-3 of the peak."""
+    with x64():
+        p = sgr.sgr_params(1e-2, 1e4, protocol="age")
+        ref = None
+        errs = []
+        for du in (0.04, 0.02):
+            L = int(round(3.0 / du)) + 1
+            coh = np.asarray(jax.jit(lambda q: sgr.cohort_curve(q, L, du, n_cells=256))(p))
+            ren = np.asarray(sgr.renewal_moments(p, L, du, second=False)[0])
+            errs.append(np.max(np.abs(coh - ren)) / ren.max())
+            ref = ren
+    assert ref.max() > 1.4 and errs[1] < 2e-3 and errs[1] < 0.6 * errs[0], errs
+
+
+def _two_streamlines(p, L, du, eps, n_cells):
+    """Fully nonlinear: two deterministic cohort streamlines seeded +eps and -eps under force
+    balance sigma_1 + eta gdot_1 = sigma_2 + eta gdot_2, total strain 2 du a step (Newton
+    on the split); returns (gdot_1 - gdot_2) / (2 eps) a step."""
+    init, step, stress = sgr.cohort_solver(p, L, n_cells)
+    dt = du / p.gdot
+
+    def body(carry, j):
+        a, b = carry
+
+        def gap(d1):
+            s1, s2 = step(a, j, d1, dt), step(b, j, 2 * du - d1, dt)
+            return stress(s1) - stress(s2) + p.eta * (2 * d1 - 2 * du) / dt
+
+        d1 = jnp.asarray(du, jnp.float64)
+        for _ in range(4):
+            g, dg = jax.jvp(gap, (d1,), (jnp.ones((), jnp.float64),))
+            d1 = d1 - g / dg
+        return (step(a, j, d1, dt), step(b, j, 2 * du - d1, dt)), (d1 - du) / dt / eps
+
+    _, r = jax.lax.scan(body, (init(eps), init(-eps)), jnp.arange(L - 1))
+    return r
+
+
+def test_tangent_with_force_balance_equals_two_nonlinear_streamlines():
+    """The seed's response of the tangent (jax.linearize of the step, force balance solved
+    each step) against two nonlinear streamlines seeded +-1e-6 under force balance, through
+    the peak and the drop (where the response has grown 1e4-fold): within 1e-4."""
+    with x64():
+        p = sgr.sgr_params(1e-2, 1e4, protocol="age")
+        L, du, nc = 61, 0.05, 128
+        keys = jax.random.split(jax.random.PRNGKey(0), 2)
+        sig, dd_seed, dd_noise = jax.jit(lambda q, k: st._sgr_thermal_linear(q, L, du, nc, 1000.0, k))(p, keys)
+        R = np.asarray(dd_seed) / (du / p.gdot)
+        R2 = np.asarray(jax.jit(lambda q: _two_streamlines(q, L, du, 1e-6, nc))(p))
+    assert np.all(np.isfinite(np.asarray(dd_noise))) and np.asarray(dd_noise).shape == (2, L - 1)
+    assert np.max(np.abs(R)) > 1e4 * np.abs(R[0])
+    assert np.max(np.abs(R - R2)) < 1e-4 * np.max(np.abs(R2)), np.max(np.abs(R - R2)) / np.max(np.abs(R2))
+
+
+@pytest.fixture(scope="module")
+def ageing_banded():  # the paper scheme at x = 0.3 (40 s): slow
+    return st.sgr_stability(1e-2, 1e4, protocol="age", streamlines=16, elements=1000, seeds=4, banded=True)
+
+
+@pytest.mark.slow
+def test_linear_noise_prediction_follows_the_banded_runs(ageing_banded):
+    """The rms strain heterogeneity of 4 x 16 thermal streamlines (rms se ~9%) against the
+    linear prediction (seed and the linear noise approximation, 16 realisations: se ~9%)
+    from where it reaches 1e-4 to 0.2 before the peak: the mean ratio within 20%, every save
+    within a factor 2; the omega over the drop exceeds -d_t Sigma several-fold."""
+    r = ageing_banded
+    s = r.measured_strain
+    meas = r.rms(r.measured_dgamma)
+    pred = np.interp(s, r.strain, r.dgamma_linear())
+    win = (pred >= 1e-4) & (s < r.strain_peak - 0.2)
+    assert win.sum() > 20
+    ratio = meas[win] / pred[win]
+    assert abs(ratio.mean() - 1.0) < 0.2 and np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    out = r.summary()
+    assert out["omega_over_minus_dSigma_dt"] > 3 and out["log_growth_over_drop"] > 3
+    assert out["measured_B_max"] > 1
+
+
+def test_cli_stability_sgr_age_refusals():
+    base = ["stability", "sgr", "--gdot", "1e-2", "--protocol", "age"]
+    for bad in (["--tw", "1e4", "--x0", "2"], [], ["--tw", "-1"], ["--tw", "1e4", "--x", "0"],
+                ["--tw", "1e4", "--alpha", "1"]):
+        assert cli.main(base + bad) == 2
+    assert cli.main(["stability", "sgr", "--gdot", "1e-2", "--protocol", "quench", "--x0", "2", "--tw", "1"]) == 2
