@@ -73,6 +73,7 @@ figures-stability: $(STAMP)
 	$(BIN)/python scripts/fig_stability_epm.py --out out
 	$(BIN)/jaxyield stability sgr --protocol quench --gdot 1e-2 --x0 1.5 --banded --plot out/stability_sgr_quench.png --json
 	$(BIN)/jaxyield stability sgr --protocol cool --gdot 1e-2 --alpha 1e-2 --banded --plot out/stability_sgr_cool.png --json
+	$(BIN)/python scripts/fig_stability_sgr_age.py --out out
 
 # the overshoot gradient's cost against the forward solve, the Fig. 2c/2d fits, the EPM's and
 # SGR's gradients and fits, and a curve fit

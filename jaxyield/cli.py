@@ -23,7 +23,7 @@
         [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
-    jaxyield fit curve --model fluidity|epm --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
+    jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
         [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
     jaxyield --version
 
@@ -175,10 +175,12 @@ def _sweep_parsers(sub):
     fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
     fo.add_argument("--json", action="store_true", help="print one JSON object")
     fc = fs.add_parser("curve", help="model parameters fitted to a measured stress-strain curve")
-    fc.add_argument("--model", required=True, help="fluidity or epm (its homogeneous curve)")
+    fc.add_argument("--model", required=True, help="fluidity, epm or sgr (its homogeneous curve)")
+    fc.add_argument("--protocol", default=None, help="sgr: age (tw, x), cool (alpha, x0) or quench (x0; default)")
     fc.add_argument("--data", required=True, help="CSV of strain,stress rows (or a file written by run --out .csv)")
     fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (fluidity: tw, eta, G, tau0, "
-                                                   "gdot; epm: ltilde, eta, tau0, gdot)")
+                                                   "gdot; epm: ltilde, eta, tau0, gdot; sgr: the protocol's "
+                                                   "tw, x, alpha, x0 and eta, tau0, gdot)")
     fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
     fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
     fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")
@@ -503,7 +505,7 @@ def _fit_curve(a):
             raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
         fixed["gdot"] = g
     r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
-                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), **fixed)
+                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, **fixed)
     s = r.summary()
     if not _figure_and_json(a, "curve_fit_figure", r, s):
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "

@@ -406,10 +406,21 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
 CURVE_PARAMS = {"fluidity": dict(tw=(1e-3, 1e30), eta=(1e-6, 10.0), G=(1e-6, 1e6), tau0=(1e-6, 1e6),
                                  gdot=(1e-12, 10.0))}
 CURVE_PARAMS["epm"] = dict(ltilde=(1e-3, 3.0), eta=(1e-6, 10.0), tau0=(1e-6, 1e6), gdot=(1e-12, 10.0))
-CURVE_DEFAULTS = {"fluidity": dict(eta=0.05, G=1.0, tau0=1.0), "epm": dict(eta=0.05, tau0=1.0)}
+# SGR, one entry a protocol (its renewal curve); x0 > 1 in log space from just above 1
+CURVE_PARAMS["sgr-age"] = dict(tw=(1e-2, 1e20), x=(1e-3, 3.0), eta=(1e-6, 10.0), tau0=(1e-6, 1e6),
+                               gdot=(1e-12, 10.0))
+CURVE_PARAMS["sgr-cool"] = dict(alpha=(1e-6, 1e2), x0=(1.01, 100.0), eta=(1e-6, 10.0), tau0=(1e-6, 1e6),
+                                gdot=(1e-12, 10.0))
+CURVE_PARAMS["sgr-quench"] = dict(x0=(1.001, 1000.0), eta=(1e-6, 10.0), tau0=(1e-6, 1e6), gdot=(1e-12, 10.0))
+CURVE_DEFAULTS = {"fluidity": dict(eta=0.05, G=1.0, tau0=1.0), "epm": dict(eta=0.05, tau0=1.0),
+                  "sgr-age": dict(x=0.3, eta=0.05, tau0=1.0), "sgr-cool": dict(x0=5.0, eta=0.05, tau0=1.0),
+                  "sgr-quench": dict(eta=0.05, tau0=1.0)}
 # the parameter a free start is scanned for (when init does not give it), and its scan
-CURVE_SCAN = {"fluidity": ("tw", np.logspace(0.0, 20.0, 41)), "epm": ("ltilde", np.logspace(-2.5, 0.4, 30))}
-CURVE_START = {"tw": 1e6, "ltilde": 0.1}
+CURVE_SCAN = {"fluidity": ("tw", np.logspace(0.0, 20.0, 41)), "epm": ("ltilde", np.logspace(-2.5, 0.4, 30)),
+              "sgr-age": ("tw", np.logspace(0.0, 16.0, 33)), "sgr-cool": ("alpha", np.logspace(-5.0, 1.5, 27)),
+              "sgr-quench": ("x0", 1.0 + np.logspace(-2.0, 2.0, 30))}
+CURVE_START = {"tw": 1e6, "ltilde": 0.1, "alpha": 1e-2, "x0": 2.0}
+SGR_CURVE_DSTRAIN = 0.005  # the renewal's grid in strain (the data are interpolated on it)
 
 
 def _fl_curve(values, strain):
@@ -434,11 +445,27 @@ def _epm_curve(values, strain, cap):
     return out, jnp.all(jnp.isfinite(out))
 
 
+def _sgr_curve(values, strain, protocol, L):
+    """Homogeneous SGR Sigma [G] (the renewal curve on L points of SGR_CURVE_DSTRAIN) at the
+    strains, for the parameter dict of ``protocol``; differentiable."""
+    kw = {k: values[k] for k in _sgr.PROTOCOL_PARAMS[protocol]}
+    p = _sgr.SGRParams(gdot=values["gdot"], eta=values["eta"], tau0=values["tau0"], protocol=protocol, **kw)
+    du = SGR_CURVE_DSTRAIN
+    u = du * jnp.arange(L, dtype=jnp.float64)
+    sig = p.G * _sgr.renewal_moments(p, L, du, second=False)[0] + p.eta * p.gdot
+    out = jnp.interp(strain, u, sig)
+    return out, jnp.all(jnp.isfinite(out))
+
+
 def _curve_fn(model, strain):
     """(curve(values, strain) -> (Sigma, ok), its static key) of a curve model."""
     if model == "epm":
         cap = float(np.ceil(float(np.max(strain)) + 1e-9))
         return (lambda v, s: _epm_curve(v, s, cap)), cap
+    if model.startswith("sgr-"):
+        L = int(np.ceil(float(np.max(strain)) / SGR_CURVE_DSTRAIN + 1e-9)) + 1
+        protocol = model[4:]
+        return (lambda v, s: _sgr_curve(v, s, protocol, L)), L
     return _fl_curve, None
 
 
@@ -461,9 +488,11 @@ class CurveFit:
     stress: np.ndarray       # the data
     fitted: np.ndarray       # the model at the data's strains
     wall_s: float
+    protocol: str = None     # sgr: the preparation protocol
 
     def summary(self):
-        return dict(model=self.model, free=list(self.free), values=self.values, std=self.std, rel_std=self.rel_std,
+        extra = {} if self.protocol is None else dict(protocol=self.protocol)
+        return dict(model=self.model, **extra, free=list(self.free), values=self.values, std=self.std, rel_std=self.rel_std,
                     correlation=self.correlation.tolist(), rms_residual=self.rms_residual, r2=self.r2,
                     n_points=int(self.strain.size), iterations=self.iterations, converged=self.converged,
                     loss=self.loss, wall_s=self.wall_s)
@@ -508,18 +537,27 @@ def check_curve(strain, stress, what="data"):
     return strain, stress
 
 
-def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_iter=200, gtol=1e-9, **fixed):
+def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_iter=200, gtol=1e-9, protocol=None,
+              **fixed):
     """Fit the free parameters of the model's homogeneous curve to (strain, stress) by
     least squares (optax L-BFGS on log parameters within CURVE_PARAMS' bounds); returns a
     :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
     Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  Models:
-    fluidity (the diffrax solve; tw, eta, G, tau0, gdot) and epm (the master equation;
-    ltilde, eta, tau0, gdot).  fixed: the other parameters (gdot is required, free or
-    fixed; the rest default to the model's).  init: starting values of free parameters
-    (default: tw, or the EPM's ltilde, the best of a scan (CURVE_SCAN), the others their
-    defaults)."""
-    if model not in CURVE_PARAMS:
-        raise ValueError(f"model must be one of {', '.join(CURVE_PARAMS)} for fit curve (got {model!r})")
+    fluidity (the diffrax solve; tw, eta, G, tau0, gdot), epm (the master equation;
+    ltilde, eta, tau0, gdot) and sgr (the renewal curve of ``protocol``: age (tw, x, ...),
+    cool (alpha, x0, ...) or quench (x0, ...), each with eta, tau0, gdot).  fixed: the
+    other parameters (gdot is required, free or fixed; the rest default to the model's).
+    init: starting values of free parameters (default: tw, the EPM's ltilde or the SGR
+    protocol's annealing, the best of a scan (CURVE_SCAN), the others their defaults)."""
+    models = ("fluidity", "epm", "sgr")
+    if model not in models:
+        raise ValueError(f"model must be one of {', '.join(models)} for fit curve (got {model!r})")
+    if model == "sgr":
+        protocol = V.choice("protocol", "quench" if protocol is None else protocol, _sgr.PROTOCOLS)
+    elif protocol is not None:
+        raise ValueError(f"protocol applies to model sgr only (got model {model!r})")
+    name = model
+    model = f"sgr-{protocol}" if model == "sgr" else model
     bounds = CURVE_PARAMS[model]
     free = tuple(free)
     if not free:
@@ -587,10 +625,10 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
             corr = cov / np.outer(sd, sd)
     wall = time.perf_counter() - t0
     ss_tot = float(np.sum((stress - stress.mean()) ** 2))
-    return CurveFit(model, free, vals, {kk: float(vals[kk] * sd[i]) for i, kk in enumerate(free)},
+    return CurveFit(name, free, vals, {kk: float(vals[kk] * sd[i]) for i, kk in enumerate(free)},
                     {kk: float(sd[i]) for i, kk in enumerate(free)}, corr, float(np.sqrt(np.mean(r**2))),
                     1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else float("nan"), int(it),
-                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall)
+                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall, protocol)
 
 
 def _curve_post(logs, strain, stress, fixed, free, curve=_fl_curve):

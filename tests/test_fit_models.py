@@ -180,3 +180,37 @@ def test_epm_curve_fit_two_parameters():
     assert r.converged
     for k, v in (("ltilde", 0.12), ("tau0", 1.0)):
         assert abs(r.values[k] - v) < 3 * r.std[k], (k, r.values[k], r.std[k])
+
+
+def _sgr_age_data(noise, key=0):
+    """SGR ageing (tw = 1e5, x = 0.3, gdot = 1e-2) from the cohort form (steps in time: an
+    independent discretisation of the renewal curve the fit uses), 200 points to strain 4."""
+    with x64():
+        p = sgr.sgr_params(1e-2, 1e5, protocol="age")
+        du = 0.005
+        L = int(round(4.0 / du)) + 1
+        s = np.asarray(jax.jit(lambda q: sgr.cohort_curve(q, L, du, n_cells=512))(p)) + 0.05 * 1e-2
+    strain = np.linspace(0.02, 4.0, 200)
+    return strain, np.interp(strain, du * np.arange(L), s) + noise * np.random.default_rng(key).standard_normal(200)
+
+
+@pytest.mark.slow
+def test_sgr_age_curve_fit_recovers_tw_and_x():
+    """Two free parameters (tw, x) from noisy data (0.005) of an independent discretisation:
+    each within 3 of its reported standard deviations, the residual at the noise level."""
+    r = fit.fit_curve(*_sgr_age_data(0.005), model="sgr", protocol="age", free=("tw", "x"), gdot=1e-2)
+    assert r.converged and abs(r.rms_residual - 0.005) < 0.001 and r.protocol == "age"
+    for k, v in (("tw", 1e5), ("x", 0.3)):
+        assert abs(r.values[k] - v) < 3 * r.std[k] and r.rel_std[k] < 0.05, (k, r.values[k], r.std[k])
+    assert r.summary()["protocol"] == "age"
+
+
+def test_sgr_curve_fit_refusals(tmp_path):
+    data = tmp_path / "d.csv"
+    data.write_text("strain,stress\n0.1,0.1\n0.2,0.2\n0.3,0.29\n")
+    base = ["fit", "curve", "--data", str(data), "--gdot", "1e-2"]
+    for bad in (["--model", "epm", "--protocol", "age", "--free", "ltilde"],
+                ["--model", "sgr", "--protocol", "age", "--free", "x0"],
+                ["--model", "sgr", "--protocol", "bogus", "--free", "x0"],
+                ["--model", "sgr", "--free", "tw"]):   # quench (the default) has no tw
+        assert cli.main(base + bad) == 2

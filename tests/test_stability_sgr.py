@@ -182,3 +182,20 @@ def test_cli_stability_sgr_age_refusals():
                 ["--tw", "1e4", "--alpha", "1"]):
         assert cli.main(base + bad) == 2
     assert cli.main(["stability", "sgr", "--gdot", "1e-2", "--protocol", "quench", "--x0", "2", "--tw", "1"]) == 2
+
+
+@pytest.mark.slow
+def test_ageing_stability_script_smoke(tmp_path):
+    """scripts/fig_stability_sgr_age.py --quick writes its figures and JSON (20 s)."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "fig_stability_sgr_age.py"
+    spec = importlib.util.spec_from_file_location("fig_stability_sgr_age", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--quick", "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "stability_sgr_age.json").read_text())
+    assert out["slope_log_growth_vs_drop"] > 1 and len(out["grid"]) == 4
+    for name in ("stability_sgr_age.png", "stability_sgr_age_lsa.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
