@@ -158,13 +158,24 @@ def curve_fit_rows():
     clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**truth), jnp.asarray(strain)))
     noisy = clean + 0.01 * np.random.default_rng(0).standard_normal(clean.size)
     rows = []
-    for label in ("cold", "warm"):
-        r = jy.fit.fit_curve(strain, noisy, free=free, gdot=truth["gdot"])
-        z = {k: (r.values[k] - truth[k]) / r.std[k] for k in free}
-        rows.append(dict(run=label, wall_s=r.wall_s, iterations=r.iterations, converged=r.converged,
-                         values={k: r.values[k] for k in z}, std=r.std, z=z, rms_residual=r.rms_residual))
-        log(f"curve fit (3 free, 200 points), {label}: {r.wall_s:.2f} s, {r.iterations} iterations, "
-            f"z {', '.join(f'{k} {v:+.2f}' for k, v in z.items())}")
+    cases = [("fluidity", {}, strain, noisy, free, truth, 0.01)]
+    # SGR ageing (tw, x free) to 200 points of the cohort form (an independent discretisation), noise 0.005
+    with jy._runtime.x64():
+        p = jy.sgr.sgr_params(1e-2, 1e5, protocol="age")
+        L = 801
+        sg = np.asarray(jax.jit(lambda q: jy.sgr.cohort_curve(q, L, 0.005, n_cells=512))(p)) + 0.05 * 1e-2
+    s_sgr = np.linspace(0.02, 4.0, 200)
+    y_sgr = np.interp(s_sgr, 0.005 * np.arange(L), sg) + 0.005 * np.random.default_rng(0).standard_normal(200)
+    cases.append(("sgr", dict(protocol="age"), s_sgr, y_sgr, ("tw", "x"), dict(gdot=1e-2, tw=1e5, x=0.3), 0.005))
+    for model, kw, xs, ys, fr, tr, noise in cases:
+        for label in ("cold", "warm"):
+            r = jy.fit.fit_curve(xs, ys, model=model, free=fr, gdot=tr["gdot"], **kw)
+            z = {k: (r.values[k] - tr[k]) / r.std[k] for k in fr}
+            rows.append(dict(model=model + (f" ({kw['protocol']})" if kw else ""), noise=noise, run=label,
+                             wall_s=r.wall_s, iterations=r.iterations, converged=r.converged,
+                             values={k: r.values[k] for k in z}, std=r.std, z=z, rms_residual=r.rms_residual))
+            log(f"curve fit {model} ({len(fr)} free, 200 points), {label}: {r.wall_s:.2f} s, {r.iterations} iterations, "
+                f"z {', '.join(f'{k} {v:+.2f}' for k, v in z.items())}")
     return rows
 
 
@@ -205,11 +216,12 @@ def main(argv=None):
     for r in mfit:
         lines.append(f"| {r['model']} ({r['parameter']}) | {r['quantity']} = {r['target']} | {r['run']} | {r['wall_s']:.2f} | "
                      f"{r['compile_s']:.2f} | {r['max_iterations']} | {r['max_rel_err']:.2g} | {r['converged']} |")
-    lines += ["", "## Curve fit (fluidity; tw, G, tau0 free; 200 points, noise std 0.01)", "",
-              "| run | wall s | iterations | converged | (fit - truth) / std: tw, G, tau0 |", "|---|---|---|---|---|"]
+    lines += ["", "## Curve fits (200 points; fluidity: tw, G, tau0 free, noise 0.01; SGR age: tw, x free, "
+              "noise 0.005, data from the cohort form)", "",
+              "| model | run | wall s | iterations | converged | (fit - truth) / std |", "|---|---|---|---|---|---|"]
     for r in cfit:
-        lines.append(f"| {r['run']} | {r['wall_s']:.2f} | {r['iterations']} | {r['converged']} | "
-                     f"{r['z']['tw']:+.2f}, {r['z']['G']:+.2f}, {r['z']['tau0']:+.2f} |")
+        lines.append(f"| {r['model']} | {r['run']} | {r['wall_s']:.2f} | {r['iterations']} | {r['converged']} | "
+                     + ", ".join(f"{k} {v:+.2f}" for k, v in r["z"].items()) + " |")
     write_report(os.path.join(a.out, "bench_fit.md"), "\n".join(lines) + "\n",
                  dict(gradient=grad, fig2=fig2, points=POINTS, fd_rel_err=err.tolist(), model_gradient=mgrad,
                       model_fits=mfit, curve_fit=cfit))

@@ -57,6 +57,19 @@ def banded():  # 15 s (the paper scheme's compile): with its test in the slow se
     return st.sgr_stability(1e-2, 1.5, protocol="quench", streamlines=16, elements=1000, seeds=2, banded=True)
 
 
+def _follows(r, prediction, before):
+    """The banded runs' rms dgamma against ``prediction`` from where it reaches 1e-4 to
+    ``before`` the peak: the mean ratio within 20%, every save within a factor 2."""
+    s = r.measured_strain
+    meas = r.rms(r.measured_dgamma)
+    pred = np.interp(s, r.strain, prediction)
+    win = (pred >= 1e-4) & (s < r.strain_peak - before)
+    assert win.sum() > 20
+    ratio = meas[win] / pred[win]
+    assert abs(ratio.mean() - 1.0) < 0.2 and np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    return s, pred, win
+
+
 @pytest.mark.slow
 def test_quasistatic_prediction_follows_the_banded_runs(banded):
     """The rms strain heterogeneity of 2 x 16 streamlines (rms se ~13%) against the
@@ -64,13 +77,7 @@ def test_quasistatic_prediction_follows_the_banded_runs(banded):
     before the peak: the mean ratio within 20%, every save within a factor 2; the seed
     alone is far below (the noise of M = 1000 elements dominates delta = 1e-3)."""
     r = banded
-    s = r.measured_strain
-    meas = r.rms(r.measured_dgamma)
-    pred = np.interp(s, r.strain, r.dgamma_quasistatic())
-    win = (pred >= 1e-4) & (s < r.strain_peak - 0.4)
-    assert win.sum() > 20
-    ratio = meas[win] / pred[win]
-    assert abs(ratio.mean() - 1.0) < 0.2 and np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    s, pred, win = _follows(r, r.dgamma_quasistatic(), before=0.4)
     seed = np.interp(s, r.strain, r.dgamma_seed)
     assert np.all(seed[win] < 0.1 * pred[win])
     out = r.summary()
@@ -164,13 +171,7 @@ def test_linear_noise_prediction_follows_the_banded_runs(ageing_banded):
     from where it reaches 1e-4 to 0.2 before the peak: the mean ratio within 20%, every save
     within a factor 2; the omega over the drop exceeds -d_t Sigma several-fold."""
     r = ageing_banded
-    s = r.measured_strain
-    meas = r.rms(r.measured_dgamma)
-    pred = np.interp(s, r.strain, r.dgamma_linear())
-    win = (pred >= 1e-4) & (s < r.strain_peak - 0.2)
-    assert win.sum() > 20
-    ratio = meas[win] / pred[win]
-    assert abs(ratio.mean() - 1.0) < 0.2 and np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    _follows(r, r.dgamma_linear(), before=0.2)
     out = r.summary()
     assert out["omega_over_minus_dSigma_dt"] > 3 and out["log_growth_over_drop"] > 3
     assert out["measured_B_max"] > 1
