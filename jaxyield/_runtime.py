@@ -52,8 +52,7 @@ def compiled(kind, static, fn, *args, out=None, compiler_options=None):
     well as compiling.  compiler_options: XLA options for this executable only (see
     jaxyield.epm)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)  # the treedef holds static fields
-    shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
-    key = (kind, static, treedef, shapes, bool(jax.config.jax_enable_x64))
+    key = _key(kind, static, args)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t = time.perf_counter()
@@ -71,6 +70,38 @@ def compiled(kind, static, fn, *args, out=None, compiler_options=None):
             exe = lambda *a: out(inner(*jax.tree_util.tree_leaves(a)))
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t
+
+
+def _key(kind, static, args):
+    leaves, treedef = jax.tree_util.tree_flatten(args)  # the treedef holds static fields
+    shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
+    return (kind, static, treedef, shapes, bool(jax.config.jax_enable_x64))
+
+
+def compiled_together(*specs):
+    """:func:`compiled` for several (kind, static, fn, args[, compiler_options]) at once:
+    each is traced in this thread while the previous one's XLA compilation runs in a
+    worker thread (XLA releases the GIL), so the compilations overlap each other and the
+    tracing.  Returns [(callable, seconds until it was ready; 0.0 from memory), ...] in
+    order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    t0 = time.perf_counter()
+    out, jobs = [None] * len(specs), []
+    with ThreadPoolExecutor(max_workers=len(specs)) as pool:
+        for i, (kind, static, fn, args, *opts) in enumerate(specs):
+            key = _key(kind, static, args)
+            if key in _COMPILED:
+                out[i] = (_COMPILED[key], 0.0)
+                continue
+            with _errors_as_nan():  # tracing only: the setting is process-wide, so never in two threads
+                lowered = jax.jit(fn, compiler_options=opts[0] if opts else None).lower(*args)
+            jobs.append((i, key, pool.submit(lambda lw: (lw.compile(), time.perf_counter() - t0), lowered)))
+        for i, key, fut in jobs:
+            exe, dt = fut.result()
+            _COMPILED[key] = exe
+            out[i] = (exe, dt)
+    return out
 
 
 @contextlib.contextmanager

@@ -187,6 +187,9 @@ def _sweep_parsers(sub):
     fc.add_argument("--max-iter", default="200", help="L-BFGS iterations at most (default 200)")
     fc.add_argument("--json", action="store_true", help="print one JSON object")
     fc.add_argument("--plot", default=None, help="write data and fit to FILE (.png)")
+    for p in (fo, fc):
+        p.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
+        p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     pl = sub.add_parser("plot", help="draw a phase-diagram store as colour maps (Figs. 3 and 5)")
     pl.add_argument("dir", help="a folder written by jaxyield phase-diagram")
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
@@ -520,7 +523,11 @@ def _fit_curve(a):
 
 
 def _fit(a):
+    from ._runtime import enable_compilation_cache
     from .fit import fit_overshoot
+
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
 
     if a.fit == "curve":
         return _fit_curve(a)

@@ -33,7 +33,7 @@ from . import fluidity as fl
 from . import sgr as _sgr
 from ._epm_master import master_equation_curve, steady_stress_renewal
 from .observables import first_peak
-from ._runtime import compiled, x64
+from ._runtime import compiled, compiled_together, x64
 
 __all__ = ["FitResult", "fit_overshoot", "fluidity_peak", "forward_grad", "PEAK_QUANTITIES"]
 
@@ -421,6 +421,9 @@ CURVE_SCAN = {"fluidity": ("tw", np.logspace(0.0, 20.0, 41)), "epm": ("ltilde", 
               "sgr-quench": ("x0", 1.0 + np.logspace(-2.0, 2.0, 30))}
 CURVE_START = {"tw": 1e6, "ltilde": 0.1, "alpha": 1e-2, "x0": 2.0}
 SGR_CURVE_DSTRAIN = 0.005  # the renewal's grid in strain (the data are interpolated on it)
+# the curve fit's post-processing (the fitted curve and the Hessian) runs once: compiled
+# without LLVM's optimisation (about 1 s less to compile; results equal to ~1e-14)
+POST_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 def _fl_curve(values, strain):
@@ -603,15 +606,17 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
         S, Y = jnp.asarray(strain), jnp.asarray(stress)
         scale = jnp.float64(np.mean(stress**2))
         curve, ckey = _curve_fn(model, strain)
-        exe, comp = compiled(f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan, ckey),
-                             lambda z, s, y, f, sc: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, sc, scan,
-                                                                 curve, scan_values),
-                             jnp.asarray(z0), S, Y, fx, scale)
+        # the solve and the post-processing (its Hessian) compile side by side
+        (exe, _), (post, _) = compiled_together(
+            (f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan, ckey),
+             lambda z, s, y, f, sc: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, sc, scan, curve,
+                                                 scan_values), (jnp.asarray(z0), S, Y, fx, scale)),
+            (f"fit-curve-{model}-post", (free, strain.size, ckey),
+             lambda lg, s, y, f: _curve_post(lg, s, y, f, free, curve), (jnp.asarray(x0), S, Y, fx),
+             POST_COMPILER_OPTIONS))
         z, it, loss, ok, gnorm = exe(jnp.asarray(z0), S, Y, fx, scale)
         logs = lo + (hi - lo) * jax.nn.sigmoid(z)
         vals = dict(values, **{k: float(np.exp(v)) for k, v in zip(free, np.asarray(logs))})
-        post, comp2 = compiled(f"fit-curve-{model}-post", (free, strain.size, ckey), lambda lg, s, y, f: _curve_post(
-            lg, s, y, f, free, curve), jnp.asarray(logs), S, Y, fx)
         pred, solved, H = (np.asarray(a) for a in post(jnp.asarray(logs), S, Y, fx))
         r = pred - stress
         n, k = strain.size, len(free)
@@ -655,17 +660,19 @@ def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale,
     z[scan] to the best of scan_values."""
     lo, hi = jnp.asarray(lo), jnp.asarray(hi)
 
-    def model(z, s, f):
+    def model(z, s, f, y, sc):  # everything traced passed in: no closure over the outer trace
         logs = lo + (hi - lo) * jax.nn.sigmoid(z)
         v = dict(f, **{name: jnp.exp(logs[i]) for i, name in enumerate(free)})
-        return 0.5 * jnp.mean((curve(v, s)[0] - stress) ** 2) / scale
+        return 0.5 * jnp.mean((curve(v, s)[0] - y) ** 2) / sc
 
+    # one jitted loss: every call site below (the scan, the optimiser's values and
+    # gradients, the line search) reuses its trace instead of tracing the solver anew
+    q = forward_grad(jax.jit(model))
     if scan >= 0:
         zs = jnp.log((np.log(scan_values) - lo[scan]) / (hi[scan] - np.log(scan_values)))
-        losses = jax.vmap(lambda zz: model(z0.at[scan].set(zz), strain, fixed))(zs)
+        losses = jax.vmap(lambda zz: q(z0.at[scan].set(zz), strain, fixed, stress, scale))(zs)
         z0 = z0.at[scan].set(zs[jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))])
-    q = forward_grad(model)
-    loss = lambda z: q(z, strain, fixed)
+    loss = lambda z: q(z, strain, fixed, stress, scale)
     opt = _lbfgs()
     vg = optax.value_and_grad_from_state(loss)
 
