@@ -547,15 +547,37 @@ def steady_stress(p: SGRParams, n_points=8001):
     return jnp.where(p.x > 0, thermal, athermal) + p.eta * p.gdot
 
 
+PAST_PEAK = 3.0  # athermal windows end max(PAST_PEAK, peak) past the renewal curve's first peak
+
+
 def default_strain_max(p: SGRParams):
     """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
-    the start of shear (thresholds sqrt(2E) set where the first yield wave comes)."""
+    the start of shear (thresholds sqrt(2E) set where the first yield wave comes).  For
+    the athermal protocols at most peak + max(3, peak), peak the strain of the renewal
+    curve's first peak at this gdot: in banded runs S_max and B_max come within 1.4 of the
+    banded peak (x0 = 1.1 ... 1.5, gdot = 1e-3 ... 0.1; README), and deep quenches, whose
+    mean depth is large, peak far before 3 + 2 sqrt(2 <E>)."""
     with x64():
         mean = float(_law_mean(p))
-    return float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
+        wide = float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
+        if p.protocol == "age":
+            return wide
+        pk, found = (float(v) for v in _renewal_peak(p, jnp.float64(wide / (_PEAK_POINTS - 1))))
+    return min(wide, pk + max(PAST_PEAK, pk)) if found else wide
 
 
 _law_mean = jax.jit(lambda p: trap_law(p).mean())  # compiled once per protocol
+_PEAK_POINTS = 1025
+
+
+@jax.jit
+def _renewal_peak(p, du):
+    """(strain of the first peak, found) of the renewal curve on _PEAK_POINTS points of du."""
+    from .observables import first_peak
+
+    m1 = renewal_moments(p, _PEAK_POINTS, du, second=False)[0]
+    _, at, found = first_peak(du * jnp.arange(_PEAK_POINTS, dtype=jnp.float64), m1)
+    return at, found
 
 
 def reported(protocol):

@@ -313,7 +313,7 @@ def test_hard_cases_laws_and_curves(hom_fn):
         window = sgr.default_strain_max(p)
         strain = jnp.asarray(save_grid(window, 0.01, 2)[0])
         stress = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
-    assert np.all(np.isfinite(stress)) and 25 < window < 40
+    assert np.all(np.isfinite(stress)) and 15 < window < 40
     assert 0.2 * window < strain[np.argmax(stress)] < 0.8 * window  # peak and drop inside
     with pytest.raises(ValueError, match=r"dt must be < 2 eta/G = 0\.02"):
         jy.run("sgr", 1e-2, 1.5, protocol="quench", eta=0.01, method="paper", streamlines=N, elements=M)
