@@ -378,7 +378,17 @@ def _stability_epm(a):
         for key in ("strain_at_peak", "strain_at_peak_master", "dgamma0", "omega_max", "strain_omega_positive",
                     "predicted_B_max", "measured_B_max", "holds_until_si", "holds_until_linear", "wall_s"):
             print(f"  {key:38s} {_fmt(s.get(key))}")
-    return 0
+    return _stability_status(s)
+
+
+def _stability_status(s):
+    """Exit status of a stability command: 1, with one line on stderr, where the analysis
+    failed (its summary's ok is False)."""
+    if s.get("ok", True):
+        return 0
+    print(f"jaxyield: error: the linear analysis failed ({s.get('failure') or 'non-finite or step cap'})",
+          file=sys.stderr)
+    return 1
 
 
 def _stability_sgr(a):
@@ -425,7 +435,7 @@ def _stability_sgr(a):
                  "holds_until_quasistatic", "distance_to_peak_quasistatic", "wall_s"))
         for key in keys:
             print(f"  {key:38s} {_fmt(s.get(key))}")
-    return 0
+    return _stability_status(s)
 
 
 def _stability(a):
@@ -452,10 +462,7 @@ def _stability(a):
                     "rel_err_omega_si_vs_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
                     "log_growth_si_over_drop", "predicted_B_max", "measured_B_max", "wall_s"):
             print(f"  {key:38s} {_fmt(s[key])}")
-    if not s["ok"]:
-        print("jaxyield: error: the base-state solve failed (non-finite or step cap)", file=sys.stderr)
-        return 1
-    return 0
+    return _stability_status(dict(s, failure="the base-state solve: non-finite or step cap"))
 
 
 def _figure_and_json(a, figure, result, summary):

@@ -72,6 +72,10 @@ class Model:
     compiler_options: Callable = lambda method: None
     homogeneous_options: Callable = lambda strain_max: {}
     overshoot_levels: tuple = ()
+    # steady(params) -> float: the exact long-time stress of the deterministic homogeneous
+    # curve, used for its steady_stress and overshoot in place of the tail mean (None: the
+    # tail mean; SGR's deep quenches settle long after their window's peak and drop)
+    steady: Callable = None
     check: Callable = lambda params, method, streamlines, options: None
     annealing_axis: tuple = ("annealing", False)
     # settings(params) -> {name: float}: the physical parameters a sweep records and passes
@@ -252,7 +256,7 @@ def _register_sgr(sgr):
             member_bytes=sgr.member_bytes, cost=lambda p, strain_max: strain_max,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
             overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
-            check=sgr.check_sweep,
+            steady=sgr.steady_value, check=sgr.check_sweep,
             annealing_axis=axes[ann], options=own[protocol] + common,
             settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
     register(Model(

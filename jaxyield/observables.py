@@ -137,13 +137,18 @@ def banding_std(gdot_profile, gdot_mean):
     return _xp(gdot_profile, gdot_mean).std(gdot_profile, axis=-1) / gdot_mean
 
 
-def summarize(strain, stress, banding, tail=0.1):
-    """All scalar observables of one curve (or a batch of curves) as a dict."""
+def summarize(strain, stress, banding, tail=0.1, steady=None):
+    """All scalar observables of one curve (or a batch of curves) as a dict.  ``steady``:
+    the exact long-time stress where it is known (a deterministic homogeneous curve whose
+    window ends before it settles); it then replaces the tail mean in steady_stress and
+    overshoot.  Default: the mean over the last ``tail`` of the window."""
+    pk = peak_stress(stress)
+    ss = steady_stress(stress, tail) if steady is None else _xp(stress).broadcast_to(steady, pk.shape)
     return dict(
-        peak_stress=peak_stress(stress),
+        peak_stress=pk,
         strain_at_peak=strain_at_peak(strain, stress),
-        steady_stress=steady_stress(stress, tail),
-        overshoot=overshoot(stress, tail),
+        steady_stress=ss,
+        overshoot=pk - ss,
         S_max=s_max(strain, stress),
         B_max=b_max(banding),
     )

@@ -116,12 +116,14 @@ class Run:
     Attributes: ``model`` (registry name), ``params`` (the model's parameter Module),
     ``strain`` (T,), ``stress`` and ``banding`` (K, T), ``n_steps`` and ``status`` (K,)
     as numpy arrays; ``config`` (settings: method, streamlines, ...), ``wall_s`` (seconds,
-    compilation included) and ``compile_s`` (the compilation part).  Failed seeds are never
+    compilation included) and ``compile_s`` (the compilation part); ``steady``, where the
+    model knows the exact long-time stress of a deterministic homogeneous curve, replaces
+    the tail mean in steady_stress and overshoot (else None).  Failed seeds are never
     averaged in: :meth:`summary` reports how many failed and why, and takes its means over
     the seeds that finished (None when none did)."""
 
     def __init__(self, model, params, curves: Curves, *, config, wall_s, compile_s, tail,
-                 reported, banding_measure):
+                 reported, banding_measure, steady=None):
         self.model = model
         self.params = params
         self.curves = jax.tree_util.tree_map(np.asarray, curves)
@@ -131,6 +133,7 @@ class Run:
         self.tail = float(tail)
         self.reported = tuple(reported)
         self.banding_measure = banding_measure
+        self.steady = None if steady is None else float(steady)  # exact long-time stress, if known
 
     strain = property(lambda self: self.curves.strain)
     stress = property(lambda self: self.curves.stress)
@@ -153,7 +156,8 @@ class Run:
         from ._runtime import x64
 
         with x64(), np.errstate(invalid="ignore", over="ignore"):  # failed seeds may hold NaN/inf
-            o = obs.summarize(self.strain, self.stress, self.banding, self.tail if tail is None else tail)
+            o = obs.summarize(self.strain, self.stress, self.banding, self.tail if tail is None else tail,
+                              steady=self.steady)
             return {k: np.asarray(v) for k, v in o.items()}
 
     def failures(self):

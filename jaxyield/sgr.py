@@ -37,6 +37,7 @@ both sit within about 0.1% (README, SGR).
 
 from __future__ import annotations
 
+import functools
 import time
 
 import equinox as eqx
@@ -547,6 +548,25 @@ def steady_stress(p: SGRParams, n_points=8001):
     return jnp.where(p.x > 0, thermal, athermal) + p.eta * p.gdot
 
 
+_steady_jit = jax.jit(steady_stress)
+
+
+@functools.lru_cache(maxsize=4096)
+def _steady_cached(protocol, gdot, x, eta, tau0, G, xg):
+    p = SGRParams(gdot=gdot, x=x, eta=eta, tau0=tau0, protocol=protocol, G=G, xg=xg)
+    return float(_steady_jit(p))
+
+
+def steady_value(p: SGRParams):
+    """:func:`steady_stress` as a float [G], memoised: it depends only on gdot, the shearing
+    temperature, eta and tau0, not on the protocol's annealing parameter, so a plane of
+    homogeneous curves pays one quadrature per rate.  The exact long-time stress of the
+    renewal curve, whose window can end before it settles (deep quenches)."""
+    with x64():
+        return _steady_cached("age" if p.protocol == "age" else "quench",
+                              *(float(getattr(p, n)) for n in ("gdot", "x", "eta", "tau0")), p.G, p.xg)
+
+
 PAST_PEAK = 3.0  # athermal windows end max(PAST_PEAK, peak) past the renewal curve's first peak
 
 
@@ -634,7 +654,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             curves = trim(Curves(c.strain[0], c.stress, c.banding, c.n_steps, c.status), t_real)
             cfg.update(streamlines=1, elements=0)
             return Run("sgr", p, curves, config=cfg, wall_s=time.perf_counter() - t0, compile_s=comp, tail=0.3,
-                       reported=reported(p.protocol), banding_measure="banding_std")
+                       reported=reported(p.protocol), banding_measure="banding_std", steady=steady_value(p))
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         if method == "fast":
             opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,

@@ -432,6 +432,14 @@ class _MeasuredHeterogeneity:
     """Comparisons of a slow-shear analysis with its banded runs (measured_dgamma,
     measured_strain, strain, strain_peak)."""
 
+    def health(self, **curves):
+        """(ok, failure): False and a one-line cause where a computed curve (or the banded
+        runs' B) is not finite everywhere; the numbers of the summary then mean nothing."""
+        if self.measured_banding is not None:
+            curves["measured_banding"] = self.measured_banding
+        bad = [name for name, a in curves.items() if not np.all(np.isfinite(np.asarray(a, float)))]
+        return not bad, ("non-finite " + ", ".join(bad) if bad else None)
+
     @staticmethod
     def rms(a):
         """rms over every axis but the last (seeds, streamlines)."""
@@ -500,6 +508,8 @@ class EPMStability(_MeasuredHeterogeneity):
                    predicted_B_max=float(np.mean(b_pred.max(axis=-1))),
                    predicted_B_capped=bool(np.any(b_pred.max(axis=-1) >= B_CAP * (1 - 1e-9))),
                    measured_B_max=None, wall_s=self.wall_s)
+        out["ok"], out["failure"] = self.health(Sigma=self.Sigma, dSigma=self.dSigma,
+                                                dgamma_linear=self.dgamma_linear, banding_linear=b_pred)
         if self.measured_dgamma is not None:
             out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
             for name, pred in (("si", self.dgamma_si), ("noise", self.dgamma_noise),
@@ -635,6 +645,9 @@ class SGRStability(_MeasuredHeterogeneity):
                    predicted_B_max=float(self.banding_linear.max()),
                    predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
                    measured_B_max=None, wall_s=self.wall_s)
+        out["ok"], out["failure"] = self.health(Sigma=self.Sigma, dSigma=self.dSigma, dSeed=self.dSeed,
+                                                dgamma_seed=self.dgamma_seed, dgamma_noise=self.dgamma_noise,
+                                                banding_linear=self.banding_linear)
         if self.measured_dgamma is not None:
             out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
             # from where the prediction reaches 1e-4 (a few yields a streamline: before, the
@@ -877,6 +890,9 @@ class SGRAgeingStability(_MeasuredHeterogeneity):
                    predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
                    predicted_B_at_peak=float(self.banding_linear[ip]),
                    measured_B_max=None, wall_s=self.wall_s)
+        out["ok"], out["failure"] = self.health(Sigma=self.Sigma, response=self.response,
+                                                dgamma_seed=self.dgamma_seed, dgamma_noise=self.dgamma_noise,
+                                                banding_linear=self.banding_linear)
         if self.measured_dgamma is not None:
             out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
             out["measured_B_at_peak"] = float(np.mean(np.interp(self.strain[ip], self.measured_strain,

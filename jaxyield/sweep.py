@@ -53,7 +53,7 @@ UNITS = dict(peak_stress="G", strain_at_peak="1", steady_stress="G", overshoot="
              B_max="1")
 LONG_NAMES = dict(
     peak_stress="stress overshoot peak", strain_at_peak="strain at the peak",
-    steady_stress="steady stress (mean over the window's tail)",
+    steady_stress="steady stress (mean over the window's tail; SGR homogeneous: the exact limit)",
     overshoot="overshoot height (peak - steady)", S_max="steepest stress drop max(-dSigma/dgamma)",
     B_max="largest degree of banding over the run")
 
@@ -360,12 +360,14 @@ def run_chunk(spec):
                                  compiler_options=model.compiler_options(spec["method"]))
             curves = exe(params, keys, strain)
         curves = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(curves))
+        steady = [model.steady(q) for q in ps[:n_real]] if homogeneous and model.steady else None
     wall = time.perf_counter() - t0
-    return _records(model, spec, members[:n_real], curves, t_real, wall, comp)
+    return _records(model, spec, members[:n_real], curves, t_real, wall, comp, steady)
 
 
-def _records(model, spec, members, curves, t_real, wall, comp):
-    """Per-member observables (numpy, on the member's own window) and status."""
+def _records(model, spec, members, curves, t_real, wall, comp, steady=None):
+    """Per-member observables (numpy, on the member's own window) and status; ``steady``
+    (one float a member): the exact long-time stresses of deterministic curves."""
     from .results import Status
 
     n = len(members)
@@ -380,7 +382,7 @@ def _records(model, spec, members, curves, t_real, wall, comp):
         for i in range(n):
             t = t_real[i]
             strain, stress, band = curves.strain[i, :t], curves.stress[i, :t], curves.banding[i, :t]
-            o = obs.summarize(strain, stress, band, model.tail)
+            o = obs.summarize(strain, stress, band, model.tail, None if steady is None else steady[i])
             for k in OBSERVABLES:
                 rec[k][i] = float(o[k])
             if status[i] == Status.OK and not all(np.isfinite(rec[k][i]) for k in OBSERVABLES):

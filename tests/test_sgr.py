@@ -319,3 +319,25 @@ def test_hard_cases_laws_and_curves(hom_fn):
         jy.run("sgr", 1e-2, 1.5, protocol="quench", eta=0.01, method="paper", streamlines=N, elements=M)
     r = jy.run("sgr", 1e-2, 1.5, protocol="quench", eta=0.01, streamlines=N, elements=M, strain_max=3.0)
     assert r.ok.all() and np.all(np.isfinite(r.stress))
+
+
+def test_homogeneous_overshoot_uses_the_exact_steady_stress_whatever_the_window(hom_fn):
+    """A deep quench (x0 = 1.1) settles long after its peak and drop: at the end of its
+    default window the tail mean is still far above the steady stress.  The homogeneous
+    observables take the exact limit sgr.steady_stress instead, so the overshoot is the
+    same on the default window and on one twice as long, in the sweep and in jy.run."""
+    kw = dict(protocol="quench", banded=False, progress=False, x0=[1.1, 3.0], dstrain=0.01)
+    short = jy.phase_diagram("sgr", [1e-2], **kw)
+    long = jy.phase_diagram("sgr", [1e-2], strain_max=2 * float(short.strain_max.max()), **kw)
+    with x64():
+        p = sgr.sgr_params(1e-2, 1.1, protocol="quench")
+        exact = float(sgr.steady_stress(p))
+        strain = jnp.asarray(save_grid(float(short.strain_max[0, 0]), 0.01, 2)[0])
+        stress = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
+    tail = stress[-int(0.3 * stress.size):].mean()
+    assert tail - exact > 0.2 * (stress.max() - exact)  # the tail mean would be wrong here
+    np.testing.assert_allclose(short.steady_stress_hom.values, exact, rtol=1e-12)
+    np.testing.assert_allclose(short.overshoot_hom.values, long.overshoot_hom.values, rtol=1e-9)
+    assert abs(float(short.overshoot_hom[0, 0]) - (stress.max() - exact)) < 1e-9
+    r = jy.run("sgr", 1e-2, 1.1, protocol="quench", homogeneous=True, dstrain=0.01)
+    assert abs(r.summary()["overshoot"] - float(short.overshoot_hom[0, 0])) < 1e-9

@@ -91,7 +91,7 @@ def test_cli_stability_epm_json_and_refusals(capsys, tmp_path):
     for k in ("model", "gdot", "ltilde", "omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
               "predicted_B_max", "measured_B_max", "wall_s"):
         assert k in out
-    assert out["model"] == "epm" and out["measured_B_max"] is None
+    assert out["model"] == "epm" and out["measured_B_max"] is None and out["ok"] is True
     assert (tmp_path / "e.png").stat().st_size > 10_000
     base = ["stability", "epm", "--gdot", "1e-2"]
     for bad in (["--ltilde", "0"], ["--ltilde", "x"], ["--ltilde", "0.1", "--elements", "3"],

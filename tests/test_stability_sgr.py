@@ -93,11 +93,32 @@ def test_cli_stability_sgr_json_and_refusals(capsys, tmp_path):
               "rel_err_omega_vs_minus_dSigma_dt", "predicted_B_max", "measured_B_max", "wall_s"):
         assert k in out
     assert out["model"] == "sgr" and out["protocol"] == "cool" and out["measured_B_max"] is None
+    assert out["ok"] is True and out["failure"] is None
     assert (tmp_path / "s.png").stat().st_size > 10_000
     base = ["stability", "sgr", "--gdot", "1e-2"]
     for bad in (["--protocol", "bogus", "--x0", "2"], ["--protocol", "quench"], ["--protocol", "quench", "--x0", "0.9"],
                 ["--protocol", "quench", "--x0", "2", "--alpha", "1"], ["--protocol", "cool"]):
         assert cli.main(base + bad) == 2
+
+
+def test_a_failed_analysis_says_so(capsys, monkeypatch):
+    """A non-finite curve in the analysis gives ok False, the cause in the summary, and from
+    the CLI one line on stderr with exit status 1 (never numbers that look like a result)."""
+    import dataclasses
+
+    real = st.sgr_stability
+
+    def broken(*args, **kw):
+        r = real(*args, **kw)
+        return dataclasses.replace(r, banding_linear=np.where(r.strain > 0.5, np.nan, r.banding_linear))
+
+    monkeypatch.setattr(st, "sgr_stability", broken)
+    code = cli.main(["stability", "sgr", "--protocol", "cool", "--gdot", "1e-2", "--alpha", "1e-2",
+                     "--elements", "100", "--streamlines", "4", "--json"])
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert code == 1 and out["ok"] is False and out["failure"] == "non-finite banding_linear"
+    assert cap.err.count("\n") == 1 and "linear analysis failed (non-finite banding_linear)" in cap.err
 
 
 # ------------------------------------------------------------------ thermal ageing (cohort form)
