@@ -687,8 +687,6 @@ def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale,
         return optax.apply_updates(z, upd), state, it + 1, optax.tree.norm(grad)
 
     z, state, it, g = jax.lax.while_loop(cond, body, (z0, opt.init(z0), jnp.int32(0), jnp.float64(jnp.inf)))
-    # the line search stored the value and gradient at the final z: reading them back
-    # spares the compilation of one more copy of the solver (the loop runs >= once)
-    value, grad = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
+    value, grad = jax.value_and_grad(loss)(z)
     gn = jnp.linalg.norm(grad)
     return z, it, value, gn <= gtol * 10, gn
