@@ -20,9 +20,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python scripts/demo.py --out out
 
-# two worker processes, one test file each at a time (files share compiled kernels)
+# two worker processes, one test file each at a time (files share compiled kernels); the
+# slowest tests are listed at the end, to keep the suite within its 10 minutes
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=12
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow -n 2 --dist loadfile
