@@ -51,10 +51,10 @@ def compiled(kind, static, fn, *args, out=None, compiler_options=None):
     ``jax.export``, so a new process skips tracing (seconds for the diffrax solvers) as
     well as compiling.  compiler_options: XLA options for this executable only (see
     jaxyield.epm)."""
-    leaves, treedef = jax.tree_util.tree_flatten(args)  # the treedef holds static fields
     key = _key(kind, static, args)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
+    leaves, treedef = jax.tree_util.tree_flatten(args)
     t = time.perf_counter()
     with _errors_as_nan():
         path = _export_path(key, compiler_options) if out is not None else None
