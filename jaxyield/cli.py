@@ -23,7 +23,7 @@
         [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
-    jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...]
+    jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...] [--method exact|ode]
         [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
     jaxyield --version
 
@@ -184,6 +184,8 @@ def _sweep_parsers(sub):
     fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
     fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
     fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")
+    fc.add_argument("--method", default=None, help="fluidity: exact (the closed form; default) or ode (the "
+                                                    "diffrax solve of the model's vector field)")
     fc.add_argument("--max-iter", default="200", help="L-BFGS iterations at most (default 200)")
     fc.add_argument("--json", action="store_true", help="print one JSON object")
     fc.add_argument("--plot", default=None, help="write data and fit to FILE (.png)")
@@ -515,7 +517,7 @@ def _fit_curve(a):
             raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
         fixed["gdot"] = g
     r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
-                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, **fixed)
+                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, method=a.method, **fixed)
     s = r.summary()
     if not _figure_and_json(a, "curve_fit_figure", r, s):
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "

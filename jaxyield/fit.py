@@ -54,10 +54,19 @@ def _fl_y0(p):
     return (jnp.zeros((), jnp.float64), jnp.log(p.tw))
 
 
-# Kvaerno5's default root finder (VeryChord, tolerances from the step controller) stalls
-# at old ages (tw >~ 1e13 at gdot = 1e-5: every step rejected, 20000 steps to reach
-# strain 1e-9); a Chord iteration with its own tolerances does not.
-_SOLVER = dfx.Kvaerno5(root_finder=optx.Chord(rtol=1e-12, atol=1e-12))
+# The homogeneous system is not stiff: both its rates, 1/tau and gdot/(1 + gdot tau0), are
+# at most ~gdot once the stress matters (tau >= 1/gdot on the way down from tw), so an
+# explicit solver is right.  Tsit5 against Kvaerno5 (Chord root finder): peaks 1e-11
+# instead of 1e-9 from the closed form, 10x faster solves, half the compile time of a
+# curve fit (README, fits).  The step is capped at a strain of 1: on the loading ramp of
+# an old sample (sigma = G gdot t exactly, tau ~ tw) the error estimate vanishes and an
+# uncapped step would jump past the peak.
+_SOLVER = dfx.Tsit5()
+DSTRAIN_MAX = 1.0
+
+
+def _controller(p):
+    return dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE, dtmax=DSTRAIN_MAX / p.gdot)
 
 
 def fluidity_peak(p: fl.FluidityParams):
@@ -73,7 +82,7 @@ def fluidity_peak(p: fl.FluidityParams):
     t_cap = STRAIN_CAP / p.gdot
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_fl_vf), _SOLVER, 0.0, t_cap, None, _fl_y0(p), args=p,
-        saveat=dfx.SaveAt(t1=True), stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE),
+        saveat=dfx.SaveAt(t1=True), stepsize_controller=_controller(p),
         max_steps=20_000, event=ev, throw=False, adjoint=dfx.ForwardMode())
     t = jax.lax.stop_gradient(sol.ts[-1])
     peak = sol.ys[0][-1] + p.eta * p.gdot
@@ -428,14 +437,14 @@ POST_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 def _fl_curve(values, strain):
     """Homogeneous Sigma [G] at the strains (increasing from 0 or more), for the parameter
-    dict ``values`` (gdot, tw, eta, G, tau0): diffrax Kvaerno5, ForwardMode (forward-mode
+    dict ``values`` (gdot, tw, eta, G, tau0): diffrax Tsit5, ForwardMode (forward-mode
     differentiable, so jacfwd and its Hessian pass through)."""
     p = fl.FluidityParams(gdot=values["gdot"], tw=values["tw"], eta=values["eta"], G=values["G"],
                           tau0=values["tau0"])
     ts = strain / p.gdot
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_fl_vf), _SOLVER, 0.0, ts[-1], None, _fl_y0(p), args=p, saveat=dfx.SaveAt(ts=ts),
-        stepsize_controller=dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE), max_steps=20_000, throw=False,
+        stepsize_controller=_controller(p), max_steps=20_000, throw=False,
         adjoint=dfx.ForwardMode())
     return sol.ys[0] + p.eta * p.gdot, sol.result == dfx.RESULTS.successful
 
@@ -460,8 +469,22 @@ def _sgr_curve(values, strain, protocol, L):
     return out, jnp.all(jnp.isfinite(out))
 
 
-def _curve_fn(model, strain):
+def _fl_curve_exact(values, strain):
+    """Homogeneous Sigma [G] at the strains from the closed form
+    (:func:`jaxyield.fluidity.homogeneous_exact`), for the parameter dict of _fl_curve."""
+    p = fl.FluidityParams(gdot=values["gdot"], tw=values["tw"], eta=values["eta"], G=values["G"],
+                          tau0=values["tau0"])
+    out = fl.homogeneous_exact(p, strain)
+    return out, jnp.all(jnp.isfinite(out))
+
+
+CURVE_METHODS = {"fluidity": ("exact", "ode")}  # the first is the default
+
+
+def _curve_fn(model, strain, method=None):
     """(curve(values, strain) -> (Sigma, ok), its static key) of a curve model."""
+    if model == "fluidity":
+        return (_fl_curve, "ode") if method == "ode" else (_fl_curve_exact, "exact")
     if model == "epm":
         cap = float(np.ceil(float(np.max(strain)) + 1e-9))
         return (lambda v, s: _epm_curve(v, s, cap)), cap
@@ -469,7 +492,7 @@ def _curve_fn(model, strain):
         L = int(np.ceil(float(np.max(strain)) / SGR_CURVE_DSTRAIN + 1e-9)) + 1
         protocol = model[4:]
         return (lambda v, s: _sgr_curve(v, s, protocol, L)), L
-    return _fl_curve, None
+    raise AssertionError(model)
 
 
 @dataclasses.dataclass
@@ -492,9 +515,12 @@ class CurveFit:
     fitted: np.ndarray       # the model at the data's strains
     wall_s: float
     protocol: str = None     # sgr: the preparation protocol
+    method: str = None       # fluidity: "exact" (closed form) or "ode" (diffrax solve)
 
     def summary(self):
         extra = {} if self.protocol is None else dict(protocol=self.protocol)
+        if self.method is not None:
+            extra["method"] = self.method
         return dict(model=self.model, **extra, free=list(self.free), values=self.values, std=self.std, rel_std=self.rel_std,
                     correlation=self.correlation.tolist(), rms_residual=self.rms_residual, r2=self.r2,
                     n_points=int(self.strain.size), iterations=self.iterations, converged=self.converged,
@@ -541,14 +567,16 @@ def check_curve(strain, stress, what="data"):
 
 
 def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_iter=200, gtol=1e-9, protocol=None,
-              **fixed):
+              method=None, **fixed):
     """Fit the free parameters of the model's homogeneous curve to (strain, stress) by
     least squares (optax L-BFGS on log parameters within CURVE_PARAMS' bounds); returns a
     :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
     Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  Models:
     fluidity (the diffrax solve; tw, eta, G, tau0, gdot), epm (the master equation;
     ltilde, eta, tau0, gdot) and sgr (the renewal curve of ``protocol``: age (tw, x, ...),
-    cool (alpha, x0, ...) or quench (x0, ...), each with eta, tau0, gdot).  fixed: the
+    cool (alpha, x0, ...) or quench (x0, ...), each with eta, tau0, gdot).  method
+    (fluidity only): "exact" (default; the closed form of the homogeneous curve) or "ode"
+    (the diffrax solve of the model's vector field, Tsit5 at rtol 1e-12).  fixed: the
     other parameters (gdot is required, free or fixed; the rest default to the model's).
     init: starting values of free parameters (default: tw, the EPM's ltilde or the SGR
     protocol's annealing, the best of a scan (CURVE_SCAN), the others their defaults)."""
@@ -559,6 +587,10 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
         protocol = V.choice("protocol", "quench" if protocol is None else protocol, _sgr.PROTOCOLS)
     elif protocol is not None:
         raise ValueError(f"protocol applies to model sgr only (got model {model!r})")
+    if model in CURVE_METHODS:
+        method = V.choice("method", CURVE_METHODS[model][0] if method is None else method, CURVE_METHODS[model])
+    elif method is not None:
+        raise ValueError(f"method applies to model fluidity only (got model {model!r})")
     name = model
     model = f"sgr-{protocol}" if model == "sgr" else model
     bounds = CURVE_PARAMS[model]
@@ -605,7 +637,7 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
         fx = {k: jnp.float64(v) for k, v in values.items()}
         S, Y = jnp.asarray(strain), jnp.asarray(stress)
         scale = jnp.float64(np.mean(stress**2))
-        curve, ckey = _curve_fn(model, strain)
+        curve, ckey = _curve_fn(model, strain, method)
         # the solve and the post-processing (its Hessian) compile side by side
         (exe, _), (post, _) = compiled_together(
             (f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan, ckey),
@@ -633,7 +665,7 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
     return CurveFit(name, free, vals, {kk: float(vals[kk] * sd[i]) for i, kk in enumerate(free)},
                     {kk: float(sd[i]) for i, kk in enumerate(free)}, corr, float(np.sqrt(np.mean(r**2))),
                     1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else float("nan"), int(it),
-                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall, protocol)
+                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall, protocol, method)
 
 
 def _curve_post(logs, strain, stress, fixed, free, curve=_fl_curve):

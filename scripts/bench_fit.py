@@ -2,7 +2,7 @@
 the Fig. 2c/2d fits end to end.
 
 1. Gradient against forward, fluidity, at (gdot, tw) over Fig. 2's range: the forward solve
-   is jaxyield.fit.fluidity_peak (diffrax event solve, Kvaerno5, rtol 1e-12); the gradient
+   is jaxyield.fit.fluidity_peak (diffrax event solve, Tsit5, rtol 1e-12); the gradient
    with respect to log tw (a) by forward mode through that solve (jax.jvp; diffrax
    ForwardMode), (b) by reverse mode as the fits take it (jax.grad through the custom VJP
    that hands over (a)), (c) by central finite differences (2 forward solves, for the
@@ -150,15 +150,22 @@ def model_fit_rows():
 
 
 def curve_fit_rows():
-    """fit_curve of tw, G, tau0 to 200 points of a homogeneous curve (the closed form) with
-    additive noise 0.01 (the case tests/test_fit.py checks)."""
+    """fit_curve of tw, G, tau0 to 200 points of a homogeneous curve with additive noise
+    0.01 (the case tests/test_fit.py checks): the data from the closed form, the fit by
+    the diffrax solve (method "ode"), then the data from the model's Kvaerno5 solve
+    (rtol 1e-12), the fit by the closed form (method "exact", the default)."""
     truth = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
     free = ("tw", "G", "tau0")
-    strain = np.linspace(0.05, 20.0, 200)
+    strain = 0.1 * np.arange(1, 201)
     clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**truth), jnp.asarray(strain)))
     noisy = clean + 0.01 * np.random.default_rng(0).standard_normal(clean.size)
     rows = []
-    cases = [("fluidity", {}, strain, noisy, free, truth, 0.01)]
+    grid = jnp.asarray(np.concatenate([[0.0], strain]))
+    with jy._runtime.x64():
+        ode = np.asarray(jy.solve_homogeneous(fl.FluidityParams(**truth), grid, rtol=1e-12, atol=1e-12).stress)[1:]
+    noisy_ode = ode + 0.01 * np.random.default_rng(0).standard_normal(clean.size)
+    cases = [("fluidity", dict(method="ode"), strain, noisy, free, truth, 0.01),
+             ("fluidity", dict(method="exact"), strain, noisy_ode, free, truth, 0.01)]
     # SGR ageing (tw, x free) to 200 points of the cohort form (an independent discretisation), noise 0.005
     with jy._runtime.x64():
         p = jy.sgr.sgr_params(1e-2, 1e5, protocol="age")
@@ -171,10 +178,10 @@ def curve_fit_rows():
         for label in ("cold", "warm"):
             r = jy.fit.fit_curve(xs, ys, model=model, free=fr, gdot=tr["gdot"], **kw)
             z = {k: (r.values[k] - tr[k]) / r.std[k] for k in fr}
-            rows.append(dict(model=model + (f" ({kw['protocol']})" if kw else ""), noise=noise, run=label,
+            rows.append(dict(model=model + (f" ({next(iter(kw.values()))})" if kw else ""), noise=noise, run=label,
                              wall_s=r.wall_s, iterations=r.iterations, converged=r.converged,
                              values={k: r.values[k] for k in z}, std=r.std, z=z, rms_residual=r.rms_residual))
-            log(f"curve fit {model} ({len(fr)} free, 200 points), {label}: {r.wall_s:.2f} s, {r.iterations} iterations, "
+            log(f"curve fit {model} {kw} ({len(fr)} free, 200 points), {label}: {r.wall_s:.2f} s, {r.iterations} iterations, "
                 f"z {', '.join(f'{k} {v:+.2f}' for k, v in z.items())}")
     return rows
 

@@ -129,25 +129,54 @@ def test_cli_fit_overshoot(capsys):
     assert cli.main(["fit", "overshoot", "--model", "nope", "--gdot", "1e-3", "--target", "5"]) == 2
 
 
-def test_curve_fit_recovers_known_parameters():
-    """A synthetic homogeneous curve (200 points, the closed form: an independent route) of
-    known tw, G, tau0: recovered to 1e-5 without noise; with Gaussian noise (std 0.01, fixed key) each within 3 of its reported
-    standard deviations (from the Hessian of the loss), which are themselves about right
-    (the noisy fit's spread over 3 keys is of that order)."""
+@pytest.mark.parametrize("method", ["exact", "ode"])
+def test_curve_fit_recovers_known_parameters(method):
+    """A synthetic homogeneous curve of known tw, G, tau0 (200 points) from a route
+    independent of the fit's: the closed form for the ODE fit, the model's Kvaerno5 solve
+    (rtol 1e-12) for the closed-form fit.  Recovered to 1e-5 without noise; with Gaussian
+    noise (std 0.01, fixed keys) each within 3 of its reported standard deviations (from
+    the Hessian of the loss), which are themselves about right (the noisy fit's spread
+    over 3 keys is of that order)."""
     true = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
-    strain = np.linspace(0.05, 20.0, 200)
-    clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(**true), jnp.asarray(strain)))
-    r = fit.fit_curve(strain, clean, free=("tw", "G", "tau0"), gdot=1e-3)
-    assert r.converged and r.rms_residual < 1e-6  # the solve (rtol 1e-12) against the closed form
+    strain = 0.1 * np.arange(1, 201)
+    p = fl.FluidityParams(**true)
+    if method == "ode":
+        clean = np.asarray(fl.homogeneous_exact(p, jnp.asarray(strain)))
+    else:
+        grid = jnp.asarray(np.concatenate([[0.0], strain]))
+        clean = np.asarray(jy.solve_homogeneous(p, grid, rtol=1e-12, atol=1e-12).stress)[1:]
+    r = fit.fit_curve(strain, clean, free=("tw", "G", "tau0"), gdot=1e-3, method=method)
+    assert r.method == method and r.summary()["method"] == method
+    assert r.converged and r.rms_residual < 1e-6  # one route (rtol 1e-12) against the other
     for k in ("tw", "G", "tau0"):
         assert abs(r.values[k] / true[k] - 1) < 1e-5, (k, r.values[k])
     for key in range(3):
         noisy = clean + 0.01 * np.random.default_rng(key).standard_normal(strain.size)
-        r = fit.fit_curve(strain, noisy, free=("tw", "G", "tau0"), gdot=1e-3)
+        r = fit.fit_curve(strain, noisy, free=("tw", "G", "tau0"), gdot=1e-3, method=method)
         assert r.converged and abs(r.rms_residual - 0.01) < 0.002
         for k in ("tw", "G", "tau0"):
             assert abs(r.values[k] - true[k]) < 3 * r.std[k], (key, k, r.values[k], r.std[k])
         assert 0.0005 < r.rel_std["tw"] < 0.02 and r.rel_std["G"] < 1e-3
+
+
+@pytest.mark.slow
+def test_ode_curve_is_the_closed_form_with_its_derivatives():
+    """The two curves a fluidity fit can use: values and forward-mode derivatives in every
+    parameter (what the fit's gradient and Hessian take) agree to the ODE's tolerance."""
+    v = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
+    strain = jnp.linspace(0.05, 20.0, 50)
+    names = tuple(v)
+
+    def both(x):
+        vals = dict(zip(names, x))
+        return fit._fl_curve(vals, strain)[0], fit._fl_curve_exact(vals, strain)[0]
+
+    x = jnp.asarray([v[k] for k in names])
+    ode, exact = both(x)
+    np.testing.assert_allclose(np.asarray(ode), np.asarray(exact), rtol=1e-9)
+    j_ode, j_exact = jax.jacfwd(both)(x)
+    scale = np.max(np.abs(np.asarray(j_exact)), axis=0)
+    assert np.all(np.abs(np.asarray(j_ode - j_exact)) <= 1e-7 * scale), np.max(np.abs(np.asarray(j_ode - j_exact)) / scale)
 
 
 @pytest.mark.parametrize("text, match", [
@@ -169,7 +198,26 @@ def test_curve_fit_refusals():
         fit.fit_curve(s, s, free=("tw", "ltilde"), gdot=1e-3)
     with pytest.raises(ValueError, match="gdot must be given"):
         fit.fit_curve(s, s, free=("tw",))
+    with pytest.raises(ValueError, match="method must be one of"):
+        fit.fit_curve(s, s, free=("tw",), gdot=1e-3, method="rk4")
+    with pytest.raises(ValueError, match="method applies to model fluidity only"):
+        fit.fit_curve(s, s, model="epm", free=("ltilde",), gdot=1e-3, method="ode")
     with pytest.raises(ValueError, match="more data points"):
         fit.fit_curve(s[:2], s[:2], free=("tw", "G"), gdot=1e-3)
     assert cli.main(["fit", "curve", "--model", "fluidity", "--data", "/nonexistent.csv", "--free", "tw",
                      "--gdot", "1e-3"]) == 2
+
+
+def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
+    """fit curve --model fluidity on a closed-form CSV: the default method (exact) recovers
+    tw and says which method it used; an unknown method is refused with exit 2."""
+    strain = 0.1 * np.arange(1, 101)
+    stress = np.asarray(fl.homogeneous_exact(fl.FluidityParams(gdot=1e-3, tw=1e6), jnp.asarray(strain)))
+    data = tmp_path / "c.csv"
+    np.savetxt(data, np.column_stack([strain, stress]), delimiter=",", header="strain,stress", comments="")
+    base = ["fit", "curve", "--model", "fluidity", "--data", str(data), "--free", "tw", "--gdot", "1e-3", "--no-cache"]
+    assert cli.main(base + ["--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "exact" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-8
+    assert cli.main(base + ["--method", "rk4"]) == 2
+    assert "method must be one of exact, ode" in capsys.readouterr().err
