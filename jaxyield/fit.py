@@ -33,6 +33,7 @@ from . import fluidity as fl
 from . import sgr as _sgr
 from ._epm_master import master_equation_curve, steady_stress_renewal
 from .observables import first_peak
+from ._runtime import _key as _runtime_key
 from ._runtime import compiled, compiled_together, x64
 
 __all__ = ["FitResult", "fit_overshoot", "fluidity_peak", "forward_grad", "PEAK_QUANTITIES"]
@@ -340,6 +341,9 @@ def _keep_live(live, new, old):
     return jnp.where(jnp.reshape(live, live.shape + (1,) * (new.ndim - 1)), new, old)
 
 
+_STATE_SHAPES = {}  # the shapes of a fit's (theta, optimiser state), by its init's compile key
+
+
 def _padded(n):
     """Row length compiled for n members: 4, 8, 16, ... (so rows of other lengths reuse it)."""
     return max(4, 1 << (n - 1).bit_length())
@@ -383,15 +387,24 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
         O = jnp.full((m,), 1.0 if quantity == "overshoot" else 0.0)
         R = jnp.full((m,), rtol)
         init, step, evaluate = _fitter(spec)
-        c_init, c1 = compiled(f"fit-{model}-init", (), jax.vmap(init, (0, 0, 0, None)), G, T, O, fx)
+        v_init = jax.vmap(init, (0, 0, 0, None))
+        v_step = jax.vmap(step, (0, 0, 0, 0, 0, None))
+        v_eval = jax.vmap(evaluate, (0, 0, 0, 0, 0, None))
+        # the three compile side by side (the step's state shapes from tracing init alone)
+        shape_key = _runtime_key(f"fit-{model}-init", (), (G, T, O, fx))
+        if shape_key not in _STATE_SHAPES:
+            _STATE_SHAPES[shape_key] = jax.eval_shape(v_init, G, T, O, fx)[:2]
+        th_s, state_s = _STATE_SHAPES[shape_key]
+        (c_init, c1), (c_step, c2), (c_eval, c3) = compiled_together(
+            (f"fit-{model}-init", (), v_init, (G, T, O, fx)),
+            (f"fit-{model}-step", (), v_step, (th_s, state_s, G, T, O, fx)),
+            (f"fit-{model}-eval", (), v_eval, (th_s, G, T, O, R, fx)))
         th, state, reachable = c_init(G, T, O, fx)
         if not bool(np.all(np.asarray(reachable)[:n])):
             i = int(np.argmin(np.asarray(reachable)[:n]))
             lo, hi = spec.value_range()
             raise ValueError(f"target={tg[i]:g} ({quantity}) is not reached at gdot={g[i]:g} for {spec.parameter} "
                              f"in [{lo:g}, {hi:g}] (below the steady stress, or above the most annealed sample's)")
-        c_step, c2 = compiled(f"fit-{model}-step", (), jax.vmap(step, (0, 0, 0, 0, 0, None)), th, state, G, T, O, fx)
-        c_eval, c3 = compiled(f"fit-{model}-eval", (), jax.vmap(evaluate, (0, 0, 0, 0, 0, None)), th, G, T, O, R, fx)
         achieved, ok = c_eval(th, G, T, O, R, fx)
         it = np.zeros(m, np.int64)
         while not bool(jnp.all(ok | ~reachable)) and it.max() < max_iter:
@@ -402,7 +415,7 @@ def fit_overshoot(model, gdot, target, *, quantity="peak", rtol=1e-6, max_iter=3
             it += np.asarray(live)
             achieved, ok = c_eval(th, G, T, O, R, fx)
         th, achieved, ok, reachable, it = (np.asarray(a)[:n] for a in (th, achieved, ok, reachable, it))
-        comp = c1 + c2 + c3
+        comp = max(c1, c2, c3)  # each: seconds until it was ready
         wall = time.perf_counter() - t0
     return FitResult(name, quantity, spec.parameter, g, tg, spec.back(th), achieved, it, ok, rtol, wall, comp,
                      protocol or None)
