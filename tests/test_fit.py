@@ -45,6 +45,27 @@ def test_peak_is_the_closed_form_peak(gdot, tw):
     assert abs(float(strain) - x) < 1e-5, (float(strain), x)
 
 
+def test_peak_at_the_range_edges():
+    """Old samples on a long loading ramp (sigma = G gdot t exactly: a zero error estimate,
+    so an uncapped explicit step jumped past the peak and reported none at tw = 1e30,
+    gdot = 1e-2), young ones (tw = 1e-3), and tau0 far from 1: found exactly where the
+    closed form has an overshoot, at its peak (the max over a 1e-3 strain grid, whose
+    own error is ~1e-8)."""
+    g, tw, t0 = np.array([(1e-2, 1e30, 1.0), (1e-1, 1e20, 1.0), (1e-6, 1e30, 1e-3), (1.0, 1e30, 1e3),
+                          (1e-3, 1e-3, 1.0), (1e-4, 1e12, 1e3)]).T
+    f = jax.jit(jax.vmap(lambda a, b, c: fit.fluidity_peak(fl.FluidityParams(gdot=a, tw=b, tau0=c))))
+    peak, _, found = (np.asarray(x) for x in f(jnp.asarray(g), jnp.asarray(tw), jnp.asarray(t0)))
+    grid = jnp.linspace(0.0, 400.0, 400001)
+    for i in range(g.size):
+        p = fl.FluidityParams(gdot=g[i], tw=tw[i], tau0=t0[i])
+        y = np.asarray(fl.homogeneous_exact(p, grid))
+        k = int(np.argmax(y))
+        has = 0 < k < y.size - 1 and y[k] - float(fl.steady_stress_exact(p)) > 1e-6 * y[k]
+        assert bool(found[i]) == has, (g[i], tw[i], t0[i])
+        if has:
+            assert abs(peak[i] - y[k]) < 1e-7 * y[k], (g[i], tw[i], t0[i], peak[i], y[k])
+
+
 def test_no_overshoot_is_flagged():
     """tw below the steady tau (1 + 1/gdot): the stress rises monotonically, no peak."""
     _, _, found = jax.jit(fit.fluidity_peak)(fl.FluidityParams(gdot=1e-2, tw=10.0))
