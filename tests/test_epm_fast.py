@@ -124,6 +124,7 @@ def test_vmap_equals_loop_and_keys_are_deterministic(strain):
     assert not np.array_equal(np.asarray(batch.stress[0]), np.asarray(single(g[0], lt[0], keys[1]).stress))
 
 
+@pytest.mark.slow
 def test_same_curve_at_long_and_short_steps():
     """The step is limited by accuracy, not stability: h_max = 10 and h_max = 0.25 give
     the same mean Sigma(gamma) within sampling error (homogeneous ensemble with coupling,

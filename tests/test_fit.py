@@ -150,7 +150,7 @@ def test_cli_fit_overshoot(capsys):
     assert cli.main(["fit", "overshoot", "--model", "nope", "--gdot", "1e-3", "--target", "5"]) == 2
 
 
-@pytest.mark.parametrize("method", ["exact", "ode"])
+@pytest.mark.parametrize("method", ["exact", pytest.param("ode", marks=pytest.mark.slow)])
 def test_curve_fit_recovers_known_parameters(method):
     """A synthetic homogeneous curve of known tw, G, tau0 (200 points) from a route
     independent of the fit's: the closed form for the ODE fit, the model's Kvaerno5 solve
@@ -230,8 +230,8 @@ def test_curve_fit_refusals():
 
 
 def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
-    """fit curve --model fluidity on a closed-form CSV: the default method (exact) recovers
-    tw and says which method it used; an unknown method is refused with exit 2."""
+    """fit curve --model fluidity on a closed-form CSV: each method (default exact, and ode)
+    recovers tw and says which method it used; an unknown method is refused with exit 2."""
     strain = 0.1 * np.arange(1, 101)
     stress = np.asarray(fl.homogeneous_exact(fl.FluidityParams(gdot=1e-3, tw=1e6), jnp.asarray(strain)))
     data = tmp_path / "c.csv"
@@ -240,5 +240,9 @@ def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
     assert cli.main(base + ["--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "exact" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-8
+    # the ODE route (its accuracy in the slow test_curve_fit_recovers_known_parameters[ode])
+    assert cli.main(base + ["--method", "ode", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6
     assert cli.main(base + ["--method", "rk4"]) == 2
     assert "method must be one of exact, ode" in capsys.readouterr().err

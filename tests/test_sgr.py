@@ -244,6 +244,7 @@ def _fast_ageing_against_renewal(seeds, **kw):
     return r.strain, r.stress.mean(0), r.stress.std(0, ddof=1) / np.sqrt(seeds), det
 
 
+@pytest.mark.slow
 def test_thermal_fast_against_renewal():
     """Our stepper at x = 0.3 (homogeneous, w = 0: independent elements) against the
     deterministic curve: within 4 standard errors plus 0.1% (the reference's accuracy and
