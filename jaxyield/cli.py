@@ -433,8 +433,9 @@ def _stability_sgr(a):
         keys = (("strain_at_peak", "omega_over_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
                  "predicted_B_at_peak", "predicted_B_max", "measured_B_max", "holds_until_linear", "wall_s")
                 if protocol == "age" else
-                ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_max", "measured_B_max",
-                 "holds_until_quasistatic", "distance_to_peak_quasistatic", "wall_s"))
+                ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_at_peak", "predicted_B_max",
+                 "measured_B_max", "holds_until_quasistatic", "holds_until_linear", "distance_to_peak_linear",
+                 "wall_s"))
         for key in keys:
             print(f"  {key:38s} {_fmt(s.get(key))}")
     return _stability_status(s)

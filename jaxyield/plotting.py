@@ -308,8 +308,8 @@ def epm_stability_figure(res, path):
 def sgr_stability_figure(res, path):
     """Three panels of a :class:`jaxyield.stability.SGRStability`: (a) the renewal curve
     and its slope; (b) the rms strain heterogeneity, predicted (the seed's and the
-    sampling noise's quasi-static responses) against the banded runs'; (c) B, the seed's
-    linear response against the runs'.  Written to ``path``.  (Thermal ageing:
+    sampling noise's quasi-static responses, and the linear response to each run's own
+    sampled elements) against the banded runs'; (c) B, the linear response against the runs'.  Written to ``path``.  (Thermal ageing:
     :func:`sgr_ageing_stability_figure`.)"""
     if hasattr(res, "omega_factor"):
         return sgr_ageing_stability_figure(res, path)
@@ -319,9 +319,10 @@ def sgr_stability_figure(res, path):
         res, [(res.Sigma, "k-", r"$\Sigma(\bar\gamma)$, renewal curve"), (res.dSigma, "C0--", r"$\partial_\gamma\Sigma$"),
               (res.dSeed, "C1:", r"$\partial\Sigma/\partial s$ (seed, autodiff)")],
         f"(a) SGR {s['protocol']}, gdot={s['gdot']:g}, {ann}={s[ann]:g}")
-    _heterogeneity_panels(res, ax, [(res.dgamma_quasistatic(), "k-", "quasi-static: seed and sampling noise"),
+    _heterogeneity_panels(res, ax, [(res.dgamma_quasistatic(), "k:", "quasi-static: seed and sampling noise"),
+                                    (res.rms(res.dgamma_linear), "k-", r"linear response of the runs' elements ($\eta\dot\gamma$ kept)"),
                                     (res.dgamma_seed, "C1--", r"the seed alone ($\delta$ sin $2\pi y$)")],
-                          res.banding_linear, r"the seed's linear response ($\eta\dot\gamma$ kept)",
+                          np.minimum(res.banding_linear.mean(0), 1e3), "linear response (mean over runs)",
                           r"$B=\mathrm{std}_y(\dot\gamma)/\bar{\dot\gamma}$")
     return _save(plt, fig, path)
 

@@ -593,12 +593,41 @@ def epm_stability(gdot, ltilde, *, eta=0.05, w=0.05, streamlines=20, elements=40
 # elements.  sigma_n = Sigma(gamma_n) + delta_n d_s Sigma + noise, d_s Sigma = d<l>/d scale by
 # autodiff through the renewal curve, and Var(noise) = (<l^2> - <l>^2) / M (one element's
 # strain, by the same renewal).  Quasi-static: dgamma_n = -(delta_n d_s Sigma + noise_n)/Sigma'.
+# The linear response (eps = eta gdot kept, as for the EPM) is driven by each run's own
+# elements: the banded run's initial depths (its key), seed included, each element's later
+# depths from rho, in homogeneous shear (:func:`_sgr_streamline_forcing`); so its B is the
+# prediction at the run's noise level, and the seed's response alone is kept beside it.
 
 
 def _seed_offsets(n, delta):
     """delta sin(2 pi y_n), y_n = (n + 1/2)/N, minus its mean (what force balance sees)."""
     d = delta * np.sin(2 * np.pi * (np.arange(n) + 0.5) / n)
     return d - d.mean()
+
+
+def _sgr_streamline_forcing(p, key, n, m, strain, renewals):
+    """sigma_n/G - gamma (n, T) of the M elements of each streamline of the run started from
+    ``key`` (the paper scheme's initial depths, seed included), in homogeneous shear at
+    gdot without coupling: independent elements at x = 0, each yielding when its strain
+    since birth passes its threshold sqrt(2E/k) by gdot tau0 Exp(1) (rate 1/tau0 above
+    threshold) and releasing that strain; the first E is the run's own, the next
+    ``renewals`` - 1 from rho.  Also the fraction of elements whose last sampled yield
+    falls within the grid (0: enough renewals sampled)."""
+    from . import sgr as _sgr
+
+    _, thr = _sgr.sgr_law(p).start(jax.random.split(key, 3)[0], n, m)
+    k_e, k_d = jax.random.split(jax.random.fold_in(key, 0x5E7))
+    later = jnp.sqrt(2.0 * p.xg * jax.random.exponential(k_e, (n, m, renewals - 1), jnp.float64) / p.G)
+    inc = (jnp.concatenate([thr.reshape(n, m, 1).astype(jnp.float64), later], axis=2)
+           + p.gdot * p.tau0 * jax.random.exponential(k_d, (n, m, renewals), jnp.float64))
+    at = jnp.cumsum(inc, axis=2)
+    short = jnp.mean(at[..., -1] <= strain[-1])
+    at, inc = at.reshape(n, -1), inc.reshape(n, -1)
+    order = jnp.argsort(at, axis=1)
+    released = jnp.cumsum(jnp.take_along_axis(inc, order, axis=1), axis=1)
+    idx = jax.vmap(lambda t: jnp.searchsorted(t, strain, side="right"))(jnp.take_along_axis(at, order, axis=1))
+    rel = jnp.where(idx > 0, jnp.take_along_axis(released, jnp.maximum(idx - 1, 0), axis=1), 0.0)
+    return -rel / m, short
 
 
 @dataclasses.dataclass
@@ -616,8 +645,12 @@ class SGRStability(_MeasuredHeterogeneity):
     strain_peak: float
     dgamma_seed: np.ndarray    # rms over streamlines of the seed's quasi-static response
     dgamma_noise: np.ndarray   # rms of the sampling noise's
-    dgamma_linear: np.ndarray  # (N, T) the seed's linear response with eps = eta gdot kept
-    banding_linear: np.ndarray  # (T,) its B = std_n(gdot_n)/gdot (SGR's measure)
+    dgamma_linear: np.ndarray  # (seeds, N, T) each run's linear response (eps = eta gdot kept) to its
+                               # sampled elements' stress (seed and noise), frozen where B reaches B_CAP
+    banding_linear: np.ndarray  # (seeds, T) its B = std_n(gdot_n)/gdot (SGR's measure)
+    dgamma_seed_linear: np.ndarray  # (N, T) the seed's linear response alone
+    banding_seed: np.ndarray   # (T,) its B
+    renewals: int              # yields sampled an element (enough for the window)
     wall_s: float
     measured_dgamma: np.ndarray = None
     measured_strain: np.ndarray = None
@@ -641,13 +674,16 @@ class SGRStability(_MeasuredHeterogeneity):
                    strain_omega_positive=float(self.strain[np.argmax(pos)]) if pos.any() else None,
                    rel_err_omega_vs_minus_dSigma_dt=(float((np.abs(om + dsdt) / scale)[pos].max())
                                                      if pos.any() else None),
-                   omega_over_minus_dSigma_dt=1.0 / eps,
-                   predicted_B_max=float(self.banding_linear.max()),
-                   predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
+                   omega_over_minus_dSigma_dt=1.0 / eps, seeds=int(self.banding_linear.shape[0]),
+                   predicted_B_max=float(np.mean(self.banding_linear.max(axis=-1))),
+                   predicted_B_capped=bool(np.any(self.banding_linear.max(axis=-1) >= B_CAP * (1 - 1e-9))),
+                   predicted_B_at_peak=(float(np.mean(self.banding_linear[:, int(np.argmax(self.Sigma))]))),
+                   predicted_B_max_seed=float(self.banding_seed.max()),
                    measured_B_max=None, wall_s=self.wall_s)
         out["ok"], out["failure"] = self.health(Sigma=self.Sigma, dSigma=self.dSigma, dSeed=self.dSeed,
                                                 dgamma_seed=self.dgamma_seed, dgamma_noise=self.dgamma_noise,
-                                                banding_linear=self.banding_linear)
+                                                dgamma_linear=self.dgamma_linear, banding_linear=self.banding_linear,
+                                                banding_seed=self.banding_seed)
         if self.measured_dgamma is not None:
             out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
             # from where the prediction reaches 1e-4 (a few yields a streamline: before, the
@@ -655,7 +691,8 @@ class SGRStability(_MeasuredHeterogeneity):
             qs = self.dgamma_quasistatic()
             start = float(self.strain[np.argmax(qs >= 1e-4)]) if np.any(qs >= 1e-4) else 0.2
             out["compared_from"] = start
-            for name, pred in (("quasistatic", qs), ("seed", self.dgamma_seed)):
+            for name, pred in (("quasistatic", qs), ("seed", self.dgamma_seed),
+                               ("linear", self.rms(self.dgamma_linear))):
                 h = self.holds_until(pred, start=start)
                 out[f"holds_until_{name}"] = h
                 out[f"distance_to_peak_{name}"] = (None if h is None or self.strain_peak is None
@@ -721,13 +758,26 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
         with np.errstate(divide="ignore", invalid="ignore"):
             dg_seed = rms_off * np.abs(p.G * dm1) / np.abs(slope)
             dg_noise = np.sqrt(np.maximum(m2 - m1**2, 0.0) / m * (n - 1) / n) * p.G / np.abs(slope)
+        grid, sl = jnp.asarray(strain), jnp.asarray(slope)
         dF = jnp.asarray(offs[:, None] * (p.G * dm1)[None, :])
-        dgam, rate = (np.asarray(a) for a in jax.jit(_epm_linear)(p, dF, jnp.asarray(strain), jnp.asarray(slope)))
+        dgam_s, rate_s = (np.asarray(a) for a in jax.jit(_epm_linear)(p, dF, grid, sl))
         with np.errstate(invalid="ignore", over="ignore"):
-            banding = rate.std(axis=0)
-        banding, dgam = _freeze_at_cap(banding, dgam)
+            b_seed, dgam_s = _freeze_at_cap(rate_s.std(axis=0), dgam_s)
+        # each run's own elements (seed and sampling noise), one run at a time (memory ~ N M renewals)
+        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+        for renewals in (16, 32, 64, 128, 256):
+            def one(k, K=renewals):
+                F, short = _sgr_streamline_forcing(p, k, n, m, grid, K)
+                return _epm_linear(p, F - jnp.mean(F, axis=0, keepdims=True), grid, sl) + (short,)
+            dgam, rate, short = (np.asarray(a) for a in jax.jit(lambda ks: jax.lax.map(one, ks))(keys))
+            if short.max() == 0:
+                break
+        else:
+            raise ValueError(f"strain_max ({strain[-1]:g}) too long: elements yield more than 256 times in it")
+        with np.errstate(invalid="ignore", over="ignore"):
+            banding, dgam = _freeze_at_cap(rate.std(axis=1), dgam)
         out = SGRStability(p, n, m, strain, S + float(p.eta * p.gdot), slope, p.G * dm1, m2 - m1**2, gp,
-                           dg_seed, dg_noise, dgam, banding, 0.0)
+                           dg_seed, dg_noise, dgam, banding, dgam_s, b_seed, renewals, 0.0)
         if banded:
             _sgr_banded(out, p, strain[-1], n, m, seeds, seed, dt, save_every)
         out.wall_s = time.perf_counter() - t0

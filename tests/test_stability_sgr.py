@@ -52,6 +52,30 @@ def test_seed_response_by_autodiff_against_central_differences():
     assert np.max(np.abs(d - fd)) < 1e-5 * np.max(np.abs(fd)) and np.max(np.abs(fd)) > 0.01
 
 
+def test_sampled_forcing_against_the_renewal_moments():
+    """The linear response's forcing (each run's own elements in homogeneous shear, no seed:
+    quench x0 = 1.5, gdot tau0 = 1e-3) against the renewal moments, an independent route:
+    the mean element strain over 1000 x 200 elements within 5 standard errors, the variance
+    of the streamline means over the 1000 streamlines within 4 of its relative standard
+    error sqrt(2/999) of Var(l)/M; and a window longer than the sampled yields is flagged."""
+    n, m, du = 1000, 200, 0.0025
+    with x64():
+        p = sgr.sgr_params(1e-3, 1.5, protocol="quench", delta=0.0)
+        L = int(round(3.0 / du)) + 1
+        m1, m2 = (np.asarray(a) for a in sgr.renewal_moments(p, L, du))
+        at = np.array([0.5, 1.5, 3.0])
+        idx = np.round(at / du).astype(int)
+        F, short = jax.jit(lambda k: st._sgr_streamline_forcing(p, k, n, m, jnp.asarray(at), 32))(jax.random.PRNGKey(3))
+        _, short2 = st._sgr_streamline_forcing(p, jax.random.PRNGKey(3), 4, 50, jnp.asarray(at), 2)
+    F = np.asarray(F)
+    assert float(short) == 0.0 and float(short2) > 0.1  # 40% of the elements yield twice by strain 3
+    var_l = m2[idx] - m1[idx] ** 2
+    mean_l = at + F.mean(axis=0)
+    assert np.all(np.abs(mean_l - m1[idx]) < 5 * np.sqrt(var_l / (n * m))), (mean_l, m1[idx])
+    ratio = F.var(axis=0, ddof=1) / (var_l / m)
+    assert np.all(np.abs(ratio - 1) < 4 * np.sqrt(2 / (n - 1))), ratio
+
+
 @pytest.fixture(scope="module")
 def banded():  # 15 s (the paper scheme's compile): with its test in the slow set
     return st.sgr_stability(1e-2, 1.5, protocol="quench", streamlines=16, elements=1000, seeds=2, banded=True)
@@ -75,11 +99,19 @@ def test_quasistatic_prediction_follows_the_banded_runs(banded):
     """The rms strain heterogeneity of 2 x 16 streamlines (rms se ~13%) against the
     quasi-static prediction (sampling noise and seed) from where it reaches 1e-4 to 0.4
     before the peak: the mean ratio within 20%, every save within a factor 2; the seed
-    alone is far below (the noise of M = 1000 elements dominates delta = 1e-3)."""
+    alone is far below (the noise of M = 1000 elements dominates delta = 1e-3); the linear
+    response to the runs' own elements follows them too, streamline by streamline."""
     r = banded
     s, pred, win = _follows(r, r.dgamma_quasistatic(), before=0.4)
     seed = np.interp(s, r.strain, r.dgamma_seed)
     assert np.all(seed[win] < 0.1 * pred[win])
+    # the linear response to each run's own elements: the same rms, and streamline by
+    # streamline (measured correlation 0.96 at strain 0.5, 0.93 at 1.0; 32 streamlines)
+    _follows(r, r.rms(r.dgamma_linear), before=0.4)
+    for g in (0.5, 1.0):
+        a = r.measured_dgamma[:, :, np.argmin(np.abs(r.measured_strain - g))].ravel()
+        b = r.dgamma_linear[:, :, np.argmin(np.abs(r.strain - g))].ravel()
+        assert np.corrcoef(a, b)[0, 1] > 0.8
     out = r.summary()
     assert out["measured_B_max"] > 3 and out["predicted_B_capped"]
     assert abs(out["omega_over_minus_dSigma_dt"] - 2000.0) < 1e-9
