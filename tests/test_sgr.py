@@ -322,6 +322,26 @@ def test_hard_cases_laws_and_curves(hom_fn):
     assert r.ok.all() and np.all(np.isfinite(r.stress))
 
 
+def test_default_windows_end_past_the_peak_for_every_protocol(hom_fn):
+    """Each protocol's default window (ageing included) is min(wide, peak + max(3, peak)),
+    wide = 3 + 2 sqrt(2 <E>), peak the first peak of the deterministic curve found here on
+    its own grid (0.005 over the wide window); an old sample's window is much shorter than
+    the wide one."""
+    cases = [sgr.sgr_params(1e-2, 1e6, protocol="age", x=0.3), sgr.sgr_params(1e-2, 1.5, protocol="quench"),
+             sgr.sgr_params(1e-2, 1e-2, protocol="cool")]
+    with x64():
+        for p in cases:
+            wide = 3.0 + 2.0 * np.sqrt(2.0 * float(sgr.trap_law(p).mean()))
+            strain = jnp.asarray(save_grid(wide, 0.005, 2)[0])
+            stress = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
+            i = next(j for j in range(1, stress.size - 1) if stress[j] >= stress[j - 1] and stress[j] > stress[j + 1])
+            peak = float(strain[i])
+            want = min(wide, peak + max(3.0, peak))
+            assert abs(sgr.default_strain_max(p) - want) < 0.02, (p.protocol, sgr.default_strain_max(p), want)
+            if p.protocol == "age":
+                assert want < 0.7 * wide
+
+
 def test_homogeneous_overshoot_uses_the_exact_steady_stress_whatever_the_window(hom_fn):
     """A deep quench (x0 = 1.1) settles long after its peak and drop: at the end of its
     default window the tail mean is still far above the steady stress.  The homogeneous
