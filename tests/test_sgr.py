@@ -216,11 +216,16 @@ def _thermal_against_renewal(x, dt, elements, seeds, slack, gdot=1e-2):
     return det
 
 
-def test_thermal_paper_scheme_against_renewal_and_x_to_zero():
-    """Ageing at x = 0.3 sheared at x = 0.3: ensemble against the deterministic curve; and
-    x = 1e-3 against x = 0 in the deterministic curve (the athermal limit is continuous)."""
+@pytest.mark.slow
+def test_thermal_paper_scheme_against_renewal():
+    """Ageing at x = 0.3 sheared at x = 0.3: the paper scheme's ensemble against the
+    deterministic curve."""
     det = _thermal_against_renewal(0.3, 0.05, 2000, 4, 6e-3, gdot=3e-2)
     assert det.max() > 1.15  # an overshoot: aged
+
+
+def test_x_to_zero_in_the_deterministic_curve():
+    """x = 1e-3 against x = 0 in the deterministic curve (the athermal limit is continuous)."""
     with x64():
         strain = jnp.asarray(save_grid(4.0, 0.005, 2)[0])
         hom = jax.jit(sgr.homogeneous_curves)
