@@ -55,19 +55,16 @@ def _fl_y0(p):
     return (jnp.zeros((), jnp.float64), jnp.log(p.tw))
 
 
-# The homogeneous system is not stiff: both its rates, 1/tau and gdot/(1 + gdot tau0), are
-# at most ~gdot once the stress matters (tau >= 1/gdot on the way down from tw), so an
-# explicit solver is right.  Tsit5 against Kvaerno5 (Chord root finder): peaks 1e-11
-# instead of 1e-9 from the closed form, 10x faster solves, half the compile time of a
-# curve fit (README, fits).  The step is capped at a strain of 1: on the loading ramp of
-# an old sample (sigma = G gdot t exactly, tau ~ tw) the error estimate vanishes and an
-# uncapped step would jump past the peak.
+# The homogeneous system is not stiff (see jaxyield.fluidity.solve_homogeneous): Tsit5
+# against Kvaerno5 (Chord root finder) gave peaks 1e-11 instead of 1e-9 from the closed
+# form, 10x faster solves, half the compile time of a curve fit (README, fits), with the
+# same step cap as the model's solve (fl.DSTRAIN_MAX strain).
 _SOLVER = dfx.Tsit5()
-DSTRAIN_MAX = 1.0
+DSTRAIN_MAX = fl.DSTRAIN_MAX
 
 
 def _controller(p):
-    return dfx.PIDController(rtol=RTOL_ODE, atol=RTOL_ODE, dtmax=DSTRAIN_MAX / p.gdot)
+    return fl.homogeneous_controller(p, RTOL_ODE, RTOL_ODE)
 
 
 def fluidity_peak(p: fl.FluidityParams):

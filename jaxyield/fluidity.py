@@ -11,7 +11,8 @@ Three integrators, each a kernel returning :class:`jaxyield.Curves` on the saved
 grid (uniform from 0, possibly padded by repeats of its last value):
 
 * :func:`solve_homogeneous` -- banding forbidden, a 0-D ODE in (sigma, log tau) with
-  diffrax (adaptive Kvaerno5, L-stable); :func:`homogeneous_exact` is its closed form.
+  diffrax (adaptive Tsit5, explicit: the system is not stiff, see there);
+  :func:`homogeneous_exact` is its closed form.
 * :func:`solve_banded` with ``method="fast"`` -- method of lines on N cells, the noise as
   the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma.  Its force-balance
   fluctuation mode (rate G/eta) is eliminated adiabatically; the slow (sigma, log tau)
@@ -136,24 +137,46 @@ def _homog_vf(t, y, p):
     return (p.G * p.gdot - sigma * rate, rate - a)
 
 
+# The homogeneous system is not stiff: its rates, 1/tau and gdot/(1 + gdot tau0), are at
+# most ~gdot once the stress matters (tau >= 1/gdot on the way down from tw), so an
+# explicit solver is right: Tsit5 against Kvaerno5 at rtol 1e-10 (session 14, six points
+# gdot 1e-5 ... 1, tw 1e-3 ... 1e30): errors against the closed form 50-300x smaller,
+# warm solves 1 ms against 8-130 ms.  The step is capped at a strain of DSTRAIN_MAX: on
+# the loading ramp of an old sample (sigma = G gdot t exactly, tau ~ tw) the error
+# estimate vanishes and an uncapped step would jump past the peak.
+DSTRAIN_MAX = 1.0
+
+
+def homogeneous_controller(p, rtol, atol):
+    """The adaptive step control of the homogeneous solves: PID, steps <= DSTRAIN_MAX strain."""
+    return dfx.PIDController(rtol=rtol, atol=atol, dtmax=DSTRAIN_MAX / p.gdot)
+
+
+HOMOGENEOUS_SOLVERS = {"tsit5": dfx.Tsit5, "kvaerno5": dfx.Kvaerno5}
+
+
 def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtype=jnp.float64,
-                      max_steps=100_000):
-    """Homogeneous ("banding forbidden") run: adaptive Kvaerno5 on (sigma, log tau).
-    Returns :class:`jaxyield.Curves` (banding 0) on the saved strains ``strain``.
+                      max_steps=100_000, solver="tsit5"):
+    """Homogeneous ("banding forbidden") run: adaptive Tsit5 on (sigma, log tau), steps
+    of at most DSTRAIN_MAX strain.  Returns :class:`jaxyield.Curves` (banding 0) on the
+    saved strains ``strain``.  solver: "tsit5" (default) or "kvaerno5" (implicit, the
+    default before session 14; kept for comparison, see scripts/bench_fluidity.py).
 
     float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
     agrees with float64 to ~1e-5 relative with rtol >= 1e-6.
     """
     if dtype == jnp.float64:
         require_x64("solve_homogeneous(dtype=float64)")
+    if solver not in HOMOGENEOUS_SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(HOMOGENEOUS_SOLVERS)} (got {solver!r})")
     check_strain(strain)
     strain = jnp.asarray(strain, dtype)
     pc = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
     y0 = (jnp.zeros((), dtype), jnp.log(pc.tw).astype(dtype))
     ts = strain / pc.gdot
     sol = dfx.diffeqsolve(
-        dfx.ODETerm(_homog_vf), dfx.Kvaerno5(), ts[0], ts[-1], None, y0, args=pc,
-        saveat=dfx.SaveAt(ts=ts), stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
+        dfx.ODETerm(_homog_vf), HOMOGENEOUS_SOLVERS[solver](), ts[0], ts[-1], None, y0, args=pc,
+        saveat=dfx.SaveAt(ts=ts), stepsize_controller=homogeneous_controller(pc, rtol, atol),
         max_steps=max_steps, throw=False,
     )
     stress = sol.ys[0] + pc.eta * pc.gdot

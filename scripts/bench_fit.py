@@ -152,7 +152,7 @@ def model_fit_rows():
 def curve_fit_rows():
     """fit_curve of tw, G, tau0 to 200 points of a homogeneous curve with additive noise
     0.01 (the case tests/test_fit.py checks): the data from the closed form, the fit by
-    the diffrax solve (method "ode"), then the data from the model's Kvaerno5 solve
+    the diffrax solve (method "ode"), then the data from the model's own solve
     (rtol 1e-12), the fit by the closed form (method "exact", the default)."""
     truth = dict(gdot=1e-3, tw=3e6, G=1.2, tau0=0.8, eta=0.05)
     free = ("tw", "G", "tau0")

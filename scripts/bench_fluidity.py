@@ -8,12 +8,14 @@ Run from the repository root:
 
 Useful options: --seeds N (default 10), --repeats N (default 3), --fair-grid N (default
 300), --grid N (our grid, default 300), --skip-n3000, --seeds-n3000 N (default 2),
---skip-slow, --out FILE (default out/bench_fluidity.md; a .json is written next to it).
+--skip-slow, --homogeneous-only (section 1 alone, about a minute), --out FILE (default
+out/bench_fluidity.md; a .json is written next to it).
 
 It prints one markdown table (also written to --out) with three sections:
 
-1. homogeneous: the adaptive Kvaerno5 solve at rtol 1e-4 ... 1e-10, timed and compared with
-   the closed form ``homogeneous_exact`` (max relative error of Sigma(gamma)).
+1. homogeneous: the adaptive Tsit5 solve at rtol 1e-4 ... 1e-10 (through run_fluidity, and
+   the jitted kernel with Tsit5 and with Kvaerno5, the solver before session 14), timed and
+   compared with the closed form ``homogeneous_exact`` (max relative error of Sigma(gamma)).
 2. banded: for each (gdot, tw) the paper's scheme (explicit Euler, Dt = 0.01) on its
    published grid of 3000 cells, on the fair grid (the reference for every comparison)
    and on 100 cells, then our method ("fast") at rtol 1e-3 ... 1e-6.  Noise paths differ
@@ -36,6 +38,7 @@ import datetime
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from benchlib import fmt, make_log, ratio, table, timed, write_report
 
@@ -140,11 +143,23 @@ def bench_homogeneous(args):
                 gdot, tw, homogeneous=True, rtol=rtol, strain_max=strain_max), args.repeats)
             exact = np.asarray(jy.homogeneous_exact(p, res.strain))
             err = np.max(np.abs(np.asarray(res.stress[0]) - exact) / np.abs(exact))
-            row = make_row("homogeneous", gdot, tw, "homogeneous (Kvaerno5)", 1, rtol, 1, wall)
+            row = make_row("homogeneous", gdot, tw, "homogeneous (Tsit5)", 1, rtol, 1, wall)
             row.update(curve_err=float(err), n_steps=int(res.n_steps[0]))
             if not bool(res.ok[0]):
                 row["note"] = f"solver failed ({row['n_steps']} steps)"
             rows.append(row)
+            # the kernel itself, jitted, with each solver (Kvaerno5: the default before session 14)
+            for solver in ("tsit5", "kvaerno5"):
+                with jax.enable_x64(True):
+                    grid = jnp.asarray(res.strain)
+                    fn = jax.jit(lambda q, g, solver=solver, rtol=rtol: jy.solve_homogeneous(
+                        q, g, rtol=rtol, atol=rtol, solver=solver))
+                    t = timed(lambda: jax.block_until_ready(fn(p, grid)), max(args.repeats, 5), warmup=1)
+                    cur, wall = t.last, t.median
+                    err = np.max(np.abs(np.asarray(cur.stress) - exact) / np.abs(exact))
+                row = make_row("homogeneous", gdot, tw, f"kernel, {solver}", 1, rtol, 1, wall)
+                row.update(curve_err=float(err), n_steps=int(cur.n_steps))
+                rows.append(row)
     return rows
 
 
@@ -336,6 +351,7 @@ def main():
     ap.add_argument("--seeds-n3000", type=int, default=2)
     ap.add_argument("--skip-slow", action="store_true",
                     help="estimate the slow paper run at gdot=1e-5 instead of running it")
+    ap.add_argument("--homogeneous-only", action="store_true", help="section 1 only (about a minute)")
     ap.add_argument("--out", default="out/bench_fluidity.md")
     args = ap.parse_args()
     cases = BANDED_CASES
@@ -347,15 +363,18 @@ def main():
     t0 = time.perf_counter()
     log(f"devices {jax.devices()}, jax {jax.__version__}, args {vars(args)}")
     rows = bench_homogeneous(args)
-    for gdot, tw in cases:
-        rows += bench_banded_case(gdot, tw, args)
-    # an estimate of the slow paper run scales the slowest benchmarked shear rate's cost
-    est_case = min(cases, key=lambda c: (c[0], -c[1]))
-    rows += bench_slow(args, est_case)
-    target_lines, target_flags = targets(rows, args)
+    if args.homogeneous_only:
+        target_lines, target_flags = ["(section 1 only)"], {}
+    else:
+        for gdot, tw in cases:
+            rows += bench_banded_case(gdot, tw, args)
+        # an estimate of the slow paper run scales the slowest benchmarked shear rate's cost
+        est_case = min(cases, key=lambda c: (c[0], -c[1]))
+        rows += bench_slow(args, est_case)
+        target_lines, target_flags = targets(rows, args)
     runtime = time.perf_counter() - t0
 
-    mode = "quick" if args.quick else "full"
+    mode = "quick" if args.quick else ("homogeneous only" if args.homogeneous_only else "full")
     md = [f"# Fluidity benchmark ({mode})", "",
           f"{datetime.datetime.now().isoformat(timespec='seconds')}; device {jax.devices()[0]}; "
           f"jax {jax.__version__}; seeds {args.seeds}; repeats {args.repeats}; fair grid "

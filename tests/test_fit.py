@@ -153,7 +153,7 @@ def test_cli_fit_overshoot(capsys):
 @pytest.mark.parametrize("method", ["exact", pytest.param("ode", marks=pytest.mark.slow)])
 def test_curve_fit_recovers_known_parameters(method):
     """A synthetic homogeneous curve of known tw, G, tau0 (200 points) from a route
-    independent of the fit's: the closed form for the ODE fit, the model's Kvaerno5 solve
+    independent of the fit's: the closed form for the ODE fit, the model's own solve
     (rtol 1e-12) for the closed-form fit.  Recovered to 1e-5 without noise; with Gaussian
     noise (std 0.01, fixed keys) each within 3 of its reported standard deviations (from
     the Hessian of the loss), which are themselves about right (the noisy fit's spread

@@ -62,6 +62,20 @@ def test_float32_homogeneous_peak_within_1e3_of_float64():
     assert abs(peak32 - peak64) / peak64 < 1e-3
 
 
+def test_homogeneous_solvers_agree_and_an_unknown_one_is_refused():
+    """Tsit5 (the default) and Kvaerno5 give the closed-form curve (tw = 1e12 at 1e-3,
+    an old sample's long loading ramp, on which an uncapped explicit step would jump past
+    the peak); an unknown solver is refused in one line."""
+    p = jy.fluidity_params(1e-3, 1e12)
+    strain = jy.strain_grid(30.0, 0.01)
+    exact = np.asarray(jy.homogeneous_exact(p, strain))
+    for solver, tol in (("tsit5", 1e-8), ("kvaerno5", 1e-6)):
+        r = jy.solve_homogeneous(p, strain, solver=solver)
+        assert np.max(np.abs(np.asarray(r.stress) - exact)) < tol * exact.max(), solver
+    with pytest.raises(ValueError, match="solver must be one of tsit5, kvaerno5"):
+        jy.solve_homogeneous(p, strain, solver="rk4")
+
+
 def test_kernels_refuse_float32_and_run_functions_scope_float64():
     p = jy.fluidity_params(1e-2, 1e6)
     strain = jy.strain_grid(1.0, 0.1)
