@@ -64,10 +64,17 @@ def compiled(kind, static, fn, *args, out=None, compiler_options=None):
             flat = lambda *xs: tuple(jax.tree_util.tree_leaves(fn(*jax.tree_util.tree_unflatten(treedef, xs))))
             exported = _load_exported(path)
             if exported is None:
-                exported = jax.export.export(jax.jit(flat))(*leaves)
-                _store_exported(path, exported)  # best effort: a failure only costs a retrace
-            inner = jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
-            exe = lambda *a: out(inner(*jax.tree_util.tree_leaves(a)))
+                try:
+                    exported = jax.export.export(jax.jit(flat))(*leaves)
+                except NotImplementedError:  # e.g. a host callback: no disk copy of the trace
+                    exported = None
+                else:
+                    _store_exported(path, exported)  # best effort: a failure only costs a retrace
+            if exported is None:
+                exe = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+            else:
+                inner = jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
+                exe = lambda *a: out(inner(*jax.tree_util.tree_leaves(a)))
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t
 

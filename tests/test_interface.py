@@ -262,3 +262,19 @@ def test_mean_shear_rate_is_the_imposed_one_in_the_banded_fluidity_methods():
             sigma_mean = np.asarray(c.stress) - 0.05 * 1e-2
             assert np.median(np.asarray(c.banding)[1:]) > 0.3, method  # the cells differ
             np.testing.assert_allclose(sigma_mean, FL_GRID, rtol=1e-6, atol=1e-9, err_msg=method)
+
+
+def test_a_program_with_a_host_callback_compiles_with_the_disk_cache_on():
+    """jax.export cannot serialise a host callback; with the persistent cache on (as in this
+    suite and the CLI) compiled() then keeps no disk copy of the trace and compiles as
+    usual (it raised NotImplementedError before, seen in a banded fluidity stability run)."""
+    from jaxyield import _runtime
+
+    assert jax.config.jax_compilation_cache_dir  # the export path is the one taken
+
+    def fn(x):
+        jax.debug.callback(lambda v: None, x)
+        return (2.0 * x,)
+
+    exe, _ = _runtime.compiled("test-host-callback", (), fn, jnp.arange(3.0), out=lambda leaves: leaves)
+    np.testing.assert_allclose(np.asarray(exe(jnp.arange(3.0))[0]), [0.0, 2.0, 4.0])
