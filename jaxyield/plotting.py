@@ -309,8 +309,8 @@ def sgr_stability_figure(res, path):
     """Three panels of a :class:`jaxyield.stability.SGRStability`: (a) the renewal curve
     and its slope; (b) the rms strain heterogeneity, predicted (the seed's and the
     sampling noise's quasi-static responses, and the linear response to each run's own
-    sampled elements) against the banded runs'; (c) B, the linear response against the runs'.  Written to ``path``.  (Thermal ageing:
-    :func:`sgr_ageing_stability_figure`.)"""
+    sampled elements) against the banded runs'; (c) B, the linear response against the
+    runs'.  Written to ``path``.  (Thermal ageing: :func:`sgr_ageing_stability_figure`.)"""
     if hasattr(res, "omega_factor"):
         return sgr_ageing_stability_figure(res, path)
     s = res.summary()

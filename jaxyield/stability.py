@@ -32,6 +32,7 @@ the covariance together, float64.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from functools import partial
@@ -630,6 +631,16 @@ def _sgr_streamline_forcing(p, key, n, m, strain, renewals):
     return -rel / m, short
 
 
+@functools.partial(jax.jit, static_argnums=(4, 5, 6))
+def _sgr_runs_linear(p, keys, grid, slope, n, m, renewals):
+    """(dgamma, rates, short) of :func:`_epm_linear` driven by each run's own elements
+    (:func:`_sgr_streamline_forcing`), one run (key) at a time: memory ~ N M renewals."""
+    def one(k):
+        F, short = _sgr_streamline_forcing(p, k, n, m, grid, renewals)
+        return _epm_linear(p, F - jnp.mean(F, axis=0, keepdims=True), grid, slope) + (short,)
+    return jax.lax.map(one, keys)
+
+
 @dataclasses.dataclass
 class SGRStability(_MeasuredHeterogeneity):
     """The athermal SGR's quasi-static linear analysis (numpy arrays over ``strain``)."""
@@ -766,10 +777,7 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
         # each run's own elements (seed and sampling noise), one run at a time (memory ~ N M renewals)
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         for renewals in (16, 32, 64, 128, 256):
-            def one(k, K=renewals):
-                F, short = _sgr_streamline_forcing(p, k, n, m, grid, K)
-                return _epm_linear(p, F - jnp.mean(F, axis=0, keepdims=True), grid, sl) + (short,)
-            dgam, rate, short = (np.asarray(a) for a in jax.jit(lambda ks: jax.lax.map(one, ks))(keys))
+            dgam, rate, short = (np.asarray(a) for a in _sgr_runs_linear(p, keys, grid, sl, n, m, renewals))
             if short.max() == 0:
                 break
         else:
