@@ -255,18 +255,54 @@ def init(p, law, key, n, m, *, pad):
         t_left=jnp.full((), jnp.inf), wq=zc(), jrate=jnp.zeros((n,)), jpred=jnp.zeros((n,)))
 
 
-def _compact_words(near, count_cap, block):
-    """Indices of the True entries of a flat mask, in order, without a cumsum over all
-    elements (slow here): pack 32 flags a word, prefix-sum the popcounts, then find each
-    output's word by bisection and its bit by a 5-step popcount bisection.  Work ~ one
-    pass + (number found); returns (idx padded with mask.size to count_cap, count)."""
-    s = near.shape[0]
-    nw = -(-s // 32)
-    bits = jnp.zeros((nw * 32,), jnp.uint32).at[:s].set(near.astype(jnp.uint32)).reshape(nw, 32)
-    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32)[None, :], axis=1, dtype=jnp.uint32)
-    incl = jnp.cumsum(jax.lax.population_count(words).astype(jnp.int32))
+def _prefix_sum(x):
+    """Inclusive prefix sum of a float32 vector of small integers (exact while the total
+    is below 2^24), by 32-wide triangular products, recursively over the block totals.
+    On the CPU this is 2-4x faster than jnp.cumsum at the sizes of a block or a queue
+    chunk, and several times faster over the 50k words of a rebuild (measured; README,
+    SGR per-step cost)."""
+    b = x.shape[0]
+    blocks = jnp.pad(x, (0, -b % 32)).reshape(-1, 32)
+    inner = jnp.matmul(blocks, jnp.triu(jnp.ones((32, 32), jnp.float32)), precision=jax.lax.Precision.HIGHEST)
+    if inner.shape[0] == 1:
+        return inner.ravel()[:b]
+    tot = inner[:, -1]
+    return (inner + (_prefix_sum(tot) - tot)[:, None]).ravel()[:b]
+
+
+def _ranks(y):
+    """Inclusive running count of a boolean vector (int32); jnp.nonzero, two cumsums and
+    a scatter, costs 4x more than a scatter by these ranks at a block's size."""
+    return _prefix_sum(y.astype(jnp.float32)).astype(jnp.int32)
+
+
+def _append(q, qlen, y, values):
+    """q with the entries of ``values`` where y written in order from qlen (beyond the
+    buffer dropped: the queue's overflow check catches that)."""
+    return q.at[jnp.where(y, qlen + _ranks(y) - 1, q.shape[0])].set(values, mode="drop")
+
+
+def _pack(mask):
+    """A boolean (n, m) or flat mask as 32 flags a uint32 word (flat order), padded with
+    False to a whole word (no copy when the size is a multiple of 32)."""
+    flat = mask.ravel()
+    bits = jnp.pad(flat, (0, -flat.shape[0] % 32)).reshape(-1, 32).astype(jnp.uint32)
+    return jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32)[None, :], axis=1, dtype=jnp.uint32)
+
+
+def _compact_words(words, size, out, block):
+    """Indices of the set flags of packed ``words`` (see _pack; ``size`` flags), in
+    order, without a cumsum over all elements (slow here): prefix-sum the popcounts, then
+    find each output's word by bisection and its bit by a 5-step popcount bisection.
+    Work ~ one pass + (number found).  Returns (out with the indices written from 0 and
+    ``size`` after them to the end of their last block (later entries are left as they
+    were: readers mask by the count), count).  Writing into the old list instead of a
+    fresh array saves a fill and a copy of the whole buffer per rebuild."""
+    s = size
+    nw = words.shape[0]
+    pop = jax.lax.population_count(words).astype(jnp.int32)
+    incl = _prefix_sum(pop.astype(jnp.float32)).astype(jnp.int32) if s < 2**24 else jnp.cumsum(pop)
     count = incl[-1]
-    out0 = jnp.full((count_cap,), s, jnp.int32)
 
     def body(c):
         b, out = c
@@ -282,7 +318,7 @@ def _compact_words(near, count_cap, block):
         idx = jnp.where(q < count, w * 32 + lo, s)
         return b + 1, jax.lax.dynamic_update_slice(out, idx, (b * block,))
 
-    _, out = jax.lax.while_loop(lambda c: c[0] * block < count, body, (jnp.zeros((), jnp.int32), out0))
+    _, out = jax.lax.while_loop(lambda c: c[0] * block < count, body, (jnp.zeros((), jnp.int32), out))
     return out, count
 
 
@@ -350,14 +386,22 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         near = clock <= bound
         clock = jnp.where(near, clock, clock - bound)
         t_left = jnp.asarray(t_h, jnp.float64)
+        words = _pack(near)
     else:
-        dist = (thr_nm - jnp.abs(l_rel.reshape(n, m) + g32[:, None])).ravel()
-        rho = jnp.sum((dist < m_ceil).reshape(n, m), axis=1, dtype=jnp.int32) / m_ceil
+        dist = lambda l: thr_nm - jnp.abs(l.reshape(n, m) + g32[:, None])
+        if m % 32 == 0:  # counted from packed flags: a bool reduction over m is 4x slower
+            within = jax.lax.population_count(_pack(dist(l_rel) < m_ceil)).astype(jnp.int32)
+            count = jnp.sum(within.reshape(n, m // 32), axis=1)
+        else:
+            count = jnp.sum(dist(l_rel) < m_ceil, axis=1, dtype=jnp.int32)
+        rho = count / m_ceil
         grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
         margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
-        near = dist < jnp.repeat(margin.astype(jnp.float32), m)
+        # the barrier makes XLA compute the distances again instead of storing them
+        # (a pass over 1.6M elements costs less than writing and reading them back)
+        words = _pack(dist(jax.lax.optimization_barrier(l_rel)) < margin.astype(jnp.float32)[:, None])
         t_left = st.t_left
-    wi, wlen = _compact_words(near, st.wi.shape[0], block)
+    wi, wlen = _compact_words(words, s, st.wi, block)
 
     def gather(start, valid, c):
         wl, wc, slot, wthr = c
@@ -415,9 +459,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = jax.lax.dynamic_update_slice(wc, jnp.where(y, BIG, jnp.where(valid, left, ck)), (start,))
         if thermal:
             wq = jax.lax.dynamic_update_slice(wq, jnp.where(y, t_y, 0.0), (start,))
-        pos = jnp.nonzero(y, size=block, fill_value=block - 1)[0]
-        qpos = jax.lax.dynamic_update_slice(qpos, start + pos.astype(jnp.int32), (qlen,))
-        qty = jax.lax.dynamic_update_slice(qty, t_y[pos], (qlen,))
+        qpos = _append(qpos, qlen, y, start + jnp.arange(block, dtype=jnp.int32))
+        qty = _append(qty, qlen, y, t_y)
         return wc, qpos, qty, qlen + jnp.sum(y, dtype=jnp.int32), wq
 
     wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
@@ -441,7 +484,9 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
         ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
         yes = (head + jnp.arange(chunk)) < qlen
-        wp = jnp.where(yes, wp, 0)
+        # entries past qlen are stale (earlier steps', possibly later than this h: their
+        # decay factor would overflow to inf, and 0 * inf is NaN)
+        wp, ty = jnp.where(yes, wp, 0), jnp.where(yes, ty, 0.0)
         cols = jax.random.randint(k_t, (chunk, 3), 0, m, dtype=jnp.int32)
         if thermal:
             # skip entries cancelled by a kick (see below)
@@ -479,9 +524,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             t_r = jnp.minimum(ty + hit(jnp.zeros_like(after), after, rest_r, e_new, fresh * tau0), h32)
             wc = wc.at[drop].set(jnp.where(ry, BIG, left_r), mode="drop")
             wq = wq.at[drop].set(jnp.where(ry, t_r, ty), mode="drop")
-            pos = jnp.nonzero(ry, size=chunk, fill_value=chunk - 1)[0]
-            qpos = jax.lax.dynamic_update_slice(qpos, wp[pos], (qlen,))
-            qty = jax.lax.dynamic_update_slice(qty, t_r[pos], (qlen,))
+            qpos = _append(qpos, qlen, ry, wp)
+            qty = _append(qty, qlen, ry, t_r)
             qlen = qlen + jnp.sum(ry, dtype=jnp.int32)
         else:
             wc = wc.at[drop].set(fresh, mode="drop")
@@ -523,7 +567,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             # outsiders kicked to within the margin of threshold join W
             near = (thr_t - jnp.abs(lt + gref32[trow])) < st.margin.astype(jnp.float32)[trow] + 1e-6
         new = win & ~member & near
-        rank = jnp.cumsum(new, dtype=jnp.int32) - 1
+        rank = _ranks(new) - 1
         npos = jnp.where(new, wlen + rank, wl.shape[0])
         wi = wi.at[npos].set(tgt, mode="drop")
         wl = wl.at[npos].set(lt, mode="drop")
@@ -567,9 +611,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
             wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
-        pos = jnp.nonzero(cy, size=k3, fill_value=k3 - 1)[0]
-        qpos = jax.lax.dynamic_update_slice(qpos, tp[pos], (qlen,))
-        qty = jax.lax.dynamic_update_slice(qty, t_new[pos], (qlen,))
+        qpos = _append(qpos, qlen, cy, tp)
+        qty = _append(qty, qlen, cy, t_new)
         qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
         return (done, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
                 dsum, jump, jump_w, key, wthr, wq, it + 1)
