@@ -290,6 +290,15 @@ def _pack(mask):
     return jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32)[None, :], axis=1, dtype=jnp.uint32)
 
 
+def _row_counts(mask):
+    """True entries of each row of a boolean (n, m) mask, from its rows packed 32 flags a
+    word (a bool reduction over m is 4x slower on the CPU, measured)."""
+    n, m = mask.shape
+    bits = jnp.pad(mask, ((0, 0), (0, -m % 32))).reshape(n, -1, 32).astype(jnp.uint32)
+    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=2, dtype=jnp.uint32)
+    return jnp.sum(jax.lax.population_count(words).astype(jnp.int32), axis=1)
+
+
 def _compact_words(words, size, out, block):
     """Indices of the set flags of packed ``words`` (see _pack; ``size`` flags), in
     order, without a cumsum over all elements (slow here): prefix-sum the popcounts, then
@@ -389,12 +398,7 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         words = _pack(near)
     else:
         dist = lambda l: thr_nm - jnp.abs(l.reshape(n, m) + g32[:, None])
-        if m % 32 == 0:  # counted from packed flags: a bool reduction over m is 4x slower
-            within = jax.lax.population_count(_pack(dist(l_rel) < m_ceil)).astype(jnp.int32)
-            count = jnp.sum(within.reshape(n, m // 32), axis=1)
-        else:
-            count = jnp.sum(dist(l_rel) < m_ceil, axis=1, dtype=jnp.int32)
-        rho = count / m_ceil
+        rho = _row_counts(dist(l_rel) < m_ceil) / m_ceil
         grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
         margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
         # the barrier makes XLA compute the distances again instead of storing them

@@ -172,3 +172,28 @@ def test_predicted_jumps_make_a_steady_band_a_fixed_point(h):
         np.testing.assert_allclose(np.asarray(without), np.asarray(slowed), rtol=0, atol=1e-12)
         if h >= 1.0:  # the band then runs far below its rate without the prediction
             assert np.max(np.abs(np.asarray(without) - np.asarray(gd_star))) > 1e-5
+
+
+@pytest.mark.parametrize("size", [7, 32, 1000, 1024, 40_000])
+def test_compaction_helpers_against_numpy(size):
+    """The stepper's prefix sums, ranks, row counts and packed compaction (its own
+    replacements for jnp.cumsum / jnp.nonzero) against numpy, at sizes below, at and
+    past one and two levels of 32-blocks, at densities from sparse to full."""
+    rng = np.random.default_rng(size)
+    for dens in (0.0, 0.03, 0.5, 1.0):
+        y = rng.random(size) < dens
+        x = rng.integers(0, 33, size).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(F._prefix_sum(jnp.asarray(x))), np.cumsum(x))
+        np.testing.assert_array_equal(np.asarray(F._ranks(jnp.asarray(y))), np.cumsum(y))
+        q = np.asarray(F._append(jnp.full(size + 5, -1, jnp.int32), 3, jnp.asarray(y), jnp.arange(size, dtype=jnp.int32)))
+        k = int(y.sum())
+        np.testing.assert_array_equal(q[3:3 + k], np.nonzero(y)[0])
+        assert np.all(q[:3] == -1) and np.all(q[3 + k:] == -1)
+        rows = 5
+        mask = rng.random((rows, size)) < dens
+        np.testing.assert_array_equal(np.asarray(F._row_counts(jnp.asarray(mask))), mask.sum(axis=1))
+        out = jnp.full(rows * size + 2048, 7, jnp.int32)
+        idx, count = F._compact_words(F._pack(jnp.asarray(mask)), rows * size, out, 256)
+        found = np.nonzero(mask.ravel())[0]
+        assert int(count) == found.size
+        np.testing.assert_array_equal(np.asarray(idx)[:found.size], found)
