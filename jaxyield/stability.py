@@ -554,9 +554,7 @@ def epm_stability(gdot, ltilde, *, eta=0.05, w=0.05, streamlines=20, elements=40
             var = np.asarray(_slow_noise_var(strain, p.ltilde, p.G, p.E))
             dg_noise = np.sqrt(var / m * (n - 1) / n) / np.abs(d1)
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        lin = jax.jit(jax.vmap(lambda k: _epm_linear(p, _streamline_noise(p, k, n, m, strain), strain,
-                                                     jnp.asarray(d1))))
-        dgam, rate = (np.asarray(a) for a in lin(keys))
+        dgam, rate = (np.asarray(a) for a in _epm_runs_linear(p, keys, strain, jnp.asarray(d1), n, m))
         with np.errstate(invalid="ignore", over="ignore"):
             banding = rate.var(axis=1)   # the EPM's B: var_n(gdot_n) / gdot^2
         # over the first 20 eps of strain the initial offsets relax (rates ~ dF/eps): not
@@ -572,10 +570,7 @@ def epm_stability(gdot, ltilde, *, eta=0.05, w=0.05, streamlines=20, elements=40
         if banded:
             dt = _epm.PAPER_DT if dt is None else V.number("dt", dt, lo=0, lo_open=True)
             save = np.linspace(0.0, lc * (1 - 1e-9), int(math.ceil(lc / save_every)) + 1)
-            observe = lambda q, st: st.gamma
-            run = jax.jit(jax.vmap(lambda k: _epm.solve_epm(p, k, jnp.asarray(save), method="paper",
-                                                          streamlines=n, elements=m, dt=dt, observe=observe)))
-            curves, gam = run(keys)
+            curves, gam = _epm_paper_runs(p, keys, jnp.asarray(save), n, m, float(dt))
             gam = np.asarray(gam)                                      # (seeds, T'-1, n)
             gam = np.concatenate([np.zeros((seeds, 1, n)), gam], axis=1).transpose(0, 2, 1)
             out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
@@ -639,6 +634,49 @@ def _sgr_runs_linear(p, keys, grid, slope, n, m, renewals):
         F, short = _sgr_streamline_forcing(p, k, n, m, grid, renewals)
         return _epm_linear(p, F - jnp.mean(F, axis=0, keepdims=True), grid, slope) + (short,)
     return jax.lax.map(one, keys)
+
+
+# Module-level compiled pieces (parameters as arguments, sizes static), so that a new
+# gdot or annealing value reuses them instead of compiling closures over p on every call.
+
+def _streamline_strain(p, st):
+    """What the banded runs record at every save: each streamline's strain."""
+    return st.gamma
+
+
+_epm_linear_jit = jax.jit(_epm_linear)
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _epm_runs_linear(p, keys, strain, slope, n, m):
+    """:func:`_epm_linear` driven by each key's frozen streamline noise (vmapped)."""
+    return jax.vmap(lambda k: _epm_linear(p, _streamline_noise(p, k, n, m, strain), strain, slope))(keys)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _epm_paper_runs(p, keys, save, n, m, dt):
+    """Banded EPM runs (the paper's scheme) recording each streamline's strain."""
+    from . import epm as _epm
+
+    return jax.vmap(lambda k: _epm.solve_epm(p, k, save, method="paper", streamlines=n, elements=m, dt=dt,
+                                             observe=_streamline_strain))(keys)
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _sgr_moments(p, du, scale, L):
+    """The renewal curve's first two moments on L strains of du (see sgr.renewal_moments)."""
+    from . import sgr as _sgr
+
+    return _sgr.renewal_moments(p, L, du, scale=scale)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7))
+def _sgr_paper_runs(p, law, keys, save, dt, n, m, chunk):
+    """Banded SGR runs (the paper's scheme) recording each streamline's strain."""
+    from . import _ensemble
+
+    return jax.vmap(lambda k: _ensemble.solve_paper(p, law, k, save, n, m, False, dt, chunk,
+                                                    _streamline_strain))(keys)
 
 
 @dataclasses.dataclass
@@ -757,8 +795,8 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
         strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
         L = int(math.ceil(strain_max / dstrain)) + 1
         strain = dstrain * np.arange(L)
-        moments = jax.jit(lambda q, sc: _sgr.renewal_moments(q, L, dstrain, scale=sc))
-        (m1, m2), (dm1, _) = jax.jvp(lambda sc: moments(p, sc), (jnp.float64(0.0),), (jnp.float64(1.0),))
+        (m1, m2), (dm1, _) = jax.jvp(lambda sc: _sgr_moments(p, jnp.float64(dstrain), sc, L),
+                                     (jnp.float64(0.0),), (jnp.float64(1.0),))
         m1, m2, dm1 = (np.asarray(a) for a in (m1, m2, dm1))
         S = p.G * m1
         slope = np.gradient(S, strain)
@@ -771,7 +809,7 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
             dg_noise = np.sqrt(np.maximum(m2 - m1**2, 0.0) / m * (n - 1) / n) * p.G / np.abs(slope)
         grid, sl = jnp.asarray(strain), jnp.asarray(slope)
         dF = jnp.asarray(offs[:, None] * (p.G * dm1)[None, :])
-        dgam_s, rate_s = (np.asarray(a) for a in jax.jit(_epm_linear)(p, dF, grid, sl))
+        dgam_s, rate_s = (np.asarray(a) for a in _epm_linear_jit(p, dF, grid, sl))
         with np.errstate(invalid="ignore", over="ignore"):
             b_seed, dgam_s = _freeze_at_cap(rate_s.std(axis=0), dgam_s)
         # each run's own elements (seed and sampling noise), one run at a time (memory ~ N M renewals)
@@ -802,11 +840,8 @@ def _sgr_banded(out, p, strain_end, n, m, seeds, seed, dt, save_every):
     _ensemble.check_paper_stability(p, dt)
     save = np.linspace(0.0, strain_end, int(math.ceil(strain_end / save_every)) + 1)
     law = _sgr.sgr_law(p)
-    chunk = min(512, n * m)
-    run = jax.jit(jax.vmap(lambda k: _ensemble.solve_paper(p, law, k, jnp.asarray(save), n, m, False, dt,
-                                                         chunk, lambda q, st: st.gamma)))
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    curves, gam = run(keys)
+    curves, gam = _sgr_paper_runs(p, law, keys, jnp.asarray(save), jnp.float64(dt), n, m, min(512, n * m))
     gam = np.concatenate([np.zeros((seeds, 1, n)), np.asarray(gam)], axis=1).transpose(0, 2, 1)
     out.measured_dgamma = gam - gam.mean(axis=1, keepdims=True)
     out.measured_strain = save

@@ -1,0 +1,116 @@
+"""A/B of the ensemble core's fast stepper: a committed revision against the working tree.
+
+Both versions of jaxyield/_ensemble_fast.py run in one process, on the same SGR points and
+keys, alternating (old, new, then new, old, ...), so that the machine's drift falls on
+both alike.  Prints per point the warm wall times, their ratio (old/new, medians) and
+whether the two runs are bit-identical (stress and B curves, step and rebuild counts):
+a change meant only to make the step cheaper must keep "same": true.
+
+    python scripts/ab_fast_stepper.py [--against REV] [--protocol quench|cool|age]
+        [--points G:A,G:A,...] [--elements M] [--repeats R]
+
+Defaults: --against HEAD, quench, points 0.1:10,1e-4:10,1e-2:1.25,1e-3:1.5 (gdot:annealing),
+M = 80000 (N = 20), 2 repeats.  One core is enough (``taskset -c 0``); run two at once only
+on points of similar cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.util
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ANNEALING = {"quench": "x0", "cool": "alpha", "age": "tw"}
+
+
+def load_revision(rev):
+    """The stepper module as of git revision ``rev`` (imported under another name)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        src = subprocess.run(["git", "-C", root, "show", f"{rev}:jaxyield/_ensemble_fast.py"], check=True,
+                             capture_output=True, text=True).stdout
+    except subprocess.CalledProcessError as e:
+        print(f"ab_fast_stepper.py: cannot read revision {rev!r}: {e.stderr.strip()}", file=sys.stderr)
+        sys.exit(2)
+    src = src.replace("from . import", "from jaxyield import").replace("from ._", "from jaxyield._")
+    src = src.replace("from .results", "from jaxyield.results")
+    path = os.path.join(tempfile.mkdtemp(), "fast_old.py")
+    with open(path, "w") as fh:
+        fh.write(src)
+    spec = importlib.util.spec_from_file_location("fast_old", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def parse_points(text):
+    try:
+        points = [tuple(float(v) for v in item.split(":")) for item in text.split(",")]
+    except ValueError:
+        points = []
+    if not points or any(len(pt) != 2 for pt in points):
+        print(f"ab_fast_stepper.py: --points wants gdot:annealing pairs separated by commas, got {text!r}",
+              file=sys.stderr)
+        sys.exit(2)
+    return points
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", default="HEAD", help="git revision of the old stepper (default HEAD)")
+    ap.add_argument("--protocol", default="quench", choices=("quench", "cool", "age"))
+    ap.add_argument("--points", default="0.1:10,1e-4:10,1e-2:1.25,1e-3:1.5", help="gdot:annealing,...")
+    ap.add_argument("--elements", type=int, default=80_000, help="M per streamline (N = 20)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each version per point")
+    args = ap.parse_args(argv)
+    points = parse_points(args.points)
+    if args.repeats < 1 or args.elements < 10:
+        print("ab_fast_stepper.py: --repeats must be >= 1 and --elements >= 10", file=sys.stderr)
+        sys.exit(2)
+
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from jaxyield import _ensemble, _ensemble_fast, sgr
+    from jaxyield._runtime import save_grid
+
+    old = load_revision(args.against)
+    cfg = dict(sgr.FAST_DEFAULTS, h_max=10.0)
+    m = args.elements
+    fns = {name: _ensemble.epm_jit(lambda p, law, key, strain, mod=mod: mod.solve(p, law, key, strain, 20, m, False, **cfg))
+           for name, mod in (("old", old), ("new", _ensemble_fast))}
+    for g, a in points:
+        try:
+            p = sgr.sgr_params(g, a, protocol=args.protocol)
+        except ValueError as e:
+            print(f"ab_fast_stepper.py: {e}", file=sys.stderr)
+            sys.exit(2)
+        strain, _ = save_grid(sgr.default_strain_max(p), sgr.DSTRAIN, sgr.CAPACITY)
+        law, strain = sgr.sgr_law(p), jnp.asarray(strain)
+        for f in fns.values():  # compile and warm
+            jax.block_until_ready(f(p, law, jax.random.PRNGKey(0), strain))
+        walls, sig = {"old": [], "new": []}, {}
+        for r in range(args.repeats):
+            for name in (("old", "new") if r % 2 == 0 else ("new", "old")):
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(fns[name](p, law, jax.random.PRNGKey(1), strain))
+                walls[name].append(time.perf_counter() - t0)
+                digest = hashlib.md5(np.asarray(out[0]).tobytes() + np.asarray(out[1]).tobytes()).hexdigest()[:8]
+                sig[name] = (digest, int(out[2]), int(out[3]))
+        ratio = float(np.median(walls["old"]) / np.median(walls["new"]))
+        print(f"{args.protocol} gdot={g:g} {ANNEALING[args.protocol]}={a:g}: "
+              f"old {', '.join(f'{w:.2f}' for w in walls['old'])} s, new {', '.join(f'{w:.2f}' for w in walls['new'])} s, "
+              f"old/new {ratio:.3f}, same: {sig['old'] == sig['new']} (steps {sig['new'][1]}, rebuilds {sig['new'][2]})",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
