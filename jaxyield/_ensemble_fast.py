@@ -276,31 +276,31 @@ def _ranks(y):
     return _prefix_sum(y.astype(jnp.float32)).astype(jnp.int32)
 
 
-def _append(q, qlen, y, values):
-    """q with the entries of ``values`` where y written in order from qlen (beyond the
-    buffer dropped: the queue's overflow check catches that)."""
-    return q.at[jnp.where(y, qlen + _ranks(y) - 1, q.shape[0])].set(values, mode="drop")
+def _append(qlen, y, *pairs):
+    """Each (q, values) of ``pairs`` with the entries of values where y written in order
+    from qlen (beyond the buffer dropped: the queue's overflow check catches that); the
+    ranks are computed once for all of them."""
+    at = jnp.where(y, qlen + _ranks(y) - 1, pairs[0][0].shape[0])
+    return tuple(q.at[at].set(v, mode="drop") for q, v in pairs)
 
 
 def _pack(mask):
-    """A boolean (n, m) or flat mask as 32 flags a uint32 word (flat order), padded with
-    False to a whole word (no copy when the size is a multiple of 32)."""
-    flat = mask.ravel()
-    bits = jnp.pad(flat, (0, -flat.shape[0] % 32)).reshape(-1, 32).astype(jnp.uint32)
-    return jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32)[None, :], axis=1, dtype=jnp.uint32)
+    """A boolean mask as 32 flags a uint32 word along its last axis (padded with False to
+    a whole word; no copy when that axis is a multiple of 32)."""
+    m = mask.shape[-1]
+    pad = [(0, 0)] * (mask.ndim - 1) + [(0, -m % 32)]
+    bits = jnp.pad(mask, pad).reshape(mask.shape[:-1] + (-1, 32)).astype(jnp.uint32)
+    return jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
 
 
 def _row_counts(mask):
-    """True entries of each row of a boolean (n, m) mask, from its rows packed 32 flags a
-    word (a bool reduction over m is 4x slower on the CPU, measured)."""
-    n, m = mask.shape
-    bits = jnp.pad(mask, ((0, 0), (0, -m % 32))).reshape(n, -1, 32).astype(jnp.uint32)
-    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=2, dtype=jnp.uint32)
-    return jnp.sum(jax.lax.population_count(words).astype(jnp.int32), axis=1)
+    """True entries of each row of a boolean (n, m) mask, by popcounts of its packed rows
+    (a bool reduction over m is 4x slower on the CPU, measured)."""
+    return jnp.sum(jax.lax.population_count(_pack(mask)).astype(jnp.int32), axis=1)
 
 
 def _compact_words(words, size, out, block):
-    """Indices of the set flags of packed ``words`` (see _pack; ``size`` flags), in
+    """Indices of the set flags of packed ``words`` (_pack of a flat mask of ``size``), in
     order, without a cumsum over all elements (slow here): prefix-sum the popcounts, then
     find each output's word by bisection and its bit by a 5-step popcount bisection.
     Work ~ one pass + (number found).  Returns (out with the indices written from 0 and
@@ -395,7 +395,7 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         near = clock <= bound
         clock = jnp.where(near, clock, clock - bound)
         t_left = jnp.asarray(t_h, jnp.float64)
-        words = _pack(near)
+        words = _pack(near.ravel())
     else:
         dist = lambda l: thr_nm - jnp.abs(l.reshape(n, m) + g32[:, None])
         rho = _row_counts(dist(l_rel) < m_ceil) / m_ceil
@@ -403,7 +403,7 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
         # the barrier makes XLA compute the distances again instead of storing them
         # (a pass over 1.6M elements costs less than writing and reading them back)
-        words = _pack(dist(jax.lax.optimization_barrier(l_rel)) < margin.astype(jnp.float32)[:, None])
+        words = _pack((dist(jax.lax.optimization_barrier(l_rel)) < margin.astype(jnp.float32)[:, None]).ravel())
         t_left = st.t_left
     wi, wlen = _compact_words(words, s, st.wi, block)
 
@@ -463,8 +463,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = jax.lax.dynamic_update_slice(wc, jnp.where(y, BIG, jnp.where(valid, left, ck)), (start,))
         if thermal:
             wq = jax.lax.dynamic_update_slice(wq, jnp.where(y, t_y, 0.0), (start,))
-        qpos = _append(qpos, qlen, y, start + jnp.arange(block, dtype=jnp.int32))
-        qty = _append(qty, qlen, y, t_y)
+        qpos, qty = _append(qlen, y, (qpos, start + jnp.arange(block, dtype=jnp.int32)), (qty, t_y))
         return wc, qpos, qty, qlen + jnp.sum(y, dtype=jnp.int32), wq
 
     wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
@@ -528,8 +527,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             t_r = jnp.minimum(ty + hit(jnp.zeros_like(after), after, rest_r, e_new, fresh * tau0), h32)
             wc = wc.at[drop].set(jnp.where(ry, BIG, left_r), mode="drop")
             wq = wq.at[drop].set(jnp.where(ry, t_r, ty), mode="drop")
-            qpos = _append(qpos, qlen, ry, wp)
-            qty = _append(qty, qlen, ry, t_r)
+            qpos, qty = _append(qlen, ry, (qpos, wp), (qty, t_r))
             qlen = qlen + jnp.sum(ry, dtype=jnp.int32)
         else:
             wc = wc.at[drop].set(fresh, mode="drop")
@@ -615,8 +613,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
             wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
-        qpos = _append(qpos, qlen, cy, tp)
-        qty = _append(qty, qlen, cy, t_new)
+        qpos, qty = _append(qlen, cy, (qpos, tp), (qty, t_new))
         qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
         return (done, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
                 dsum, jump, jump_w, key, wthr, wq, it + 1)

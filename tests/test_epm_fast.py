@@ -185,7 +185,8 @@ def test_compaction_helpers_against_numpy(size):
         x = rng.integers(0, 33, size).astype(np.float32)
         np.testing.assert_array_equal(np.asarray(F._prefix_sum(jnp.asarray(x))), np.cumsum(x))
         np.testing.assert_array_equal(np.asarray(F._ranks(jnp.asarray(y))), np.cumsum(y))
-        q = np.asarray(F._append(jnp.full(size + 5, -1, jnp.int32), 3, jnp.asarray(y), jnp.arange(size, dtype=jnp.int32)))
+        q, = F._append(3, jnp.asarray(y), (jnp.full(size + 5, -1, jnp.int32), jnp.arange(size, dtype=jnp.int32)))
+        q = np.asarray(q)
         k = int(y.sum())
         np.testing.assert_array_equal(q[3:3 + k], np.nonzero(y)[0])
         assert np.all(q[:3] == -1) and np.all(q[3 + k:] == -1)
@@ -193,7 +194,7 @@ def test_compaction_helpers_against_numpy(size):
         mask = rng.random((rows, size)) < dens
         np.testing.assert_array_equal(np.asarray(F._row_counts(jnp.asarray(mask))), mask.sum(axis=1))
         out = jnp.full(rows * size + 2048, 7, jnp.int32)
-        idx, count = F._compact_words(F._pack(jnp.asarray(mask)), rows * size, out, 256)
+        idx, count = F._compact_words(F._pack(jnp.asarray(mask).ravel()), rows * size, out, 256)
         found = np.nonzero(mask.ravel())[0]
         assert int(count) == found.size
         np.testing.assert_array_equal(np.asarray(idx)[:found.size], found)
