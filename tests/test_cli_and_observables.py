@@ -17,14 +17,14 @@ KEYS = {"model", "gdot", "tw", "peak_stress", "strain_at_peak", "steady_stress",
 
 def test_json_and_out_file(capsys, tmp_path):
     out = tmp_path / "c.npz"
-    rc = main(["run", "fluidity", "--gdot", "1e-2", "--tw", "1e6", "--grid", "48", "--seeds", "2",
+    rc = main(["run", "fluidity", "--gdot", "1e-2", "--tw", "1e6", "--grid", "48", "--seeds", "3",
                "--strain-max", "40", "--json", "--out", str(out)])
     assert rc == 0
     d = json.loads(capsys.readouterr().out)
     assert KEYS <= set(d) and {"S_max_std", "B_max_std"} <= set(d)
-    assert d["n_seeds"] == 2 and d["tw"] == 1e6 and d["model"] == "fluidity"
+    assert d["n_seeds"] == 3 and d["tw"] == 1e6 and d["model"] == "fluidity"
     f = np.load(out)
-    assert f["stress"].shape == (2, f["strain"].shape[0]) and f["banding"].shape == f["stress"].shape
+    assert f["stress"].shape == (3, f["strain"].shape[0]) and f["banding"].shape == f["stress"].shape
     meta = json.loads(str(f["meta"]))
     assert meta["gdot"] == 0.01 and "columns" in meta
     assert np.max(f["stress"]) == pytest.approx(d["peak_stress"], rel=0.05)

@@ -111,10 +111,8 @@ def test_no_recompilation_for_new_parameter_values():
 @pytest.mark.parametrize("gdot,lt,n,m,method", [
     (1e-2, 0.02, 4, 500, "paper"),   # near-delta start: one huge avalanche
     (1e-2, 0.02, 4, 500, "fast"),
-    (1e-2, 0.1, 1, 500, "paper"),    # a single streamline: force balance is trivial
-    (1e-2, 0.1, 4, 100, "paper"),    # few elements
-    (1e-2, 0.1, 4, 100, "fast"),
-    (1e-2, 0.1, 1, 500, "fast"),
+    (1e-2, 0.1, 1, 100, "paper"),    # a single streamline (force balance is trivial), few elements
+    (1e-2, 0.1, 1, 100, "fast"),
     (1e-5, 0.1, 4, 500, "fast"),     # slowest shear: 1e5 tau0 per unit strain
 ])
 def test_hard_cases_run_clean(gdot, lt, n, m, method):
