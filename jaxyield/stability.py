@@ -670,6 +670,43 @@ def _sgr_moments(p, du, scale, L):
     return _sgr.renewal_moments(p, L, du, scale=scale)
 
 
+def _bucket(L, base=129):
+    """The least (base - 1) 2^j + 1 >= L: the strain-grid lengths the SGR analyses compile
+    for, so that a new window (a new x0, alpha, tw or gdot) reuses a compiled kernel.  The
+    analyses are causal along strain, so their first L points do not see the padding."""
+    Lb = int(base)
+    while Lb < L:
+        Lb = 2 * Lb - 1
+    return Lb
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _peak_search_moment(p, L):
+    """<l> of the renewal curve on L strains of 0.01 (the default window's peak search)."""
+    from . import sgr as _sgr
+
+    return _sgr.renewal_moments(p, L, 0.01, second=False)[0]
+
+
+def _default_window(p, past):
+    """The renewal curve's first peak (searched within sgr.default_strain_max on a 0.01
+    grid) plus ``past``; sgr.default_strain_max itself where no peak is found."""
+    from . import sgr as _sgr
+    from .observables import first_peak
+
+    win = _sgr.default_strain_max(p)
+    L0 = int(round(win / 0.01)) + 1
+    m1 = np.asarray(_peak_search_moment(p, _bucket(L0)))[:L0]
+    pk = first_peak(0.01 * np.arange(L0), m1)
+    return (float(pk[1]) if pk[2] else win) + past
+
+
+def _pad_edge(a, Lb):
+    """a (..., L) padded along its last axis to Lb by repeating its last value."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.repeat(a[..., -1:], Lb - a.shape[-1], axis=-1)], axis=-1)
+
+
 @functools.partial(jax.jit, static_argnums=(5, 6, 7))
 def _sgr_paper_runs(p, law, keys, save, dt, n, m, chunk):
     """Banded SGR runs (the paper's scheme) recording each streamline's strain."""
@@ -787,17 +824,14 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         dstrain = V.number("dstrain", dstrain, lo=1e-5, hi=0.01)
         if strain_max is None:
-            win = _sgr.default_strain_max(p)
-            L0 = int(round(win / 0.01)) + 1
-            u0 = 0.01 * np.arange(L0)
-            pk = first_peak(u0, np.asarray(_sgr.renewal_moments(p, L0, 0.01, second=False)[0]))
-            strain_max = (float(pk[1]) if pk[2] else win) + 0.3
+            strain_max = _default_window(p, 0.3)
         strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
         L = int(math.ceil(strain_max / dstrain)) + 1
+        Lb = _bucket(L)
         strain = dstrain * np.arange(L)
-        (m1, m2), (dm1, _) = jax.jvp(lambda sc: _sgr_moments(p, jnp.float64(dstrain), sc, L),
+        (m1, m2), (dm1, _) = jax.jvp(lambda sc: _sgr_moments(p, jnp.float64(dstrain), sc, Lb),
                                      (jnp.float64(0.0),), (jnp.float64(1.0),))
-        m1, m2, dm1 = (np.asarray(a) for a in (m1, m2, dm1))
+        m1, m2, dm1 = (np.asarray(a)[:L] for a in (m1, m2, dm1))
         S = p.G * m1
         slope = np.gradient(S, strain)
         pk = first_peak(strain, S)
@@ -807,15 +841,18 @@ def sgr_stability(gdot, annealing, *, protocol="quench", x0=None, x=None, eta=0.
         with np.errstate(divide="ignore", invalid="ignore"):
             dg_seed = rms_off * np.abs(p.G * dm1) / np.abs(slope)
             dg_noise = np.sqrt(np.maximum(m2 - m1**2, 0.0) / m * (n - 1) / n) * p.G / np.abs(slope)
-        grid, sl = jnp.asarray(strain), jnp.asarray(slope)
-        dF = jnp.asarray(offs[:, None] * (p.G * dm1)[None, :])
-        dgam_s, rate_s = (np.asarray(a) for a in _epm_linear_jit(p, dF, grid, sl))
+        # the linear runs on the padded grid (its last strain repeated: steps of zero strain
+        # past the window, which change nothing), cut back to the window's L points
+        grid, sl = jnp.asarray(_pad_edge(strain, Lb)), jnp.asarray(_pad_edge(slope, Lb))
+        dF = jnp.asarray(_pad_edge(offs[:, None] * (p.G * dm1)[None, :], Lb))
+        dgam_s, rate_s = (np.asarray(a)[..., :L] for a in _epm_linear_jit(p, dF, grid, sl))
         with np.errstate(invalid="ignore", over="ignore"):
             b_seed, dgam_s = _freeze_at_cap(rate_s.std(axis=0), dgam_s)
         # each run's own elements (seed and sampling noise), one run at a time (memory ~ N M renewals)
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         for renewals in (16, 32, 64, 128, 256):
             dgam, rate, short = (np.asarray(a) for a in _sgr_runs_linear(p, keys, grid, sl, n, m, renewals))
+            dgam, rate = dgam[..., :L], rate[..., :L]
             if short.max() == 0:
                 break
         else:
@@ -1025,17 +1062,16 @@ def sgr_ageing_stability(gdot, tw, *, x=None, eta=0.05, w=0.05, delta=1e-3, stre
         n_cells = V.integer("n_cells", n_cells, lo=16, hi=8192)
         du = V.number("dstrain", dstrain, lo=1e-4, hi=0.1)
         if strain_max is None:
-            win = _sgr.default_strain_max(p)
-            L0 = int(round(win / 0.01)) + 1
-            pk = first_peak(0.01 * np.arange(L0), np.asarray(_sgr.renewal_moments(p, L0, 0.01, second=False)[0]))
-            strain_max = (float(pk[1]) if pk[2] else win) + 1.5
+            strain_max = _default_window(p, 1.5)
         strain_max = V.number("strain_max", strain_max, lo=0, lo_open=True)
         L = int(math.ceil(strain_max / du)) + 1
+        Lb = _bucket(L, base=65)   # causal steps in time: the first L see nothing of the rest
         keys = jax.random.split(jax.random.PRNGKey(seed + 7919), K)
-        exe, _ = compiled("sgr-age-stability", (L, du, n_cells, K),
-                          lambda q, ks, mm: _sgr_thermal_linear(q, L, du, n_cells, mm, ks), p, keys,
+        exe, _ = compiled("sgr-age-stability", (Lb, du, n_cells, K),
+                          lambda q, ks, mm: _sgr_thermal_linear(q, Lb, du, n_cells, mm, ks), p, keys,
                           jnp.float64(m))
         sig, dd_seed, dd_noise = (np.asarray(a) for a in exe(p, keys, jnp.float64(m)))
+        sig, dd_seed, dd_noise = sig[:L], dd_seed[:L - 1], dd_noise[:, :L - 1]
         dtime = du / float(p.gdot)
         strain = du * np.arange(1, L)
         S = sig[1:] + float(p.eta * p.gdot)

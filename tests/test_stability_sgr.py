@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxyield as jy
 from jaxyield import cli, sgr
 from jaxyield import stability as st
 from jaxyield._runtime import x64
@@ -133,6 +134,28 @@ def test_cli_stability_sgr_json_and_refusals(capsys, tmp_path):
         assert cli.main(base + bad) == 2
 
 
+def test_a_new_window_compiles_nothing_and_the_padding_changes_no_point():
+    """The analysis runs on strain grids padded to a few lengths (the renewal moments go on
+    further, the linear runs repeat the last strain): new alphas, whose default windows
+    differ, compile nothing; and a window cut short is the longer window's first points
+    (the last one aside, where d Sigma/d gamma is one-sided), so the padding changes no point."""
+    kw = dict(protocol="cool", elements=100, streamlines=4)   # the CLI tests' sizes: one kernel
+    a = st.sgr_stability(1e-2, 1e-2, **kw)
+    with jy.count_compilations() as n:
+        others = [st.sgr_stability(1e-2, al, **kw) for al in (3e-2, 1.0)]
+    assert n[0] == 0
+    assert len({len(r.strain) for r in [a] + others}) == 3    # three windows, one compiled grid
+    short = st.sgr_stability(1e-2, 1e-2, strain_max=2.0, **kw)
+    T = len(short.strain)
+    assert T < len(a.strain)
+    np.testing.assert_array_equal(short.strain, a.strain[:T])
+    for k in ("Sigma", "dSeed", "var_l", "dgamma_seed_linear"):
+        np.testing.assert_array_equal(getattr(short, k), getattr(a, k)[..., :T], err_msg=k)
+    np.testing.assert_array_equal(short.dSigma[:-1], a.dSigma[:T - 1])
+    np.testing.assert_array_equal(short.dgamma_linear, a.dgamma_linear[..., :T])
+    np.testing.assert_array_equal(short.banding_linear[:, :-1], a.banding_linear[:, :T - 1])
+
+
 def test_a_failed_analysis_says_so(capsys, monkeypatch):
     """A non-finite curve in the analysis gives ok False, the cause in the summary, and from
     the CLI one line on stderr with exit status 1 (never numbers that look like a result)."""
@@ -228,6 +251,22 @@ def test_linear_noise_prediction_follows_the_banded_runs(ageing_banded):
     out = r.summary()
     assert out["omega_over_minus_dSigma_dt"] > 3 and out["log_growth_over_drop"] > 3
     assert out["measured_B_max"] > 1
+
+
+def test_ageing_analysis_compiles_once_for_windows_of_one_padded_length():
+    """The cohort-form tangent runs on a padded number of strain steps (causal in time):
+    another tw and window compile nothing, and a shorter window of the same padded length
+    gives the longer one's first points, noise realisations included."""
+    kw = dict(protocol="age", dstrain=0.05, n_cells=64, noise_samples=4)   # notebook 05's small pass
+    a = st.sgr_stability(1e-2, 1e4, strain_max=3.5, **kw)
+    with jy.count_compilations() as n:
+        b = st.sgr_stability(1e-2, 1e6, strain_max=4.0, **kw)
+        short = st.sgr_stability(1e-2, 1e4, strain_max=3.3, **kw)
+    assert n[0] == 0 and len(b.strain) > len(a.strain) > len(short.strain)
+    T = len(short.strain)
+    for k in ("strain", "Sigma", "response", "dgamma_seed", "dgamma_noise"):
+        np.testing.assert_array_equal(getattr(short, k), getattr(a, k)[:T], err_msg=k)
+    assert b.summary()["peak_stress"] > a.summary()["peak_stress"]   # older: the higher peak
 
 
 def test_cli_stability_sgr_age_refusals():
