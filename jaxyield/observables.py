@@ -115,6 +115,23 @@ def s_max(strain, stress):
     return xp.maximum(xp.max(-stress_slope(strain, stress), axis=-1), 0.0)
 
 
+def drop_in_one_save(strain, stress):
+    """The share of the stress drop (the peak to the lowest stress after it) that falls in
+    the one save interval where S_max is read; 0 if Sigma never falls.  Near 1 the drop
+    is narrower than the save grid: S_max and B_max (both read at saves) are then lower
+    bounds set by the readout, and a finer ``dstrain`` resolves them.  A drop resolved by
+    n saves gives about 1/n."""
+    xp = _xp(strain, stress)
+    strain = xp.broadcast_to(strain, stress.shape)
+    fall = -xp.diff(stress, axis=-1)
+    j = xp.argmax(fall / xp.diff(strain, axis=-1), axis=-1)
+    ip = xp.argmax(stress, axis=-1)
+    after = xp.arange(stress.shape[-1]) >= ip[..., None]
+    total = peak_stress(stress) - xp.min(xp.where(after, stress, xp.inf), axis=-1)
+    one = _take(xp, fall, j)
+    return xp.where((total > 0) & (one > 0), xp.clip(one / xp.where(total > 0, total, 1.0), 0.0, 1.0), 0.0)
+
+
 def b_max(banding):
     """B_max: maximum over the run of a degree-of-banding curve B(gamma)."""
     return _xp(banding).max(banding, axis=-1)
@@ -151,4 +168,5 @@ def summarize(strain, stress, banding, tail=0.1, steady=None):
         overshoot=pk - ss,
         S_max=s_max(strain, stress),
         B_max=b_max(banding),
+        drop_in_one_save=drop_in_one_save(strain, stress),
     )

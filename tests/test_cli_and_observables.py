@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -87,6 +89,23 @@ def test_observables_on_known_curves():
     # broadcasting over seeds
     two = np.stack([stress, 2 * stress])
     np.testing.assert_allclose(np.asarray(ob.s_max(strain, two)), [3.0, 6.0])
+
+
+def test_drop_in_one_save_tells_a_resolved_drop_from_a_step():
+    """The triangle's drop of 7 over strain 7/3 spreads over 233 saves of 0.01 (share
+    0.03/7 per save); a step of 7 within one save is all in it; a rising curve has no
+    drop; the same in jax.numpy (jit) and over a batch."""
+    strain = np.linspace(0, 10, 1001)
+    tri = np.where(strain < 4, 2 * strain, np.maximum(8 - 3 * (strain - 4), 1.0))
+    step = np.where(strain < 4.005, 2 * np.minimum(strain, 4.0), 1.0)
+    share = np.asarray(ob.drop_in_one_save(strain, np.stack([tri, step, strain])))
+    np.testing.assert_allclose(share, [0.03 / 7, 1.0, 0.0], rtol=1e-9, atol=1e-12)
+    on_device = jax.jit(ob.drop_in_one_save)(jnp.asarray(strain), jnp.asarray(np.stack([tri, step])))
+    np.testing.assert_allclose(np.asarray(on_device), share[:2], rtol=1e-12)
+    # a drop that the save grid resolves: the share falls as the grid refines (about 1/n)
+    for n in (11, 101, 1001):
+        g = np.linspace(0, 1, n)
+        assert abs(float(ob.drop_in_one_save(g, np.cos(np.pi * g))) - np.pi / 2 / (n - 1)) < 2.0 / (n - 1) ** 2
 
 
 def test_banding_measures():
