@@ -250,6 +250,15 @@ def count_compilations():
 
 # ------------------------------------------------------------------------ save grids
 
+def padded_length(t, capacity):
+    """The least of capacity, 2 capacity - 1, 4 capacity - 3, ... (that is (capacity - 1) 2^j
+    + 1) that holds t points: the few grid lengths a kernel is compiled for."""
+    cap = int(capacity)
+    while cap < t:
+        cap = 2 * cap - 1
+    return cap
+
+
 def save_grid(strain_max, dstrain, capacity):
     """Saved strains 0, dstrain, ..., n*dstrain >= strain_max, padded to a fixed length by
     repeating the last value, so runs with other windows reuse one compiled kernel.
@@ -257,9 +266,7 @@ def save_grid(strain_max, dstrain, capacity):
     Returns (strain (L,) numpy float64, number of real points T)."""
     n = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
     t = n + 1
-    cap = int(capacity)
-    while cap < t:
-        cap = 2 * cap - 1
+    cap = padded_length(t, capacity)
     strain = np.full(cap, n * dstrain)
     strain[:t] = np.linspace(0.0, n * dstrain, t)
     return strain, t

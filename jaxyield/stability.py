@@ -45,7 +45,7 @@ import optimistix as optx
 
 from . import _validate as V
 from . import fluidity as fl
-from ._runtime import compiled, save_grid, x64
+from ._runtime import compiled, padded_length, save_grid, x64
 
 __all__ = ["FluidityStability", "fluidity_mode_matrix", "fluidity_si_omega", "fluidity_stability",
            "diffusive_cutoff", "EPMStability", "epm_slow_curve", "epm_slow_peak", "epm_stability",
@@ -671,13 +671,10 @@ def _sgr_moments(p, du, scale, L):
 
 
 def _bucket(L, base=129):
-    """The least (base - 1) 2^j + 1 >= L: the strain-grid lengths the SGR analyses compile
-    for, so that a new window (a new x0, alpha, tw or gdot) reuses a compiled kernel.  The
-    analyses are causal along strain, so their first L points do not see the padding."""
-    Lb = int(base)
-    while Lb < L:
-        Lb = 2 * Lb - 1
-    return Lb
+    """The padded strain-grid length of an SGR analysis (see _runtime.padded_length), so
+    that a new window (a new x0, alpha, tw or gdot) reuses a compiled kernel.  The analyses
+    are causal along strain, so their first L points do not see the padding."""
+    return padded_length(L, base)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
