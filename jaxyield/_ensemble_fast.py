@@ -14,9 +14,11 @@ integrated hazard along each step's linear path (:func:`_thermal_hazard`); the a
 holds the elements whose clock is within a hazard bound over a time horizon (see
 :func:`rebuild`); a kicked element's clock restarts at the kick.  That restart is unbiased
 only if every kick reaches a W member before the member's own later yield, so the thermal
-queue is processed in time order: the pending entries are sorted by instant before each
-chunk (:func:`_sort_pending`), and a chunk is cut before its first entry kicked by an
-earlier entry of the same chunk.  Measured bias and cost: README, SGR.
+queue is processed in time order: the step's first yields are sorted by instant once, the
+yields a chunk adds (cascades, re-yields of reborn elements) go to a second queue kept
+sorted (small, :func:`_sort_window`), each chunk takes the earliest entries of the two
+(:func:`_merge_heads`), and it is cut before its first entry kicked by an earlier entry of
+the same chunk.  Measured bias and cost: README, SGR.
 
 What makes it fast:
 
@@ -87,7 +89,8 @@ class FastState(eqx.Module):
     queue entry whose instant no longer matches was cancelled by a kick).  jrate (N,):
     the predicted stress-jump rate of each streamline [G/tau0] (an average of the last
     steps' jumps, see ``predict`` in :func:`solve`); jpred (N,): the jumps the last step
-    predicted [G]."""
+    predicted [G].  cpos / cty: a thermal law's second queue (yields added by a step's
+    chunks, sorted by instant; length 1 for athermal laws)."""
 
     l_rel: jax.Array
     clock: jax.Array
@@ -113,6 +116,8 @@ class FastState(eqx.Module):
     wq: jax.Array
     jrate: jax.Array
     jpred: jax.Array
+    cpos: jax.Array
+    cty: jax.Array
 
 
 def _at(a, i):
@@ -182,29 +187,63 @@ def _thermal_hit(law, x0, x1, dur, E, c):
     return jnp.where(a >= 0, from_up, from_low)
 
 
-def _sort_pending(qpos, qty, head, qlen, chunk, grow=(1, 4, 16, 64)):
-    """The queue's pending entries [head, qlen) sorted by instant: a window of the least
-    size chunk*g (g in ``grow``) that holds them, or the largest one (its first entries
-    then sorted among themselves only); none beyond the buffer's end."""
-    pending = qlen - head
-    cap = qpos.shape[0]
-    sizes = [chunk * g for g in grow if chunk * g <= cap] or [cap]
+def _sort_key(t, pos):
+    """One uint64 per queue entry ordering by instant t (float32 >= 0 or inf), ties by pos:
+    XLA:CPU sorts one integer array about 7x faster than a float key with a payload
+    (measured: 330 us against 2.4 ms for 16384 entries, one core)."""
+    # the sign bit cleared: -0.0 sorts as 0.0 (XLA folds t + 0.0 to t)
+    bits = jax.lax.bitcast_convert_type(t, jnp.uint32) & jnp.uint32(0x7FFFFFFF)
+    return (bits.astype(jnp.uint64) << 32) | pos.astype(jnp.uint32).astype(jnp.uint64)
+
+
+def _from_key(k):
+    """(t, pos) of :func:`_sort_key`."""
+    t = jax.lax.bitcast_convert_type((k >> 32).astype(jnp.uint32), jnp.float32)
+    return t, (k & 0xFFFFFFFF).astype(jnp.uint32).astype(jnp.int32)
+
+
+def _sort_window(qpos, qty, lo, hi, sizes):
+    """The queue entries [lo, hi) sorted by instant and written from position 0 (the rest of
+    the window after them: instant inf), in a window [0, size) of the least ``sizes`` that
+    holds hi; returns (qpos, qty, hi - lo).  Entries beyond the buffer (an overflow,
+    caught by the caller) are not read."""
     for k, size in enumerate(sizes):
-        lo = 1 if k == 0 else sizes[k - 1]
-        want = (pending > lo) & ((pending <= size) | (k == len(sizes) - 1)) & (head + size <= cap)
+        lo_size = 0 if k == 0 else sizes[k - 1]
+        want = (hi > lo) & (hi > lo_size) & ((hi <= size) | (k == len(sizes) - 1))
 
         def body(c, size=size):
             qp, qt, _ = c
-            live = jnp.arange(size) < pending
-            t = jnp.where(live, jax.lax.dynamic_slice(qt, (head,), (size,)), jnp.inf)
-            t, pos = jax.lax.sort((t, jax.lax.dynamic_slice(qp, (head,), (size,))), num_keys=1)
-            # positions past the pending ones get instant 0, not the sort's inf key (they
-            # are read, masked, as a chunk's tail)
-            return (jax.lax.dynamic_update_slice(qp, pos, (head,)),
-                    jax.lax.dynamic_update_slice(qt, jnp.where(live, t, 0.0), (head,)), False)
+            i = jnp.arange(size)
+            live = (i >= lo) & (i < hi)
+            t = jnp.where(live, qt[:size], jnp.inf)
+            t, pos = _from_key(jnp.sort(_sort_key(t, qp[:size])))
+            return qp.at[:size].set(pos), qt.at[:size].set(t), False
 
         qpos, qty, _ = jax.lax.while_loop(lambda c: c[2], body, (qpos, qty, want))
-    return qpos, qty
+    return qpos, qty, hi - lo
+
+
+def _window_sizes(chunk, cap, grow=4):
+    """Sort windows for :func:`_sort_window`: chunk/8 x grow^j below the buffer's length,
+    then it."""
+    sizes, size = [], max(chunk // 8, 8)
+    while size < cap:
+        sizes.append(size)
+        size *= grow
+    return sizes + [cap]
+
+
+def _merge_heads(ta, pa, tb, pb):
+    """The first len(ta) entries, in time order, of two sorted runs (instants ta, tb; inf
+    past their ends): (t, pos, valid) of the merged run and each entry's rank in it (ties:
+    run a first)."""
+    c = ta.shape[0]
+    ra = jnp.arange(c, dtype=jnp.int32) + jnp.searchsorted(tb, ta, side="left").astype(jnp.int32)
+    rb = jnp.arange(c, dtype=jnp.int32) + jnp.searchsorted(ta, tb, side="right").astype(jnp.int32)
+    at = jnp.concatenate([ra, rb])
+    t = jnp.full((c,), jnp.inf, jnp.float32).at[at].set(jnp.concatenate([ta, tb]), mode="drop")
+    pos = jnp.zeros((c,), jnp.int32).at[at].set(jnp.concatenate([pa, pb]), mode="drop")
+    return t, pos, jnp.isfinite(t), ra, rb
 
 
 def _rates(p, st, m, homogeneous, h, predict=False):
@@ -253,7 +292,9 @@ def init(p, law, key, n, m, *, pad):
         gref=jnp.zeros((n,)), lsum=jnp.sum(l0.reshape(n, m), axis=1, dtype=jnp.float64),
         qpos=jnp.zeros((c,), jnp.int32), qty=zc(), h_prev=jnp.zeros(()),
         jump=jnp.zeros((n,)), jump_w=jnp.zeros((n,)), key=k_run, thr=thr, wthr=wthr,
-        t_left=jnp.full((), jnp.inf), wq=zc(), jrate=jnp.zeros((n,)), jpred=jnp.zeros((n,)))
+        t_left=jnp.full((), jnp.inf), wq=zc(), jrate=jnp.zeros((n,)), jpred=jnp.zeros((n,)),
+        cpos=jnp.zeros((c if law.thermal else 1,), jnp.int32),
+        cty=zc() if law.thermal else jnp.zeros((1,), jnp.float32))
 
 
 def _prefix_sum(x):
@@ -469,6 +510,9 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
 
     wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
                                       (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32), st.wq))
+    if thermal:  # the first yields in time order, once; a chunk's own go to the second queue
+        sizes = _window_sizes(chunk, qpos.shape[0])
+        qpos, qty, _ = _sort_window(qpos, qty, 0, qlen, sizes)
 
     # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
     max_chunks = 4 * (s // chunk) + 16
@@ -476,19 +520,23 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
     ids = jnp.arange(k3, dtype=jnp.int32)
 
     def q_cond(c):
-        return (c[0] < c[1]) & (c[-1] < max_chunks)
+        return ((c[0] < c[1]) | (c[-3] > 0)) & (c[-1] < max_chunks)
 
     def q_body(c):
         (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
-         jumps, key, wthr, wq, it) = c
+         jumps, key, wthr, wq, cpos, cty, clen, over, it) = c
         key, k_c, k_t = _rng.split(key, 3)
         k_c, k_t = _rng.key(k_c), _rng.key(k_t)
-        if thermal:  # the pending entries in time order (cascade entries were appended)
-            qpos, qty = _sort_pending(qpos, qty, head, qlen, chunk)
-        done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
+        live_a = (head + jnp.arange(chunk)) < qlen
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
         ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
-        yes = (head + jnp.arange(chunk)) < qlen
+        if thermal:  # the earliest entries of the two queues, in time order
+            live_b = jnp.arange(chunk) < clen
+            ty, wp, yes, rank_a, rank_b = _merge_heads(
+                jnp.where(live_a, ty, jnp.inf), wp, jnp.where(live_b, cty[:chunk], jnp.inf), cpos[:chunk])
+        else:
+            done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
+            yes = live_a
         # entries past qlen are stale (earlier steps', possibly later than this h: their
         # decay factor would overflow to inf, and 0 * inf is NaN)
         wp, ty = jnp.where(yes, wp, 0), jnp.where(yes, ty, 0.0)
@@ -510,7 +558,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             cut = jnp.min(jnp.where(hit_by_earlier, jnp.arange(chunk, dtype=jnp.int32), chunk))
             yes = yes & (jnp.arange(chunk) < cut)
             wp = jnp.where(yes, wp, 0)
-            done = jnp.minimum(head + cut, qlen)
+            done = head + jnp.sum(live_a & (rank_a < cut), dtype=jnp.int32)
+            taken_b = jnp.sum(live_b & (rank_b < cut), dtype=jnp.int32)
         row = jnp.minimum(wi[wp], s - 1) // m
         after = gd32[row] * (h32 - ty)            # reborn at t_y, advected to the step end
         l_y = jnp.where(yes, wl[wp] + ge32[row] - after, 0.0)  # strain released
@@ -529,8 +578,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             t_r = jnp.minimum(ty + hit(jnp.zeros_like(after), after, rest_r, e_new, fresh * tau0), h32)
             wc = wc.at[drop].set(jnp.where(ry, BIG, left_r), mode="drop")
             wq = wq.at[drop].set(jnp.where(ry, t_r, ty), mode="drop")
-            qpos, qty = _append(qlen, ry, (qpos, wp), (qty, t_r))
-            qlen = qlen + jnp.sum(ry, dtype=jnp.int32)
+            cpos, cty = _append(clen, ry, (cpos, wp), (cty, t_r))
+            clen = clen + jnp.sum(ry, dtype=jnp.int32)
         else:
             wc = wc.at[drop].set(fresh, mode="drop")
         decay = jnp.exp(-decay_rate * (h32 - ty))
@@ -615,16 +664,24 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
             wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
-        qpos, qty = _append(qlen, cy, (qpos, tp), (qty, t_new))
-        qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
+        if thermal:  # the second queue: what is left of it and this chunk's yields, sorted
+            cpos, cty = _append(clen, cy, (cpos, tp), (cty, t_new))
+            clen = clen + jnp.sum(cy, dtype=jnp.int32)
+            over = over | (clen > cpos.shape[0])
+            cpos, cty, clen = _sort_window(cpos, cty, taken_b, clen, sizes)
+        else:
+            qpos, qty = _append(qlen, cy, (qpos, tp), (qty, t_new))
+            qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
         return (done, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
-                jumps, key, wthr, wq, it + 1)
+                jumps, key, wthr, wq, cpos, cty, clen, over, it + 1)
 
     key, sub = _rng.split(st.key)
     c = jax.lax.while_loop(q_cond, q_body, (
         jnp.zeros((), jnp.int32), qlen, st.l_rel, st.clock, st.slot, st.owner, st.wi, st.wl, wc,
-        st.wlen, qpos, qty, jnp.zeros((n, 2)), sub, st.wthr, wq, jnp.zeros((), jnp.int32)))
-    (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, jumps, _, wthr, wq, _) = c
+        st.wlen, qpos, qty, jnp.zeros((n, 2)), sub, st.wthr, wq, st.cpos, st.cty,
+        jnp.zeros((), jnp.int32), jnp.array(False), jnp.zeros((), jnp.int32)))
+    (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, jumps, _, wthr, wq,
+     cpos, cty, clen, over, _) = c
     jump, jump_w = jumps[:, 0], jumps[:, 1]
     scale = p.G / m
     jrate, jpred = st.jrate, st.jpred
@@ -633,8 +690,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         jrate = (1.0 - predict) * jrate + predict * (scale * jump) / h
     st = FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
                    st.lsum + jump, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
-                   st.t_left - h, wq, jrate, jpred)
-    return st, head >= qlen
+                   st.t_left - h, wq, jrate, jpred, cpos, cty)
+    return st, (head >= qlen) & (clen == 0) & ~over
 
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,

@@ -116,7 +116,10 @@ def test_no_recompilation_for_new_parameter_values():
     (1e-5, 0.1, 4, 500, "fast"),     # slowest shear: 1e5 tau0 per unit strain
 ])
 def test_hard_cases_run_clean(gdot, lt, n, m, method):
-    res = epm.run_epm(gdot, lt, streamlines=n, elements=m, seeds=2, strain_max=STRAIN,
+    # with N*M = 100 elements the yield sampling, not the start, sets the peak's scatter:
+    # enough seeds to measure it
+    seeds = 8 if n * m <= 100 else 2
+    res = epm.run_epm(gdot, lt, streamlines=n, elements=m, seeds=seeds, strain_max=STRAIN,
                       method=method)
     s = res.summary()
     assert s["ok"] and np.all(np.isfinite(np.asarray(res.stress)))
@@ -125,13 +128,19 @@ def test_hard_cases_run_clean(gdot, lt, n, m, method):
     early = np.asarray(res.strain) < 1.414 - 6 * lt
     sig = np.asarray(res.stress)
     np.testing.assert_allclose((sig - sig[:, :1])[:, early],
-                               np.broadcast_to(np.asarray(res.strain)[early], (2, early.sum())), atol=1e-5)
+                               np.broadcast_to(np.asarray(res.strain)[early], (seeds, early.sum())), atol=1e-5)
     assert np.all(res.status == 0) and s["n_failed"] == 0
-    # bounds from the deterministic homogeneous curve: no higher peak than it (up to the
-    # finite-N*M scatter of the initial mean strain), and the stress does come down after it
+    # bounds from the deterministic homogeneous curve: no higher peak than it, up to 5 se of
+    # a run's stress there (the initial mean's lt/sqrt(NM), or the seeds' measured scatter
+    # at the homogeneous peak where there are enough of them), and the stress does come
+    # down after it
     hom = epm.run_epm(gdot, lt, homogeneous=True, strain_max=STRAIN)
     peak_hom = float(np.max(hom.stress))
-    assert np.all(sig.max(1) < peak_hom + 5 * lt / np.sqrt(n * m) + 5e-3), (sig.max(1), peak_hom)
+    se = lt / np.sqrt(n * m)
+    if seeds >= 8:
+        at_peak = np.argmin(np.abs(np.asarray(res.strain) - float(np.asarray(hom.strain)[np.argmax(hom.stress)])))
+        se = max(se, float(np.std(sig[:, at_peak], ddof=1)))
+    assert np.all(sig.max(1) < peak_hom + 5 * se + 5e-3), (sig.max(1), peak_hom, se)
     late = sig[:, np.asarray(res.strain) > STRAIN - 0.5]
     assert np.all(late.mean(1) > 0.5) and np.all(late.mean(1) < peak_hom - 0.1)
     if n == 1:
