@@ -14,11 +14,13 @@ integrated hazard along each step's linear path (:func:`_thermal_hazard`); the a
 holds the elements whose clock is within a hazard bound over a time horizon (see
 :func:`rebuild`); a kicked element's clock restarts at the kick.  That restart is unbiased
 only if every kick reaches a W member before the member's own later yield, so the thermal
-queue is processed in time order: the step's first yields are sorted by instant once, the
-yields a chunk adds (cascades, re-yields of reborn elements) go to a second queue kept
-sorted (small, :func:`_sort_window`), each chunk takes the earliest entries of the two
-(:func:`_merge_heads`), and it is cut before its first entry kicked by an earlier entry of
-the same chunk.  Measured bias and cost: README, SGR.
+queue is processed in time order: the step's first yields are sorted by instant once
+(:func:`_sort_window`); the yields a chunk adds (cascades, re-yields of reborn elements)
+go to a second, unsorted queue; each chunk takes from it the entries no later than the
+main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a chunk, the
+second queue is sorted into the main one), sorts those few and takes the earliest chunk
+of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
+an earlier entry of the same chunk.  Measured bias and cost: README, SGR.
 
 What makes it fast:
 
@@ -90,7 +92,7 @@ class FastState(eqx.Module):
     the predicted stress-jump rate of each streamline [G/tau0] (an average of the last
     steps' jumps, see ``predict`` in :func:`solve`); jpred (N,): the jumps the last step
     predicted [G].  cpos / cty: a thermal law's second queue (yields added by a step's
-    chunks, sorted by instant; length 1 for athermal laws)."""
+    chunks, unsorted, instant inf where taken; length 1 for athermal laws)."""
 
     l_rel: jax.Array
     clock: jax.Array
@@ -202,25 +204,64 @@ def _from_key(k):
     return t, (k & 0xFFFFFFFF).astype(jnp.uint32).astype(jnp.int32)
 
 
+def _ladder(count, sizes, fn, carry):
+    """carry = fn(size, carry) for the least size of ``sizes`` >= count (the largest if
+    none does; nothing if count is 0): work on a static window that follows a dynamic
+    count (each size is a while loop run at most once)."""
+    for k, size in enumerate(sizes):
+        lo = 0 if k == 0 else sizes[k - 1]
+        want = (count > lo) & ((count <= size) | (k == len(sizes) - 1))
+        carry = jax.lax.while_loop(lambda c: c[0], lambda c, size=size: (False, fn(size, c[1])), (want, carry))[1]
+    return carry
+
+
 def _sort_window(qpos, qty, lo, hi, sizes):
     """The queue entries [lo, hi) sorted by instant and written from position 0 (the rest of
     the window after them: instant inf), in a window [0, size) of the least ``sizes`` that
     holds hi; returns (qpos, qty, hi - lo).  Entries beyond the buffer (an overflow,
     caught by the caller) are not read."""
-    for k, size in enumerate(sizes):
-        lo_size = 0 if k == 0 else sizes[k - 1]
-        want = (hi > lo) & (hi > lo_size) & ((hi <= size) | (k == len(sizes) - 1))
+    def fn(size, c):
+        qp, qt = c
+        i = jnp.arange(size)
+        t = jnp.where((i >= lo) & (i < hi), qt[:size], jnp.inf)
+        t, pos = _from_key(jnp.sort(_sort_key(t, qp[:size])))
+        return qp.at[:size].set(pos), qt.at[:size].set(t)
 
-        def body(c, size=size):
-            qp, qt, _ = c
-            i = jnp.arange(size)
-            live = (i >= lo) & (i < hi)
-            t = jnp.where(live, qt[:size], jnp.inf)
-            t, pos = _from_key(jnp.sort(_sort_key(t, qp[:size])))
-            return qp.at[:size].set(pos), qt.at[:size].set(t), False
-
-        qpos, qty, _ = jax.lax.while_loop(lambda c: c[2], body, (qpos, qty, want))
+    qpos, qty = _ladder(jnp.where(hi > lo, hi, 0), sizes, fn, (qpos, qty))
     return qpos, qty, hi - lo
+
+
+def _earliest(cty, clen, tau, chunk, sizes):
+    """The live entries (finite instant) of the unsorted queue [0, clen) at instants <= tau:
+    (their indices in index order, the first ``chunk`` of them, padded with the buffer's
+    length; their count, which may exceed chunk).  One pass over [0, clen)."""
+    cap = cty.shape[0]
+
+    def fn(size, c):
+        i = jnp.arange(size, dtype=jnp.int32)
+        t = cty[:size]
+        sel = (i < clen) & (t <= tau) & (t < jnp.inf)
+        r = _ranks(sel) - 1
+        idx = jnp.full((chunk,), cap, jnp.int32).at[jnp.where(sel, r, chunk)].set(i, mode="drop")
+        return idx, r[-1] + 1
+
+    return _ladder(clen, sizes, fn, (jnp.full((chunk,), cap, jnp.int32), jnp.zeros((), jnp.int32)))
+
+
+def _compact(cpos, cty, clen, sizes):
+    """The unsorted queue with its dead entries (instant inf) removed, order kept:
+    (cpos, cty, live count)."""
+    cap = cty.shape[0]
+
+    def fn(size, c):
+        cp, ct, _ = c
+        i = jnp.arange(size, dtype=jnp.int32)
+        sel = (i < clen) & (ct[:size] < jnp.inf)
+        r = _ranks(sel)
+        at = jnp.where(sel, r - 1, cap)
+        return cp.at[at].set(cp[:size], mode="drop"), ct.at[at].set(ct[:size], mode="drop"), r[-1]
+
+    return _ladder(clen, sizes, fn, (cpos, cty, jnp.zeros((), jnp.int32)))
 
 
 def _window_sizes(chunk, cap, grow=4):
@@ -511,7 +552,8 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
     wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
                                       (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32), st.wq))
     if thermal:  # the first yields in time order, once; a chunk's own go to the second queue
-        sizes = _window_sizes(chunk, qpos.shape[0])
+        cap = qpos.shape[0]
+        sizes = _window_sizes(chunk, cap)
         qpos, qty, _ = _sort_window(qpos, qty, 0, qlen, sizes)
 
     # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
@@ -522,18 +564,44 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
     def q_cond(c):
         return ((c[0] < c[1]) | (c[-3] > 0)) & (c[-1] < max_chunks)
 
+    def to_main(c):
+        # the second queue joins the main one's pending entries, in one sort (its dead
+        # entries, instant inf, sort to the end)
+        qpos, qty, head, qlen, cpos, cty, clen, clive, over, _ = c
+        def put(size, q):
+            qp, qt = q
+            i = jnp.arange(size, dtype=jnp.int32)
+            at = jnp.where(i < clen, qlen + i, cap)
+            return qp.at[at].set(cpos[:size], mode="drop"), qt.at[at].set(cty[:size], mode="drop")
+        qpos, qty = _ladder(clen, sizes, put, (qpos, qty))
+        over = over | (qlen + clen > cap)
+        qpos, qty, _ = _sort_window(qpos, qty, head, qlen + clen, sizes)
+        z = jnp.zeros((), jnp.int32)
+        return qpos, qty, z, qlen - head + clive, cpos, cty, z, z, over, False
+
     def q_body(c):
         (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
-         jumps, key, wthr, wq, cpos, cty, clen, over, it) = c
+         jumps, key, wthr, wq, cpos, cty, clen, clive, over, it) = c
         key, k_c, k_t = _rng.split(key, 3)
         k_c, k_t = _rng.key(k_c), _rng.key(k_t)
+        if thermal:
+            # the second queue's entries no later than the main queue's chunk-th (all of
+            # them once it has fewer); more than a chunk of them: merged into it first
+            last = head + chunk - 1
+            tau = jnp.where(last < qlen, qty[jnp.minimum(last, cap - 1)], jnp.inf)
+            idx, many = _earliest(cty, clen, tau, chunk, sizes)
+            qpos, qty, head, qlen, cpos, cty, clen, clive, over, _ = jax.lax.while_loop(
+                lambda q: q[-1], to_main, (qpos, qty, head, qlen, cpos, cty, clen, clive, over, many > chunk))
+            idx = jnp.where(many > chunk, cap, idx)
         live_a = (head + jnp.arange(chunk)) < qlen
         wp = jax.lax.dynamic_slice(qpos, (head,), (chunk,))
         ty = jax.lax.dynamic_slice(qty, (head,), (chunk,))
         if thermal:  # the earliest entries of the two queues, in time order
-            live_b = jnp.arange(chunk) < clen
+            tb, ib = _from_key(jnp.sort(_sort_key(
+                jnp.where(idx < cap, cty[jnp.minimum(idx, cap - 1)], jnp.inf), idx)))
+            live_b = ib < cap
             ty, wp, yes, rank_a, rank_b = _merge_heads(
-                jnp.where(live_a, ty, jnp.inf), wp, jnp.where(live_b, cty[:chunk], jnp.inf), cpos[:chunk])
+                jnp.where(live_a, ty, jnp.inf), wp, tb, cpos[jnp.minimum(ib, cap - 1)])
         else:
             done = jnp.minimum(head + chunk, qlen)  # cascade entries go after qlen: not skipped
             yes = live_a
@@ -559,7 +627,9 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             yes = yes & (jnp.arange(chunk) < cut)
             wp = jnp.where(yes, wp, 0)
             done = head + jnp.sum(live_a & (rank_a < cut), dtype=jnp.int32)
-            taken_b = jnp.sum(live_b & (rank_b < cut), dtype=jnp.int32)
+            taken_b = live_b & (rank_b < cut)
+            cty = cty.at[jnp.where(taken_b, ib, cap)].set(jnp.inf, mode="drop")
+            clive = clive - jnp.sum(taken_b, dtype=jnp.int32)
         row = jnp.minimum(wi[wp], s - 1) // m
         after = gd32[row] * (h32 - ty)            # reborn at t_y, advected to the step end
         l_y = jnp.where(yes, wl[wp] + ge32[row] - after, 0.0)  # strain released
@@ -579,7 +649,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
             wc = wc.at[drop].set(jnp.where(ry, BIG, left_r), mode="drop")
             wq = wq.at[drop].set(jnp.where(ry, t_r, ty), mode="drop")
             cpos, cty = _append(clen, ry, (cpos, wp), (cty, t_r))
-            clen = clen + jnp.sum(ry, dtype=jnp.int32)
+            clen, clive = clen + jnp.sum(ry, dtype=jnp.int32), clive + jnp.sum(ry, dtype=jnp.int32)
         else:
             wc = wc.at[drop].set(fresh, mode="drop")
         decay = jnp.exp(-decay_rate * (h32 - ty))
@@ -664,24 +734,26 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
             wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
-        if thermal:  # the second queue: what is left of it and this chunk's yields, sorted
+        if thermal:  # the second queue, its dead entries removed when they are the most
             cpos, cty = _append(clen, cy, (cpos, tp), (cty, t_new))
-            clen = clen + jnp.sum(cy, dtype=jnp.int32)
-            over = over | (clen > cpos.shape[0])
-            cpos, cty, clen = _sort_window(cpos, cty, taken_b, clen, sizes)
+            clen, clive = clen + jnp.sum(cy, dtype=jnp.int32), clive + jnp.sum(cy, dtype=jnp.int32)
+            over = over | (clen > cap)
+            cpos, cty, clen, _ = jax.lax.while_loop(
+                lambda q: q[-1], lambda q: (*_compact(q[0], q[1], q[2], sizes), False),
+                (cpos, cty, clen, clen > 2 * clive + 4 * chunk))
         else:
             qpos, qty = _append(qlen, cy, (qpos, tp), (qty, t_new))
             qlen = qlen + jnp.sum(cy, dtype=jnp.int32)
         return (done, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
-                jumps, key, wthr, wq, cpos, cty, clen, over, it + 1)
+                jumps, key, wthr, wq, cpos, cty, clen, clive, over, it + 1)
 
     key, sub = _rng.split(st.key)
     c = jax.lax.while_loop(q_cond, q_body, (
         jnp.zeros((), jnp.int32), qlen, st.l_rel, st.clock, st.slot, st.owner, st.wi, st.wl, wc,
         st.wlen, qpos, qty, jnp.zeros((n, 2)), sub, st.wthr, wq, st.cpos, st.cty,
-        jnp.zeros((), jnp.int32), jnp.array(False), jnp.zeros((), jnp.int32)))
+        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.array(False), jnp.zeros((), jnp.int32)))
     (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, jumps, _, wthr, wq,
-     cpos, cty, clen, over, _) = c
+     cpos, cty, _, clive, over, _) = c
     jump, jump_w = jumps[:, 0], jumps[:, 1]
     scale = p.G / m
     jrate, jpred = st.jrate, st.jpred
@@ -691,7 +763,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
     st = FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
                    st.lsum + jump, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
                    st.t_left - h, wq, jrate, jpred, cpos, cty)
-    return st, (head >= qlen) & (clen == 0) & ~over
+    return st, (head >= qlen) & (clive == 0) & ~over
 
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
