@@ -457,7 +457,7 @@ def _client(client, workers):
 def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, strain_max=None,
                   dstrain=None, store=None, memory_budget=None, chunk_size=None, client=None,
                   workers=None, devices=None, progress=None, order="cost", curves=False,
-                  banded=True, **kw):
+                  banded=True, pairs=None, **kw):
     """Run ``model`` over every (gdot, annealing value, seed) and return an ``xarray.Dataset``.
 
     gdot: imposed mean shear rates [1/tau0] (a list, or a string "a:b:n" of n log-spaced
@@ -477,7 +477,9 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
     (default: on in a terminal or Jupyter); order: "cost" (group members of similar
     predicted cost) or "grid" (as given); curves: keep every curve in the Dataset;
     banded=False: the homogeneous curves only (deterministic, cheap: e.g. a finer grid for
-    the overshoot contours).
+    the overshoot contours); pairs: run only these (gdot, annealing value) cells of the
+    grid, all in the same chunks (e.g. a panel whose annealing changes with gdot); the
+    others stay "not run" (status -1, NaN).
 
     Dataset: dims (gdot, <annealing>, seed); the observables, ``status`` and ``n_steps``
     per member (observables NaN where status is not OK), ``n_failed`` per point, the
@@ -495,11 +497,12 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
         chunk_size = V.integer("chunk_size", chunk_size, lo=1)
     if devices is not None:
         devices = V.integer("devices", devices, lo=1, hi=len(_devices()))
+    cells = _cells(plan, pairs)
     st = SweepStore(store, plan.settings) if store is not None else None
     cl, cluster = _client(client, workers)
     t0 = time.perf_counter()
     try:
-        counts = _execute(plan, st, budget, chunk_size, cl, devices, progress, order, bool(banded))
+        counts = _execute(plan, st, budget, chunk_size, cl, devices, progress, order, bool(banded), cells)
     finally:
         if cluster is not None:
             cl.close()
@@ -535,12 +538,39 @@ def chunk_size_for(plan, budget, n_dev, chunk_size=None):
     return max(n_dev, (size // n_dev) * n_dev) if fit >= n_dev else size
 
 
-def _execute(plan, st, budget, chunk_size, client, devices, progress, order, banded=True):
-    """Run what the store lacks; returns counts and all records."""
+def _cells(plan, pairs):
+    """The (i, j) grid cells to run: all, or those of ``pairs`` (ValueError for a pair that
+    is not a cell of the grid)."""
+    every = [(i, j) for i in range(plan.gdot.size) for j in range(plan.values.size)]
+    if pairs is None:
+        return every
+    gi = {_fmt(g): i for i, g in enumerate(plan.gdot)}
+    ai = {_fmt(a): j for j, a in enumerate(plan.values)}
+    try:
+        pairs = [(float(g), float(a)) for g, a in pairs]
+    except (TypeError, ValueError):
+        raise ValueError(f"pairs must be (gdot, {plan.annealing}) number pairs") from None
+    out = []
+    for g, a in pairs:
+        i, j = gi.get(_fmt(g)), ai.get(_fmt(a))
+        if i is None or j is None:
+            raise ValueError(f"pairs: ({g:g}, {a:g}) is not a cell of the grid (gdot and {plan.annealing} "
+                             "must list both values)")
+        if (i, j) not in out:
+            out.append((i, j))
+    if not out:
+        raise ValueError("pairs must hold at least one (gdot, annealing) pair")
+    return sorted(out)
+
+
+def _execute(plan, st, budget, chunk_size, client, devices, progress, order, banded=True, points=None):
+    """Run what the store lacks (of the grid cells ``points``, default all); returns counts
+    and all records."""
     gl, al = plan.gdot, plan.values
     n_dev = devices or len(_devices())
     size = chunk_size_for(plan, budget, n_dev, chunk_size)  # refuses a budget too small, first
-    points = [(i, j) for i in range(gl.size) for j in range(al.size)]
+    if points is None:
+        points = [(i, j) for i in range(gl.size) for j in range(al.size)]
     # homogeneous curves first: deterministic, cheap, one call
     have_h = st.records("homogeneous") if st is not None else {}
     done_h = set(have_h.get("key", []))

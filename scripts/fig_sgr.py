@@ -4,8 +4,9 @@
 homogeneous (dashed, the deterministic renewal curve) and banding allowed (solid, seed 0);
 (b) S_max (homogeneous and banded) and B_max = max std_y(gdot_n)/gdot against the annealing
 parameter, seed means; (c), (d) a well and a poorly annealed sample over gdot = 10^-n
-(ageing: fixed gdot t_w = 1e4 and 10, so t_w changes with gdot).  Two phase_diagram calls
-(stored in DIR/sgr_<protocol>_{ab,cd}: a rerun resumes).
+(ageing: fixed gdot t_w = 1e4 and 10, so t_w changes with gdot: one call over the panels'
+pairs).  phase_diagram calls stored in DIR/sgr_<protocol>_ab and _c, _d (ageing: _cd);
+a rerun resumes.
 
 Every protocol runs banded with our fast stepper (--method paper: the SI's fixed-Dt scheme).
 
@@ -119,13 +120,19 @@ def main(argv=None):
                                store=os.path.join(args.out, f"sgr_{protocol}_ab"), **{ann: values}, **common)
               if {"a", "b"} & set(panels) else None)
         cd = {}
-        for tag in sorted({"c", "d"} & set(panels)):
+        tags = sorted({"c", "d"} & set(panels))
+        if protocol == "age" and tags:
+            # t_w changes with gdot: the panels' (gdot, t_w) pairs of the grid, in one call (so
+            # that every device is kept busy), not the grid of all pairs
+            pts = {tag: cd_points(protocol, tag, q) for tag in tags}
+            every = [pt for tag in tags for pt in pts[tag]]
+            ds = jy.phase_diagram("sgr", sorted({g for g, _ in every}), seeds=1, pairs=every,
+                                  store=os.path.join(args.out, f"sgr_{protocol}_{''.join(tags)}"),
+                                  **{ann: sorted({a for _, a in every})}, **common)
+            cd = {tag: [(ds, gg, aa) for gg, aa in pts[tag]] for tag in tags}
+            tags = []
+        for tag in tags:
             pts = cd_points(protocol, tag, q)
-            if protocol == "age":  # t_w changes with gdot: one point a call, not the grid of all pairs
-                cd[tag] = [(jy.phase_diagram("sgr", [gg], seeds=1, store=os.path.join(
-                    args.out, f"sgr_{protocol}_{tag}", f"point{i}"), **{ann: [aa]}, **common), gg, aa)
-                    for i, (gg, aa) in enumerate(pts)]
-                continue
             g = sorted({p[0] for p in pts})
             a = sorted({p[1] for p in pts})
             ds = jy.phase_diagram("sgr", g, seeds=1, store=os.path.join(args.out, f"sgr_{protocol}_{tag}"),

@@ -278,3 +278,24 @@ def test_homogeneous_only_diagram(epm_diagram):
     ds = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, banded=False, progress=False, **EPM)
     np.testing.assert_array_equal(ds.overshoot_hom.values, epm_diagram.overshoot_hom.values)
     assert np.isnan(ds.S_max.values).all() and (ds.status == -1).all() and int(ds.n_failed.sum()) == 0
+
+
+def test_pairs_run_only_those_cells(epm_diagram):
+    """pairs: the chosen cells equal the full grid's (same keys, same bits); the others are
+    not run; a pair off the grid is refused in one line."""
+    pairs = [(GDOT[0], LTILDE[1]), (GDOT[1], LTILDE[0])]
+    ds = jy.phase_diagram("epm", GDOT, ltilde=LTILDE, seeds=SEEDS, pairs=pairs, progress=False, **EPM)
+    assert ds.attrs["n_computed"] == 2 * SEEDS
+    for g in GDOT:
+        for l in LTILDE:
+            cell, ref = ds.sel(gdot=g, ltilde=l), epm_diagram.sel(gdot=g, ltilde=l)
+            if (g, l) in pairs:
+                np.testing.assert_array_equal(cell.S_max.values, ref.S_max.values)
+                np.testing.assert_array_equal(cell.overshoot_hom.values, ref.overshoot_hom.values)
+                assert int(cell.n_done) == SEEDS
+            else:
+                assert (cell.status == -1).all() and np.isnan(cell.S_max.values).all() and int(cell.n_done) == 0
+    with pytest.raises(ValueError, match="pairs: .* is not a cell of the grid"):
+        jy.phase_diagram("epm", GDOT, ltilde=LTILDE, pairs=[(GDOT[0], 0.2)], progress=False, **EPM)
+    with pytest.raises(ValueError, match="pairs must be"):
+        jy.phase_diagram("epm", GDOT, ltilde=LTILDE, pairs=[(GDOT[0],)], progress=False, **EPM)

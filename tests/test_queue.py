@@ -75,3 +75,25 @@ def test_merge_heads_is_the_first_entries_of_the_merged_runs(na, nb):
     assert sorted(ranks.tolist()) == list(range(2 * c))  # one place for every entry
     taken_a = int(np.sum((np.arange(c) < na) & (np.asarray(ra) < c)))
     assert taken_a == sum(1 for w in want if w[1] == 0)
+
+
+@pytest.mark.parametrize("clen,tau", [(0, 1.0), (20, 0.5), (300, 0.05), (300, 2.0), (3000, 0.1), (4999, np.inf)])
+def test_earliest_and_compact_against_numpy(clen, tau):
+    """The unsorted second queue: the live entries no later than tau (the first chunk of
+    them in index order, and how many there are), and compaction keeping the order."""
+    chunk = 256
+    rng = np.random.default_rng(clen)
+    ct = np.round(rng.uniform(0, 1, CAP), 3).astype(np.float32)
+    ct[rng.uniform(size=CAP) < 0.3] = np.inf  # dead entries
+    cp = rng.permutation(CAP).astype(np.int32)
+    idx, count = jax.jit(F._earliest, static_argnums=(3, 4))(jnp.asarray(ct), clen, tau, chunk, tuple(SIZES))
+    sel = np.flatnonzero(np.isfinite(ct[:clen]) & (ct[:clen] <= tau))
+    assert int(count) == sel.size
+    k = min(sel.size, chunk)
+    np.testing.assert_array_equal(np.asarray(idx)[:k], sel[:k])
+    assert np.all(np.asarray(idx)[k:] == CAP)
+    p2, t2, live = jax.jit(F._compact, static_argnums=3)(jnp.asarray(cp), jnp.asarray(ct), clen, tuple(SIZES))
+    keep = np.flatnonzero(np.isfinite(ct[:clen]))
+    assert int(live) == keep.size
+    np.testing.assert_array_equal(np.asarray(t2)[: keep.size], ct[keep])
+    np.testing.assert_array_equal(np.asarray(p2)[: keep.size], cp[keep])

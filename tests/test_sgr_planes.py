@@ -43,8 +43,8 @@ def test_quick_plane_script_and_cli_plot(tmp_path):
 @pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
 def test_si_figure_script_ageing_panel_d(tmp_path):
     """scripts/fig_sgr.py for ageing, panel d only, tiny: it writes its figure with our
-    stepper, and runs only the caption's (gdot, t_w) pairs (gdot t_w fixed), one store a
-    point, not the grid of all pairs."""
+    stepper, and runs only the caption's (gdot, t_w) pairs (gdot t_w fixed), in one call
+    (phase_diagram's pairs), not the grid of all pairs."""
     out = tmp_path / "out"
     cmd = [sys.executable, os.path.join(ROOT, "scripts", "fig_sgr.py"), "--protocol", "age", "--quick",
            "--panels", "d", "--elements", "100", "--streamlines", "4", "--out", str(out), "--quiet"]
@@ -56,9 +56,8 @@ def test_si_figure_script_ageing_panel_d(tmp_path):
 
     import jaxyield as jy
 
-    stores = sorted((out / "sgr_age_d").iterdir())
-    assert len(stores) == 3
-    for s in stores:
-        ds = jy.load(s)
-        assert ds.sizes["gdot"] == ds.sizes["tw"] == 1 and int(ds.n_failed.sum()) == 0
-        assert np.isclose(float(ds.gdot[0] * ds.tw[0]), 10.0)
+    ds = jy.load(out / "sgr_age_d")  # one store, one call: the three pairs of the 3 x 3 grid
+    assert ds.sizes["gdot"] == ds.sizes["tw"] == 3 and int(ds.n_failed.sum()) == 0
+    on_pairs = np.isclose(ds.gdot.values[:, None] * ds.tw.values[None, :], 10.0)
+    np.testing.assert_array_equal(ds.n_done.values, on_pairs.astype(int))
+    assert np.all(np.isfinite(ds.S_max.values[on_pairs])) and np.all(np.isnan(ds.S_max.values[~on_pairs]))
