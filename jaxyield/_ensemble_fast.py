@@ -264,13 +264,13 @@ def _compact(cpos, cty, clen, sizes):
     return _ladder(clen, sizes, fn, (cpos, cty, jnp.zeros((), jnp.int32)))
 
 
-def _window_sizes(chunk, cap, grow=4):
-    """Sort windows for :func:`_sort_window`: chunk/8 x grow^j below the buffer's length,
-    then it."""
+def _window_sizes(chunk, cap):
+    """The windows of :func:`_ladder`: chunk/8 x 4^j below the buffer's length, then it
+    (a 2x ladder was no faster, within noise)."""
     sizes, size = [], max(chunk // 8, 8)
     while size < cap:
         sizes.append(size)
-        size *= grow
+        size *= 4
     return sizes + [cap]
 
 
