@@ -563,14 +563,12 @@ def _cells(plan, pairs):
     return sorted(out)
 
 
-def _execute(plan, st, budget, chunk_size, client, devices, progress, order, banded=True, points=None):
-    """Run what the store lacks (of the grid cells ``points``, default all); returns counts
-    and all records."""
+def _execute(plan, st, budget, chunk_size, client, devices, progress, order, banded, points):
+    """Run what the store lacks of the grid cells ``points`` (:func:`_cells`); returns
+    counts and all records."""
     gl, al = plan.gdot, plan.values
     n_dev = devices or len(_devices())
     size = chunk_size_for(plan, budget, n_dev, chunk_size)  # refuses a budget too small, first
-    if points is None:
-        points = [(i, j) for i in range(gl.size) for j in range(al.size)]
     # homogeneous curves first: deterministic, cheap, one call
     have_h = st.records("homogeneous") if st is not None else {}
     done_h = set(have_h.get("key", []))
