@@ -111,7 +111,9 @@ def test_no_recompilation_for_new_parameter_values():
 @pytest.mark.parametrize("gdot,lt,n,m,method", [
     (1e-2, 0.02, 4, 500, "paper"),   # near-delta start: one huge avalanche
     (1e-2, 0.02, 4, 500, "fast"),
-    (1e-2, 0.1, 1, 100, "paper"),    # a single streamline (force balance is trivial), few elements
+    # a single streamline (force balance is trivial), few elements; the paper scheme's run
+    # (8 seeds, 20 s) in make test-slow, ours in the 10-minute suite
+    pytest.param(1e-2, 0.1, 1, 100, "paper", marks=pytest.mark.slow),
     (1e-2, 0.1, 1, 100, "fast"),
     (1e-5, 0.1, 4, 500, "fast"),     # slowest shear: 1e5 tau0 per unit strain
 ])

@@ -163,6 +163,7 @@ def _epm_data(noise, key=0):
     return strain, clean + noise * np.random.default_rng(key).standard_normal(strain.size)
 
 
+@pytest.mark.slow  # 21 s of its own compiles; the fluidity curve fits stay in the 10-minute suite
 def test_epm_curve_fit_recovers_ltilde():
     """Without noise ltilde to the grids' O(h^2) (measured 2e-5 relative); with noise 0.005
     within 3 of its reported standard deviations, and the residual at the noise level."""

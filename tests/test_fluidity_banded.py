@@ -1,5 +1,6 @@
 """Banding-allowed fluidity runs: structure, limits, convergence, determinism, hard cases."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -21,15 +22,19 @@ def test_structured_solver_matches_dense_lu():
     c = 3.0
     op = lx.linearise(lx.JacobianLinearOperator(
         lambda z, a: z - c * _slow_vf(0.0, y + z, (p, jnp.cos(jnp.pi * _cells(n)))), jnp.zeros_like(y)))
-    M = np.asarray(op.as_matrix())
+    # the dense reference in one compiled program (eagerly, some 170 small ones: 11 s)
+    M = np.asarray(eqx.filter_jit(lambda o: o.as_matrix())(op))
     b = jnp.asarray(np.random.default_rng(0).normal(size=(2, n)))
     solver = StructuredSolver()
-    state = solver.init(op, {})
-    x, _, _ = solver.compute(state, b, {})
+
+    @eqx.filter_jit
+    def solve(o, b):
+        state = solver.init(o, {})
+        return solver.compute(state, b, {})[0], solver.compute(solver.transpose(state, {})[0], b, {})[0]
+
+    x, xt = solve(op, b)
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, np.asarray(b).ravel()),
                                rtol=1e-10, atol=1e-12)
-    state_t, _ = solver.transpose(state, {})
-    xt, _, _ = solver.compute(state_t, b, {})
     np.testing.assert_allclose(np.asarray(xt).ravel(), np.linalg.solve(M.T, np.asarray(b).ravel()),
                                rtol=1e-10, atol=1e-12)
 

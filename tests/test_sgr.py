@@ -127,8 +127,10 @@ def test_homogeneous_curve_is_differentiable(hom_fn):
             p = sgr.SGRParams(gdot=1e-2, x0=x0, protocol="quench")
             return jnp.max(sgr.homogeneous_curves(p, strain).stress)
 
-        g = float(jax.grad(peak)(2.0))
-        fd = (float(peak(2.0 + 1e-4)) - float(peak(2.0 - 1e-4))) / 2e-4
+        # jitted: run eagerly, the backward pass compiles some 130 small programs (8 s)
+        g = float(jax.jit(jax.grad(peak))(2.0))
+        pk = jax.jit(peak)
+        fd = (float(pk(2.0 + 1e-4)) - float(pk(2.0 - 1e-4))) / 2e-4
     assert g < 0 and abs(g - fd) < 2e-3 * abs(fd)
 
 
