@@ -143,7 +143,8 @@ def main(argv=None):
         sys.exit(2)
     wall = time.perf_counter() - t0
     caption = (f"SGR, protocol {protocol}; N={args.streamlines}, M={elements}, method {args.method}, "
-               f"eta=w=0.05, delta=1e-3; panel b: {args.seeds} seed(s) a point")
+               f"eta=w=0.05, delta=1e-3" + (f"; panel b: {args.seeds} seed(s) a point" if "b" in panels
+                                            else "; one seed a point"))
     png = os.path.join(args.out, f"sgr_{protocol}.png")
     draw(png, protocol, panels, ab, cd, caption)
     result = dict(figure=f"sgr_{protocol}", panels=panels, quick=q, caption=caption, wall_s=wall)

@@ -229,20 +229,27 @@ def test_curve_fit_refusals():
                      "--gdot", "1e-3"]) == 2
 
 
-def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
-    """fit curve --model fluidity on a closed-form CSV: each method (default exact, and ode)
-    recovers tw and says which method it used; an unknown method is refused with exit 2."""
+def _closed_form_csv(tmp_path):
     strain = 0.1 * np.arange(1, 101)
     stress = np.asarray(fl.homogeneous_exact(fl.FluidityParams(gdot=1e-3, tw=1e6), jnp.asarray(strain)))
     data = tmp_path / "c.csv"
     np.savetxt(data, np.column_stack([strain, stress]), delimiter=",", header="strain,stress", comments="")
-    base = ["fit", "curve", "--model", "fluidity", "--data", str(data), "--free", "tw", "--gdot", "1e-3", "--no-cache"]
+    return ["fit", "curve", "--model", "fluidity", "--data", str(data), "--free", "tw", "--gdot", "1e-3", "--no-cache"]
+
+
+def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
+    """fit curve --model fluidity on a closed-form CSV: the default method (exact) recovers
+    tw and says so; an unknown method is refused with exit 2."""
+    base = _closed_form_csv(tmp_path)
     assert cli.main(base + ["--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "exact" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-8
-    # the ODE route (its accuracy in the slow test_curve_fit_recovers_known_parameters[ode])
-    assert cli.main(base + ["--method", "ode", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6
     assert cli.main(base + ["--method", "rk4"]) == 2
     assert "method must be one of exact, ode" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # 13 s of compiling the ODE route's fit (its accuracy: test_curve_fit_recovers_known_parameters[ode])
+def test_cli_fit_curve_by_the_ode(tmp_path, capsys):
+    assert cli.main(_closed_form_csv(tmp_path) + ["--method", "ode", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6

@@ -262,6 +262,8 @@ def test_thermal_fast_against_renewal():
     assert det.max() > 1.15
 
 
+@pytest.mark.slow  # 20-30 s, most of it compiling the banded thermal stepper; the thermal queue's
+# code is the same banded or not, and the homogeneous thermal tests run it in the 10-minute suite
 def test_thermal_fast_banded_long_steps_stay_finite():
     """Banded ageing with our stepper at long steps (many yields a step, so the queue is
     sorted and chunks read past its end): every run ok, stress and B finite, and B above its
