@@ -50,8 +50,9 @@ figures-epm: $(STAMP)
 	$(BIN)/python scripts/fig4_epm.py --out out --quiet
 	$(BIN)/python scripts/fig5_epm.py --out out --quiet
 
-# SGR: SI Figs. 3, 2 and 1 (quench, cooling, ageing at x = 0.3), our fast stepper; ageing at
-# M = 8000 (at the paper's 80000 a run takes about 5 min on one core)
+# SGR: SI Figs. 3, 2 and 1 (quench, cooling, ageing at x = 0.3), our fast stepper, panel b at 4 seeds;
+# quench and cooling at the paper's M = 80000 (about 6 and 4 min on 2 cores), ageing at M = 8000 (at
+# 80000 the ageing figure takes about 20 min: docs/sgr_age.png)
 figures-sgr: $(STAMP)
 	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet

@@ -67,7 +67,7 @@ def style_stress_axes(ax, title=None):
 
 
 def plot_smax_bmax(ax, x, smax_hom, smax_band, bmax, *, smax_seeds=None, bmax_seeds=None,
-                   xlabel=r"$t_w$", logx=True, logs=True):
+                   xlabel=r"$t_w$", logx=True, logs=True, legend_loc="upper left"):
     """S_max homogeneous (open circles) and banded (closed circles, e.g. the mean over
     seeds) on ``ax``; B_max on a twin right axis in log scale (red squares).
 
@@ -96,7 +96,7 @@ def plot_smax_bmax(ax, x, smax_hom, smax_band, bmax, *, smax_seeds=None, bmax_se
     ax2.tick_params(axis="y", colors="tab:red")
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left")
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc=legend_loc)
     return ax2
 
 

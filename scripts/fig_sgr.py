@@ -72,7 +72,10 @@ def draw(path, protocol, panels, ab, cd, caption):
             row = ab.sel(gdot=GDOT_AB)
             plotting.plot_smax_bmax(ax, values, row.S_max_hom.values, row.S_max.mean("seed").values,
                                     row.B_max.mean("seed").values, smax_seeds=row.S_max.values,
-                                    bmax_seeds=row.B_max.values, xlabel=label)
+                                    bmax_seeds=row.B_max.values, xlabel=label,
+                                    # ageing rises to the right; quench and cooling fall (their
+                                    # largest values would sit under an upper-left legend)
+                                    legend_loc="upper left" if protocol == "age" else "upper right")
             if protocol == "quench":
                 ax.set_xscale("linear")
             ax.set_title(f"(b) mean of {ab.sizes['seed']} seed(s)", loc="left", fontsize=10)
