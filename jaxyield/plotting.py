@@ -73,7 +73,7 @@ def plot_smax_bmax(ax, x, smax_hom, smax_band, bmax, *, smax_seeds=None, bmax_se
 
     ``smax_seeds`` / ``bmax_seeds``: optional per-seed values, one sequence per x,
     drawn as small faint dots to show the spread.  ``logs`` puts S_max on a log
-    scale too.  Returns the twin axes.
+    scale too; ``legend_loc``: matplotlib's legend location.  Returns the twin axes.
     """
     x = np.asarray(x, dtype=float)
     ax2 = ax.twinx()
