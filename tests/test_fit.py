@@ -250,6 +250,7 @@ def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
 
 @pytest.mark.slow  # 13 s of compiling the ODE route's fit (its accuracy: test_curve_fit_recovers_known_parameters[ode])
 def test_cli_fit_curve_by_the_ode(tmp_path, capsys):
+    """fit curve --method ode on the closed-form CSV recovers tw and says it used the ODE."""
     assert cli.main(_closed_form_csv(tmp_path) + ["--method", "ode", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6
