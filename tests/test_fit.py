@@ -229,7 +229,8 @@ def test_curve_fit_refusals():
                      "--gdot", "1e-3"]) == 2
 
 
-def _closed_form_csv(tmp_path):
+def _fit_curve_args(tmp_path):
+    """CLI arguments of a tw fit to a closed-form curve, written as a CSV into tmp_path."""
     strain = 0.1 * np.arange(1, 101)
     stress = np.asarray(fl.homogeneous_exact(fl.FluidityParams(gdot=1e-3, tw=1e6), jnp.asarray(strain)))
     data = tmp_path / "c.csv"
@@ -240,7 +241,7 @@ def _closed_form_csv(tmp_path):
 def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
     """fit curve --model fluidity on a closed-form CSV: the default method (exact) recovers
     tw and says so; an unknown method is refused with exit 2."""
-    base = _closed_form_csv(tmp_path)
+    base = _fit_curve_args(tmp_path)
     assert cli.main(base + ["--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "exact" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-8
@@ -251,6 +252,6 @@ def test_cli_fit_curve_fluidity_methods(tmp_path, capsys):
 @pytest.mark.slow  # 13 s of compiling the ODE route's fit (its accuracy: test_curve_fit_recovers_known_parameters[ode])
 def test_cli_fit_curve_by_the_ode(tmp_path, capsys):
     """fit curve --method ode on the closed-form CSV recovers tw and says it used the ODE."""
-    assert cli.main(_closed_form_csv(tmp_path) + ["--method", "ode", "--json"]) == 0
+    assert cli.main(_fit_curve_args(tmp_path) + ["--method", "ode", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6
