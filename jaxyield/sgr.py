@@ -567,24 +567,26 @@ def steady_value(p: SGRParams):
                               *(float(getattr(p, n)) for n in ("gdot", "x", "eta", "tau0")), p.G, p.xg)
 
 
-PAST_PEAK = 3.0  # windows end max(PAST_PEAK, peak) past the renewal curve's first peak
+PAST_PEAK = 3.0  # athermal windows end max(PAST_PEAK, peak) past the renewal curve's first peak
+PAST_PEAK_AGE = 2.0  # ageing windows end PAST_PEAK_AGE past it (README: where S_max and B_max fall)
 
 
 def default_strain_max(p: SGRParams):
     """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
     the start of shear (thresholds sqrt(2E) set where the first yield wave comes), and at
-    most peak + max(3, peak), peak the strain of the renewal curve's first peak at this
-    gdot (every protocol).  In banded runs S_max and B_max come within 1.4 of the banded
-    peak for the athermal protocols (x0 = 1.1 ... 1.5, gdot = 1e-3 ... 0.1) and within
-    0.61 for ageing from t_w = 1e4 (x = 0.3, gdot = sqrt(2) 1e-3; README); deep quenches
-    and old samples, whose mean depth is large, peak far before 3 + 2 sqrt(2 <E>).  A
-    young (ductile) sample's B_max is the largest fluctuation of its steady flow, so any
-    window sets it."""
+    most peak + max(3, peak) (athermal protocols) or peak + 2 (ageing), peak the strain of
+    the renewal curve's first peak at this gdot.  In banded runs S_max and B_max come
+    within 1.4 of the banded peak for the athermal protocols (x0 = 1.1 ... 1.5, gdot =
+    1e-3 ... 0.1), whose deep quenches and slow cooling peak late.  In ageing (x = 0.3,
+    t_w = 1e1 ... 1e10, gdot = 1e-4 ... 0.1, M = 8000) every S_max comes within 0.8 of the
+    renewal peak and, where S_max > 2, B_max within 0.5 (README).  A young (ductile)
+    sample's B_max is the largest fluctuation of its steady flow, so any window sets it."""
     with x64():
         mean = float(_law_mean(p))
         wide = float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
         pk, found = (float(v) for v in _renewal_peak(p, jnp.float64(wide / (_PEAK_POINTS - 1))))
-    return min(wide, pk + max(PAST_PEAK, pk)) if found else wide
+    past = PAST_PEAK_AGE if p.protocol == "age" else max(PAST_PEAK, pk)
+    return min(wide, pk + past) if found else wide
 
 
 _law_mean = jax.jit(lambda p: trap_law(p).mean())  # compiled once per protocol

@@ -275,6 +275,27 @@ def test_thermal_fast_banded_long_steps_stay_finite():
     assert np.all(r.observables()["B_max"] > 1.0)
 
 
+@pytest.mark.slow  # about 40 s
+def test_ageing_default_window_holds_the_drop_of_an_old_sample():
+    """An old (brittle) sample run over the wide window 3 + 2 sqrt(2 <E>): its S_max and
+    B_max come at least one strain before the default window (peak + 2) ends, and both
+    are those of the same run cut at that window."""
+    p = sgr.sgr_params(1e-2, 1e8, protocol="age", x=0.3)
+    with x64():
+        wide = 3.0 + 2.0 * np.sqrt(2.0 * float(sgr.trap_law(p).mean()))
+    window = sgr.default_strain_max(p)
+    assert window < wide - 2
+    r = jy.run("sgr", 1e-2, 1e8, protocol="age", x=0.3, streamlines=20, elements=2000, seeds=2, strain_max=wide)
+    assert r.ok.all(), r.status
+    strain, stress, band = r.strain, np.atleast_2d(r.stress), np.atleast_2d(r.banding)
+    for k in range(stress.shape[0]):
+        slope = -np.diff(stress[k]) / np.diff(strain)
+        assert slope.max() > 2 and band[k].max() > 10          # brittle
+        assert strain[np.argmax(slope) + 1] < window - 1 and strain[np.argmax(band[k])] < window - 1
+        cut = strain <= window
+        assert slope[cut[1:]].max() == slope.max() and band[k][cut].max() == band[k].max()
+
+
 @pytest.mark.slow
 def test_thermal_fast_in_time_order_against_renewal():
     """Long steps (dl_max = 0.01, many yields a step), where processing the yield queue out
@@ -332,10 +353,10 @@ def test_hard_cases_laws_and_curves(hom_fn):
 
 
 def test_default_windows_end_past_the_peak_for_every_protocol(hom_fn):
-    """Each protocol's default window (ageing included) is min(wide, peak + max(3, peak)),
-    wide = 3 + 2 sqrt(2 <E>), peak the first peak of the deterministic curve found here on
-    its own grid (0.005 over the wide window); an old sample's window is much shorter than
-    the wide one."""
+    """Each protocol's default window is min(wide, peak + max(3, peak)) (athermal) or
+    min(wide, peak + 2) (ageing), wide = 3 + 2 sqrt(2 <E>), peak the first peak of the
+    deterministic curve found here on its own grid (0.005 over the wide window); an old
+    sample's window is much shorter than the wide one."""
     cases = [sgr.sgr_params(1e-2, 1e6, protocol="age", x=0.3), sgr.sgr_params(1e-2, 1.5, protocol="quench"),
              sgr.sgr_params(1e-2, 1e-2, protocol="cool")]
     with x64():
@@ -345,7 +366,7 @@ def test_default_windows_end_past_the_peak_for_every_protocol(hom_fn):
             stress = np.asarray(hom_fn(p, strain, sgr.N_CELLS).stress)
             i = next(j for j in range(1, stress.size - 1) if stress[j] >= stress[j - 1] and stress[j] > stress[j + 1])
             peak = float(strain[i])
-            want = min(wide, peak + max(3.0, peak))
+            want = min(wide, peak + (2.0 if p.protocol == "age" else max(3.0, peak)))
             assert abs(sgr.default_strain_max(p) - want) < 0.02, (p.protocol, sgr.default_strain_max(p), want)
             if p.protocol == "age":
                 assert want < 0.7 * wide
