@@ -253,7 +253,7 @@ def _register_sgr(sgr):
             streamlines=dict(fast=20, paper=20), tail=0.3,
             physical=tuple(o.name for o in own[protocol]) + ("eta", "w", "delta"),
             annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
-            member_bytes=sgr.member_bytes, cost=lambda p, strain_max: strain_max,
+            member_bytes=sgr.member_bytes, cost=sgr.run_cost,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
             overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
             steady=sgr.steady_value, check=sgr.check_sweep,

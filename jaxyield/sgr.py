@@ -589,6 +589,18 @@ def default_strain_max(p: SGRParams):
     return min(wide, pk + past) if found else wide
 
 
+def run_cost(p: SGRParams, strain_max):
+    """Relative cost of one banded run of the fast method (for ordering a sweep, so that
+    the devices of a chunk get runs of like cost): the strain window times
+    (gdot tau0)^(-x).  At x > 0 the cost follows the thermal hops, and an element in
+    steady flow hops about (gdot tau0)^(-x) times a unit of strain (trap times ~ tau^(-1-x),
+    cut off at the strain-driven 1/gdot); at x = 0 it is the window (yields ~ strain).
+    Measured at M = 80000: gdot = 1e-4 70 s, 1e-2 13 s a run at like windows (ratio 5.4;
+    this predicts 4.0)."""
+    x = float(p.x) if p.protocol == "age" else 0.0
+    return float(strain_max) * max(float(p.gdot) * float(p.tau0), 1e-12) ** (-x)
+
+
 _law_mean = jax.jit(lambda p: trap_law(p).mean())  # compiled once per protocol
 _PEAK_POINTS = 1025
 

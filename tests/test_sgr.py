@@ -372,6 +372,16 @@ def test_default_windows_end_past_the_peak_for_every_protocol(hom_fn):
                 assert want < 0.7 * wide
 
 
+def test_sweep_cost_follows_the_thermal_hops():
+    """The sweep's cost order: ageing's cost is the window times (gdot tau0)^(-x), so slow
+    shear ranks first at a like window and the registry uses it; the athermal protocols'
+    is the window."""
+    slow, fast = (sgr.sgr_params(g, 1e4, protocol="age", x=0.3) for g in (1e-4, 1e-2))
+    assert sgr.run_cost(slow, 3.0) / sgr.run_cost(fast, 3.0) == pytest.approx(100 ** 0.3, rel=1e-12)
+    assert sgr.run_cost(sgr.sgr_params(1e-4, 1.5, protocol="quench"), 3.0) == 3.0
+    assert jy.get_model("sgr", {"protocol": "age"}).cost(slow, 3.0) == sgr.run_cost(slow, 3.0)
+
+
 def test_homogeneous_overshoot_uses_the_exact_steady_stress_whatever_the_window(hom_fn):
     """A deep quench (x0 = 1.1) settles long after its peak and drop: at the end of its
     default window the tail mean is still far above the steady stress.  The homogeneous
