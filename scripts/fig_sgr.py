@@ -5,8 +5,7 @@ homogeneous (dashed, the deterministic renewal curve) and banding allowed (solid
 (b) S_max (homogeneous and banded) and B_max = max std_y(gdot_n)/gdot against the annealing
 parameter, seed means; (c), (d) a well and a poorly annealed sample over gdot = 10^-n
 (ageing: fixed gdot t_w = 1e4 and 10, so t_w changes with gdot: one call over the panels'
-pairs).  phase_diagram calls stored in DIR/sgr_<protocol>_ab and _c, _d (ageing: _cd, or
-_acd for panels a, c, d without b: one call, one pool of runs);
+pairs).  phase_diagram calls stored in DIR/sgr_<protocol>_ab and _c, _d (ageing: _cd);
 a rerun resumes.
 
 Every protocol runs banded with our fast stepper (--method paper: the SI's fixed-Dt scheme).
@@ -48,7 +47,7 @@ def cd_points(protocol, tag, quick):
     return [(np.sqrt(2) * 10.0 ** -n, CAPTION[protocol][tag]) for n in ns]
 
 
-def draw(path, protocol, panels, ab, values, cd, caption):
+def draw(path, protocol, panels, ab, cd, caption):
     import matplotlib
 
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
@@ -63,13 +62,14 @@ def draw(path, protocol, panels, ab, values, cd, caption):
             plotting.plot_curves(ax, c.strain_hom.values, c.stress_hom.values, None, color=col)
             plotting.plot_curves(ax, c.strain.values, None, c.stress.isel(seed=0).values, label=lab, color=col)
 
+    values = ab[ann].values if ab is not None else []
     for ax, tag in zip(axes, panels):
         if tag == "a":
             curves(ax, [(ab, GDOT_AB, a) for a in values], [f"{label}$={a:.3g}$" for a in values], "viridis")
             plotting.style_stress_axes(ax, rf"(a) $\bar{{\dot\gamma}}=\sqrt{{2}}\times 10^{{-3}}$")
             ax.legend(fontsize=6, ncol=2)
         elif tag == "b":
-            row = ab.sel(gdot=GDOT_AB).sel(**{ann: values})
+            row = ab.sel(gdot=GDOT_AB)
             plotting.plot_smax_bmax(ax, values, row.S_max_hom.values, row.S_max.mean("seed").values,
                                     row.B_max.mean("seed").values, smax_seeds=row.S_max.values,
                                     bmax_seeds=row.B_max.values, xlabel=label,
@@ -119,25 +119,20 @@ def main(argv=None):
                   strain_max=4.0 if q else None, curves=True, progress=False if args.quiet else None)
     t0 = time.perf_counter()
     try:
-        cd = {}
-        tags = sorted({"c", "d"} & set(panels))
-        # ageing without panel b: panel a's runs join those of c and d (one seed each) in one
-        # call, so that the devices share one pool of runs ordered by cost
-        with_a = protocol == "age" and tags and "a" in panels and "b" not in panels
         ab = (jy.phase_diagram("sgr", [GDOT_AB], seeds=args.seeds if "b" in panels else 1,
                                store=os.path.join(args.out, f"sgr_{protocol}_ab"), **{ann: values}, **common)
-              if {"a", "b"} & set(panels) and not with_a else None)
+              if {"a", "b"} & set(panels) else None)
+        cd = {}
+        tags = sorted({"c", "d"} & set(panels))
         if protocol == "age" and tags:
             # t_w changes with gdot: the panels' (gdot, t_w) pairs of the grid, in one call (so
             # that every device is kept busy), not the grid of all pairs
             pts = {tag: cd_points(protocol, tag, q) for tag in tags}
-            every = [pt for tag in tags for pt in pts[tag]] + ([(GDOT_AB, v) for v in values] if with_a else [])
-            name = ("a" if with_a else "") + "".join(tags)
+            every = [pt for tag in tags for pt in pts[tag]]
             ds = jy.phase_diagram("sgr", sorted({g for g, _ in every}), seeds=1, pairs=every,
-                                  store=os.path.join(args.out, f"sgr_{protocol}_{name}"),
+                                  store=os.path.join(args.out, f"sgr_{protocol}_{''.join(tags)}"),
                                   **{ann: sorted({a for _, a in every})}, **common)
             cd = {tag: [(ds, gg, aa) for gg, aa in pts[tag]] for tag in tags}
-            ab = ds if with_a else ab
             tags = []
         for tag in tags:
             pts = cd_points(protocol, tag, q)
@@ -154,10 +149,10 @@ def main(argv=None):
                f"eta=w=0.05, delta=1e-3" + (f"; panel b: {args.seeds} seed(s) a point" if "b" in panels
                                             else "; one seed a point"))
     png = os.path.join(args.out, f"sgr_{protocol}.png")
-    draw(png, protocol, panels, ab, values, cd, caption)
+    draw(png, protocol, panels, ab, cd, caption)
     result = dict(figure=f"sgr_{protocol}", panels=panels, quick=q, caption=caption, wall_s=wall)
     if ab is not None:
-        row = ab.sel(gdot=GDOT_AB).sel(**{ann: values})
+        row = ab.sel(gdot=GDOT_AB)
         result["ab"] = dict(gdot=GDOT_AB, **{ann: values}, S_max_hom=row.S_max_hom.values.tolist(),
                             overshoot_hom=row.overshoot_hom.values.tolist(),
                             **{k: row[k].mean("seed").values.tolist() for k in ("S_max", "B_max", "overshoot")},

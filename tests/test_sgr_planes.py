@@ -41,26 +41,23 @@ def test_quick_plane_script_and_cli_plot(tmp_path):
 
 
 @pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
-def test_si_figure_script_ageing_panels_a_and_d(tmp_path):
-    """scripts/fig_sgr.py for ageing, panels a and d, tiny: it writes its figure with our
-    stepper, and runs only the panels' (gdot, t_w) pairs (panel d: gdot t_w fixed; panel a:
-    gdot = sqrt(2) 1e-3), in one call (phase_diagram's pairs), not the grid of all pairs."""
+def test_si_figure_script_ageing_panel_d(tmp_path):
+    """scripts/fig_sgr.py for ageing, panel d only, tiny: it writes its figure with our
+    stepper, and runs only the caption's (gdot, t_w) pairs (gdot t_w fixed), in one call
+    (phase_diagram's pairs), not the grid of all pairs."""
     out = tmp_path / "out"
     cmd = [sys.executable, os.path.join(ROOT, "scripts", "fig_sgr.py"), "--protocol", "age", "--quick",
-           "--panels", "a,d", "--elements", "100", "--streamlines", "4", "--out", str(out), "--quiet"]
+           "--panels", "d", "--elements", "100", "--streamlines", "4", "--out", str(out), "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ, MPLBACKEND="Agg"))
     assert r.returncode == 0, r.stderr[-2000:]
     assert (out / "sgr_age.png").stat().st_size > 10_000
     res = json.loads((out / "sgr_age.json").read_text())
-    assert res["panels"] == ["a", "d"] and "method fast" in res["caption"]
-    assert res["ab"]["tw"] == [1e1, 1e4, 1e7, 1e10] and np.all(np.isfinite(res["ab"]["S_max"]))
+    assert res["panels"] == ["d"] and "method fast" in res["caption"]
 
     import jaxyield as jy
 
-    ds = jy.load(out / "sgr_age_ad")  # one store, one call: panel d's 3 pairs and panel a's 4
-    g, tw = ds.gdot.values[:, None], ds.tw.values[None, :]
-    on_pairs = np.isclose(g * tw, 10.0) & ~np.isclose(g, 2**0.5 * 1e-3)
-    on_pairs |= np.isclose(g, 2**0.5 * 1e-3) & np.isin(tw, [1e1, 1e4, 1e7, 1e10])
-    assert on_pairs.sum() == 7 and int(ds.n_failed.sum()) == 0
+    ds = jy.load(out / "sgr_age_d")  # one store, one call: the three pairs of the 3 x 3 grid
+    assert ds.sizes["gdot"] == ds.sizes["tw"] == 3 and int(ds.n_failed.sum()) == 0
+    on_pairs = np.isclose(ds.gdot.values[:, None] * ds.tw.values[None, :], 10.0)
     np.testing.assert_array_equal(ds.n_done.values, on_pairs.astype(int))
     assert np.all(np.isfinite(ds.S_max.values[on_pairs])) and np.all(np.isnan(ds.S_max.values[~on_pairs]))
