@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import threading
 import time
 
 import jax
@@ -24,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 _COMPILED: dict = {}
+_COMPILING = threading.RLock()  # tracing flips process-wide settings (_errors_as_nan): one thread at a time
 
 
 def x64():
@@ -54,6 +56,13 @@ def compiled(kind, static, fn, *args, out=None, compiler_options=None):
     key = _key(kind, static, args)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
+    with _COMPILING:
+        if key in _COMPILED:  # compiled by another thread meanwhile
+            return _COMPILED[key], 0.0
+        return _compile(key, fn, args, out, compiler_options)
+
+
+def _compile(key, fn, args, out, compiler_options):
     leaves, treedef = jax.tree_util.tree_flatten(args)
     t = time.perf_counter()
     with _errors_as_nan():

@@ -8,11 +8,13 @@ How it runs.  The (point, seed) members are flattened, ordered by a predicted co
 model's ``cost``: for both built-in models the strain window, scaled by the steps slow
 shear needs for the EPM) and cut into chunks of one fixed size, set
 by a memory budget, so that every chunk reuses one compiled kernel.  A chunk is one
-``jit`` of the model's kernel ``vmap``ped over its members and, with several local
-devices, ``shard_map``ped over a 1-D mesh of them; member i of a chunk goes to device
-i mod D, so the devices get members of similar cost.  Lockstep models (the fluidity
-solver) thus wait only for members like themselves; the EPM fast stepper runs its
-members one after another whatever the batch.  With a ``dask.distributed`` client the
+``jit`` of the model's kernel ``vmap``ped over its members.  With several local devices,
+lockstep models (the fluidity solver) ``shard_map`` a chunk over a 1-D mesh of them;
+member i of a chunk goes to device i mod D, so the devices get members of similar cost
+and wait only for members like themselves.  Models whose members run one after another
+whatever the batch (the EPM and SGR fast steppers) instead cut chunks of one device's
+share, and each device (one thread each) takes the next chunk as soon as it is free, so
+no device waits for a slower member on another.  With a ``dask.distributed`` client the
 chunks become Dask tasks on its workers; without one everything runs in this process.
 
 The store (``store=DIR``): ``DIR/manifest.json`` (model, every parameter and setting,
@@ -323,10 +325,8 @@ def run_chunk(spec):
     is plain data (a Dask task's whole input): model, kind ("banded"/"homogeneous"),
     settings and the members [(gdot, annealing value, seed index, strain_max), ...]."""
     import jax
-    import jax.numpy as jnp
 
-    from ._runtime import compiled, enable_compilation_cache, save_grid, x64
-    from .results import Curves
+    from ._runtime import enable_compilation_cache
 
     if spec.get("cache_dir"):
         enable_compilation_cache(spec["cache_dir"])
@@ -335,6 +335,21 @@ def run_chunk(spec):
     n_real = len(members)
     homogeneous = spec["kind"] == "homogeneous"
     n_dev = 1 if homogeneous else min(spec.get("devices") or len(jax.local_devices()), len(jax.local_devices()))
+    device = spec.get("device")  # one local device (its index) for the whole chunk, else the default
+    if device is not None:
+        n_dev = 1
+        with jax.default_device(jax.local_devices()[device]):
+            return _run_chunk(spec, model, members, n_real, homogeneous, n_dev, device)
+    return _run_chunk(spec, model, members, n_real, homogeneous, n_dev, None)
+
+
+def _run_chunk(spec, model, members, n_real, homogeneous, n_dev, device):
+    import jax
+    import jax.numpy as jnp
+
+    from ._runtime import compiled, save_grid, x64
+    from .results import Curves
+
     size = -(-max(spec["size"], n_real) // n_dev) * n_dev
     members = members + [members[-1]] * (size - n_real)  # padding: results dropped
     t0 = time.perf_counter()
@@ -355,6 +370,10 @@ def run_chunk(spec):
             keys = jnp.asarray(base[[s for _, _, s, _ in members]])
             fn = _batched(model, spec, n_dev)
             static = (spec["method"], spec["streamlines"], tuple(sorted(spec["options"].items())), n_dev)
+            if device is not None:  # committed to that device, so the executable is compiled for it
+                dev = jax.local_devices()[device]
+                params, keys, strain = jax.device_put((params, keys, jnp.asarray(strain)), dev)
+                static = static + (("device", device),)
             exe, comp = compiled("sweep-" + model.name, static, fn, params, keys, strain,
                                  out=out if n_dev == 1 else None,
                                  compiler_options=model.compiler_options(spec["method"]))
@@ -512,6 +531,74 @@ def phase_diagram(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None
     return ds
 
 
+def _run_on_devices(specs, n_dev, finished):
+    """Run the chunks ``specs`` one a local device, in order, each device taking the next
+    as soon as it is free (one thread a device; XLA releases the GIL while it computes);
+    finished(records) is called in this thread as chunks complete.  Ctrl-C: no new chunk
+    starts, those running finish and are passed to ``finished``, then KeyboardInterrupt
+    (a second Ctrl-C stops at once).  An error in a chunk stops the others the same way
+    and is raised."""
+    import queue
+    import threading
+
+    todo, done = queue.SimpleQueue(), queue.SimpleQueue()
+    for spec in specs:
+        todo.put(spec)
+    stop = threading.Event()
+
+    def worker(d):
+        try:
+            while not stop.is_set():
+                try:
+                    spec = todo.get_nowait()
+                except queue.Empty:
+                    return
+                try:
+                    done.put((None, run_chunk(dict(spec, device=d))))
+                except BaseException as e:  # handed to the calling thread
+                    done.put((e, None))
+                    return
+        finally:
+            done.put(None)  # this device is done
+
+    threads = [threading.Thread(target=worker, args=(d,), daemon=True, name=f"jaxyield-device-{d}")
+               for d in range(n_dev)]
+    for t in threads:
+        t.start()
+    error, left = None, n_dev
+
+    def drain(block):
+        nonlocal error, left
+        while left:
+            try:  # a timeout, so that Ctrl-C is seen
+                msg = done.get(timeout=0.2) if block else done.get_nowait()
+            except queue.Empty:
+                if block:
+                    continue
+                return
+            if msg is None:
+                left -= 1
+            elif msg[0] is not None:
+                stop.set()
+                error = error or msg[0]
+            else:
+                finished(msg[1])
+
+    try:
+        drain(block=True)
+    except KeyboardInterrupt as e:
+        stop.set()
+        print("Ctrl-C: stopping after the chunks running now (press again to stop now)", file=sys.stderr, flush=True)
+        for t in threads:
+            t.join()
+        drain(block=False)
+        raise e
+    finally:
+        stop.set()  # whatever went wrong here: no new chunks
+    if error is not None:
+        raise error
+
+
 def _spec(plan, kind, members, size, n_dev):
     import jax
 
@@ -593,8 +680,13 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
                 todo.append((cost, (g, a, s, plan.strain_max[i, j])))
     if order == "cost":  # most expensive first, so the cheap tail fills idle workers
         todo.sort(key=lambda c: -c[0])
-    chunks = _chunks([m for _, m in todo], size)
-    specs = [_spec(plan, "banded", c, size, n_dev) for c in chunks]
+    # several local devices and runs that do not go in lockstep: chunks of one device's
+    # share, each device taking the next as soon as it is free (shard_mapped chunks would
+    # make each device wait for the slowest member of its chunk on the others)
+    pool = client is None and n_dev > 1 and not plan.model.lockstep(plan.method)
+    per = max(1, size // n_dev) if pool else size
+    chunks = _chunks([m for _, m in todo], per)
+    specs = [_spec(plan, "banded", c, per, 1 if pool else n_dev) for c in chunks]
     n_points = len(points)
     bar = _progress_bar(n_points, progress if banded else False, f"{plan.model.name} phase diagram")
     if bar is not None:
@@ -611,7 +703,9 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
     from .checkpoint import deferred_interrupt
 
     try:
-        if client is None:
+        if pool:
+            _run_on_devices(specs, n_dev, finished)
+        elif client is None:
             for spec in specs:
                 with deferred_interrupt(None):  # Ctrl-C: this chunk is finished and saved first
                     finished(run_chunk(spec))
