@@ -590,8 +590,8 @@ def default_strain_max(p: SGRParams):
 
 
 def run_cost(p: SGRParams, strain_max):
-    """Relative cost of one banded run of the fast method (for ordering a sweep, so that
-    the devices of a chunk get runs of like cost): the strain window times
+    """Relative cost of one banded run of the fast method (for ordering a sweep: the dear
+    runs start first, so the devices' last runs are short ones): the strain window times
     (gdot tau0)^(-x).  At x > 0 the cost follows the thermal hops, and an element in
     steady flow hops about (gdot tau0)^(-x) times a unit of strain (trap times ~ tau^(-1-x),
     cut off at the strain-driven 1/gdot); at x = 0 it is the window (yields ~ strain).

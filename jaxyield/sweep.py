@@ -5,8 +5,8 @@
     ds.S_max.mean("seed").plot()          # failed seeds are NaN: never averaged in
 
 How it runs.  The (point, seed) members are flattened, ordered by a predicted cost (the
-model's ``cost``: for both built-in models the strain window, scaled by the steps slow
-shear needs for the EPM) and cut into chunks of one fixed size, set
+model's ``cost``: the strain window, for SGR ageing scaled by the thermal hops slow shear
+brings) and cut into chunks of one fixed size, set
 by a memory budget, so that every chunk reuses one compiled kernel.  A chunk is one
 ``jit`` of the model's kernel ``vmap``ped over its members.  With several local devices,
 lockstep models (the fluidity solver) ``shard_map`` a chunk over a 1-D mesh of them;
