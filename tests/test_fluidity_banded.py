@@ -12,6 +12,7 @@ from jaxyield._structured import StructuredSolver
 from jaxyield.fluidity import _cells, _laplacian_zero_flux, _slow_vf
 
 GRID = 48  # small grid shared by the tests below so compiled functions are reused
+STRAIN_MAX = 40.0  # common window (and seeds=3): the banded runs below share one compiled function
 
 
 def test_structured_solver_matches_dense_lu():
@@ -53,7 +54,7 @@ def test_laplacian_second_order():
 @pytest.mark.parametrize("method", ["fast", "paper"])
 def test_noise_off_stays_homogeneous_and_equals_homogeneous_variant(method):
     p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
-    res = jy.run_fluidity(1e-2, 1e8, delta=0.0, grid=GRID, method=method, strain_max=30.0)
+    res = jy.run_fluidity(1e-2, 1e8, delta=0.0, grid=GRID, method=method, seeds=3, strain_max=STRAIN_MAX)
     exact = np.asarray(jy.homogeneous_exact(p, res.strain))
     # Identical cells stay identical up to round-off, which the banding instability
     # amplifies (B = 1 corresponds to a stress difference of eta*gdot = 5e-4).
@@ -116,7 +117,6 @@ def test_grid_convergence_second_order():
     assert 2.8 < ratio < 5.5, (b, ratio)
 
 
-STRAIN_MAX = 40.0  # common window: ductile and brittle runs share one compiled function
 
 
 def test_ductile_and_brittle():
@@ -174,7 +174,7 @@ def test_no_recompilation_for_new_parameter_values():
     (1e-3, 1e12, {"l0": 1e-4}),   # weak diffusion: strongest banding
 ])
 def test_hard_cases_run_clean(gdot, tw, kw):
-    res = jy.run_fluidity(gdot, tw, grid=GRID, seeds=2, strain_max=STRAIN_MAX, **kw)
+    res = jy.run_fluidity(gdot, tw, grid=GRID, seeds=3, strain_max=STRAIN_MAX, **kw)
     s = res.summary()
     assert s["ok"]
     assert np.all(np.isfinite(np.asarray(res.stress))) and np.all(np.isfinite(np.asarray(res.banding)))
@@ -215,7 +215,7 @@ def test_noise_floor_of_banding_fast_matches_paper_scheme_at_small_dt():
     reference: the paper's scheme at dt = 0.0025, with its O(dt) variance inflation
     1/(1 - lambda dt/2) (1.3% in std here) divided out."""
     gdot, eta, dt = 1e-2, 0.05, 0.0025
-    fast = _floor(jy.run_fluidity(gdot, 1e8, streamlines=GRID, seeds=2, strain_max=STRAIN_MAX))
+    fast = _floor(jy.run_fluidity(gdot, 1e8, streamlines=GRID, seeds=3, strain_max=STRAIN_MAX))
     ref = _floor(jy.run_fluidity(gdot, 1e8, streamlines=GRID, seeds=4, method="paper", dt=dt,
                                  strain_max=3.0)) * np.sqrt(1.0 - dt / eta / 2.0)
     se = np.sqrt(fast.var(ddof=1) / fast.size + ref.var(ddof=1) / ref.size)

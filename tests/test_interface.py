@@ -18,7 +18,7 @@ from jaxyield.cli import main, read_curves
 
 # the sizes of tests/test_fluidity_banded.py and tests/test_epm_ensemble.py, so that the
 # compiled kernels are shared (the save grid has one length for every window)
-FL = dict(streamlines=48, seeds=3, strain_max=12.0)
+FL = dict(streamlines=48, seeds=3, strain_max=40.0)  # as tests/test_fluidity_banded.py: one compiled run
 EP = dict(streamlines=4, elements=500, seeds=2, strain_max=1.6)
 FL_GRID = np.asarray(jy.strain_grid(6.0, 0.1))   # kernels below are compiled once per grid
 EP_GRID = np.asarray(jy.strain_grid(1.0, 0.05))

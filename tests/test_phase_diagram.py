@@ -79,6 +79,7 @@ def test_fluidity_diagram_equals_points_to_rounding():
     assert ds.B_max.sel(tw=1e8).min() > 10 * ds.B_max.sel(tw=1e3).max()
 
 
+@pytest.mark.slow  # a fresh process compiling for two devices (25-35 s); tests/test_sweep_pool.py checks the pool's logic
 def test_two_host_devices_give_the_same_numbers(epm_diagram, tmp_path):
     r = _cli(CLI_EPM + ["--devices", "2", "--json", "--out", str(tmp_path / "d2")],
              env={"XLA_FLAGS": ""}, timeout=240)
