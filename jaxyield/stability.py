@@ -895,13 +895,29 @@ def _sgr_banded(out, p, strain_end, n, m, seeds, seed, dt, save_every):
 # and the sampling of M elements, in the linear noise approximation: the initial law's
 # multinomial noise, and in each step the binomial noise of each cell's yields and the
 # multinomial noise of where the reborn elements land (mass-conserving; K realisations,
-# the same linear system).  Not included: the (-1, +2, -1) coupling (w), a diffusion the
-# mode pi feels only at order w.
+# the same linear system).  The (-1, +2, -1) coupling: a yield on streamline n kicks one
+# element on each of n-1, n, n+1 by w l (-1, +2, -1), so streamline n gains
+# w (2 Y_n - Y_{n-1} - Y_{n+1}) of the stresses Y the yields release; on a mode of
+# wavenumber k that is w lam_k dY, lam_k = 2 - 2 cos(2 pi k / N), carried as a uniform shift
+# of the streamline's elastic strain by w lam_k dY / G (the kicks land on random elements;
+# to first order in the kick the law moves as a whole).  The seed is mode 1; the sampling
+# noise, independent per streamline, spreads evenly over the N - 1 modes, so realisation i
+# is given mode 1 + floor((i + 1/2)(N - 1)/K), a stratified average over them.
 
 
-def _sgr_thermal_linear(p, L, du, n_cells, m, keys):
+def coupling_eigenvalues(n, noise_samples):
+    """(lam_seed, lam_noise (K,)): 2 - 2 cos(2 pi k / N) of the seed's mode k = 1 and of the
+    modes the K noise realisations stand for (stratified over k = 1 .. N-1)."""
+    k = 1 + np.floor((np.arange(noise_samples) + 0.5) * (n - 1) / noise_samples)
+    lam = lambda kk: 2.0 - 2.0 * np.cos(2.0 * np.pi * kk / n)
+    return float(lam(1)), lam(k)
+
+
+def _sgr_thermal_linear(p, L, du, n_cells, m, keys, lam_seed=0.0, lam_noise=None):
     """Base stress (L,), the seed's d_dgamma per unit scale (L-1,) and the noise
-    realisations' d_dgamma (K, L-1) along the steady-shear base state (keys (K,))."""
+    realisations' d_dgamma (K, L-1) along the steady-shear base state (keys (K,)); the
+    coupling w acts on the seed's mode with lam_seed and on realisation i's with
+    lam_noise[i] (default 0: no coupling)."""
     from . import sgr as _sgr
 
     init, step, stress = _sgr.cohort_solver(p, L, n_cells)
@@ -909,25 +925,35 @@ def _sgr_thermal_linear(p, L, du, n_cells, m, keys):
     st0 = init()
     zero = jax.tree_util.tree_map(jnp.zeros_like, st0)
     f64 = lambda v: jnp.asarray(v, jnp.float64)
+    lam_noise = jnp.zeros(keys.shape[0]) if lam_noise is None else jnp.asarray(lam_noise, jnp.float64)
+    c_seed, c_noise = p.w * f64(lam_seed), p.w * lam_noise
 
     def body(carry, j):
-        st, dseed, dnoise, keys = carry
+        st, dseed, dnoise, keys, dd_prev_seed, dd_prev_noise = carry
         st1, f = jax.linearize(lambda s, d: step(s, j, d, dt), st, f64(du))
         sig1, fs = jax.linearize(stress, st1)
         b_st = f(zero, f64(1.0))
         b = fs(b_st)
+        shift = dataclasses.replace(zero, gamma=f64(1.0))
+        s_shift = fs(shift)                                    # G x the mass: d sigma per unit shift
 
-        def balance(a_st):
-            dd = -fs(a_st) / (b + p.eta / dt)
-            return jax.tree_util.tree_map(lambda u, v: u + dd * v, a_st, b_st), dd
+        def balance(a_st, c, dd_prev):
+            # released dY = sigma_before + G dd - sigma_after; the coupling adds c dY to the
+            # stress (a strain shift c dY / G); force balance sigma + eta dd/dt = 0 each step
+            # (so sigma_before = -eta dd_prev / dt), solved for dd (linear)
+            s0, fa, kap = -p.eta * dd_prev / dt, fs(a_st), c * s_shift / p.G
+            dd = -((1.0 - kap) * fa + kap * s0) / ((1.0 - kap) * b + kap * p.G + p.eta / dt)
+            dY = s0 + p.G * dd - (fa + dd * b)
+            out = jax.tree_util.tree_map(lambda u, v, z: u + dd * v + (c * dY / p.G) * z, a_st, b_st, shift)
+            return out, dd
 
-        dseed, dd_seed = balance(f(dseed, f64(0.0)))
+        dseed, dd_seed = balance(f(dseed, f64(0.0)), c_seed, dd_prev_seed)
         q0 = 1.0 - st1.S0 / jnp.where(st.S0 > 0, st.S0, 1.0)    # yield probabilities of the step
         qr = (1.0 - st1.Sr / jnp.where(st.Sr > 0, st.Sr, 1.0)).at[j].set(0.0)
         g = st1.Sr[j] / jnp.maximum(jnp.sum(st1.Sr[j]), 1e-300)   # where the reborn land
         sg, n_born = jnp.sqrt(g), jnp.sum(st1.Sr[j])
 
-        def one(dn, key):
+        def one(dn, key, c, dd_prev):
             key, k0, kr, kb = jax.random.split(key, 4)
             x0 = jnp.sqrt(jnp.maximum(st.S0 * q0 * (1 - q0), 0.0) / m) * jax.random.normal(k0, q0.shape)
             xr = jnp.sqrt(jnp.maximum(st.Sr * qr * (1 - qr), 0.0) / m) * jax.random.normal(kr, qr.shape)
@@ -935,11 +961,11 @@ def _sgr_thermal_linear(p, L, du, n_cells, m, keys):
             births = (jnp.sum(x0) + jnp.sum(xr)) * g + jnp.sqrt(n_born / m) * (sg * zb - g * jnp.sum(sg * zb))
             a_st = f(dn, f64(0.0))
             a_st = dataclasses.replace(a_st, S0=a_st.S0 - x0, Sr=(a_st.Sr - xr).at[j].add(births))
-            dn, dd = balance(a_st)
+            dn, dd = balance(a_st, c, dd_prev)
             return dn, dd, key
 
-        dnoise, dd_noise, keys = jax.vmap(one)(dnoise, keys)
-        return (st1, dseed, dnoise, keys), (sig1, dd_seed, dd_noise)
+        dnoise, dd_noise, keys = jax.vmap(one)(dnoise, keys, c_noise, dd_prev_noise)
+        return (st1, dseed, dnoise, keys, dd_seed, dd_noise), (sig1, dd_seed, dd_noise)
 
     dseed0 = dataclasses.replace(zero, scale=f64(1.0))
     split = jax.vmap(jax.random.split)(keys)
@@ -947,7 +973,8 @@ def _sgr_thermal_linear(p, L, du, n_cells, m, keys):
     sm = jnp.sqrt(st0.S0)
     dS0 = (sm * z0 - st0.S0 * jnp.sum(sm * z0, axis=1, keepdims=True)) / jnp.sqrt(m)   # multinomial, / M
     dnoise0 = jax.vmap(lambda d: dataclasses.replace(zero, S0=d))(dS0)
-    _, (sig, dd_seed, dd_noise) = jax.lax.scan(body, (st0, dseed0, dnoise0, split[:, 1]), jnp.arange(L - 1))
+    carry0 = (st0, dseed0, dnoise0, split[:, 1], f64(0.0), jnp.zeros(keys.shape[0]))
+    _, (sig, dd_seed, dd_noise) = jax.lax.scan(body, carry0, jnp.arange(L - 1))
     return jnp.concatenate([jnp.zeros(1), sig]), dd_seed, dd_noise.T
 
 
@@ -1064,10 +1091,11 @@ def sgr_ageing_stability(gdot, tw, *, x=None, eta=0.05, w=0.05, delta=1e-3, stre
         L = int(math.ceil(strain_max / du)) + 1
         Lb = _bucket(L, base=65)   # causal steps in time: the first L see nothing of the rest
         keys = jax.random.split(jax.random.PRNGKey(seed + 7919), K)
+        lam_seed, lam_noise = (jnp.asarray(a, jnp.float64) for a in coupling_eigenvalues(n, K))
+        args = (p, keys, jnp.float64(m), lam_seed, lam_noise)
         exe, _ = compiled("sgr-age-stability", (Lb, du, n_cells, K),
-                          lambda q, ks, mm: _sgr_thermal_linear(q, Lb, du, n_cells, mm, ks), p, keys,
-                          jnp.float64(m))
-        sig, dd_seed, dd_noise = (np.asarray(a) for a in exe(p, keys, jnp.float64(m)))
+                          lambda q, ks, mm, ls, ln: _sgr_thermal_linear(q, Lb, du, n_cells, mm, ks, ls, ln), *args)
+        sig, dd_seed, dd_noise = (np.asarray(a) for a in exe(*args))
         sig, dd_seed, dd_noise = sig[:L], dd_seed[:L - 1], dd_noise[:, :L - 1]
         dtime = du / float(p.gdot)
         strain = du * np.arange(1, L)

@@ -2,6 +2,7 @@
 moments against a Monte Carlo of independent elements, the seed response by autodiff
 against central differences, and the prediction against banded runs (paper scheme)."""
 
+import dataclasses
 import json
 
 import jax
@@ -195,25 +196,35 @@ def test_cohort_form_converges_to_the_renewal_curve():
     assert ref.max() > 1.4 and errs[1] < 2e-3 and errs[1] < 0.6 * errs[0], errs
 
 
-def _two_streamlines(p, L, du, eps, n_cells):
+def _two_streamlines(p, L, du, eps, n_cells, lam=0.0):
     """Fully nonlinear: two deterministic cohort streamlines seeded +eps and -eps under force
     balance sigma_1 + eta gdot_1 = sigma_2 + eta gdot_2, total strain 2 du a step (Newton
-    on the split); returns (gdot_1 - gdot_2) / (2 eps) a step."""
+    on the split), coupled as a mode of eigenvalue lam: after each step streamline 1's
+    elastic strain moves by w lam (Y_1 - Y_2) / (2 G) and 2's by the opposite, Y the stress
+    each step's yields release; returns (gdot_1 - gdot_2) / (2 eps) a step."""
     init, step, stress = sgr.cohort_solver(p, L, n_cells)
     dt = du / p.gdot
+    moved = lambda s, d: dataclasses.replace(s, gamma=s.gamma + d)
 
     def body(carry, j):
         a, b = carry
 
-        def gap(d1):
+        def advance(d1):
             s1, s2 = step(a, j, d1, dt), step(b, j, 2 * du - d1, dt)
+            y1 = stress(moved(a, d1)) - stress(s1)
+            y2 = stress(moved(b, 2 * du - d1)) - stress(s2)
+            kick = p.w * lam * (y1 - y2) / (2 * p.G)
+            return moved(s1, kick), moved(s2, -kick)
+
+        def gap(d1):
+            s1, s2 = advance(d1)
             return stress(s1) - stress(s2) + p.eta * (2 * d1 - 2 * du) / dt
 
         d1 = jnp.asarray(du, jnp.float64)
         for _ in range(4):
             g, dg = jax.jvp(gap, (d1,), (jnp.ones((), jnp.float64),))
             d1 = d1 - g / dg
-        return (step(a, j, d1, dt), step(b, j, 2 * du - d1, dt)), (d1 - du) / dt / eps
+        return advance(d1), (d1 - du) / dt / eps
 
     _, r = jax.lax.scan(body, (init(eps), init(-eps)), jnp.arange(L - 1))
     return r
@@ -222,17 +233,25 @@ def _two_streamlines(p, L, du, eps, n_cells):
 def test_tangent_with_force_balance_equals_two_nonlinear_streamlines():
     """The seed's response of the tangent (jax.linearize of the step, force balance solved
     each step) against two nonlinear streamlines seeded +-1e-6 under force balance, through
-    the peak and the drop (where the response has grown 1e4-fold): within 1e-4."""
+    the peak and the drop (where the response has grown 1e4-fold): within 1e-4, without
+    coupling and with the coupling of a mode lam = 4 (w lam = 0.2, which moves the response
+    by more than a percent)."""
     with x64():
         p = sgr.sgr_params(1e-2, 1e4, protocol="age")
         L, du, nc = 61, 0.05, 128
         keys = jax.random.split(jax.random.PRNGKey(0), 2)
-        sig, dd_seed, dd_noise = jax.jit(lambda q, k: st._sgr_thermal_linear(q, L, du, nc, 1000.0, k))(p, keys)
-        R = np.asarray(dd_seed) / (du / p.gdot)
-        R2 = np.asarray(jax.jit(lambda q: _two_streamlines(q, L, du, 1e-6, nc))(p))
-    assert np.all(np.isfinite(np.asarray(dd_noise))) and np.asarray(dd_noise).shape == (2, L - 1)
-    assert np.max(np.abs(R)) > 1e4 * np.abs(R[0])
-    assert np.max(np.abs(R - R2)) < 1e-4 * np.max(np.abs(R2)), np.max(np.abs(R - R2)) / np.max(np.abs(R2))
+        lin = jax.jit(lambda q, k, lam: st._sgr_thermal_linear(q, L, du, nc, 1000.0, k, lam, jnp.full(2, lam)))
+        two = jax.jit(lambda q, lam: _two_streamlines(q, L, du, 1e-6, nc, lam))
+        R = {}
+        for lam in (0.0, 4.0):
+            sig, dd_seed, dd_noise = lin(p, keys, lam)
+            R[lam] = np.asarray(dd_seed) / (du / p.gdot)
+            R2 = np.asarray(two(p, lam))
+            assert np.all(np.isfinite(np.asarray(dd_noise))) and np.asarray(dd_noise).shape == (2, L - 1)
+            assert np.max(np.abs(R[lam])) > 1e4 * np.abs(R[lam][0])
+            err = np.max(np.abs(R[lam] - R2)) / np.max(np.abs(R2))
+            assert err < 1e-4, (lam, err)
+    assert np.max(np.abs(R[4.0] - R[0.0])) > 1e-2 * np.max(np.abs(R[0.0]))
 
 
 @pytest.fixture(scope="module")
