@@ -96,6 +96,7 @@ def _epm_peak_fine(gdot, ltilde):
         return float(first_peak(u, s)[0])
 
 
+@pytest.mark.slow  # 25-35 s of compiling; the EPM peak's gradient is checked in the default suite
 def test_epm_fit_through_the_cli(capsys):
     """ltilde giving peak 1.2 at two rates (the CLI's JSON): met to 1e-6 in <= 30
     iterations; the peak at the fitted ltilde on a 4x finer grid within the master

@@ -10,6 +10,13 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 ALL = sorted(NOTEBOOKS.glob("*.ipynb"))
 each = pytest.mark.parametrize("notebook", ALL, ids=[p.stem for p in ALL])
+# Executing a notebook costs a fresh kernel and its own compilations: 35-70 s for these three
+# on 2 cores, a third of the default suite's time.  `make test-slow` runs them; the default
+# suite runs the other notebooks (and checks every notebook's form above and below).
+SLOW_TO_RUN = {"02_epm", "03_phase_diagrams", "05_stability_and_fitting"}
+each_run = pytest.mark.parametrize(
+    "notebook", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW_TO_RUN else p for p in ALL],
+    ids=[p.stem for p in ALL])
 
 
 def _parameter_cells(nb):
@@ -31,7 +38,7 @@ def test_notebook_is_committed_without_outputs(notebook):
     assert len(params) == 1 and "SMALL" in params[0].source
 
 
-@each
+@each_run
 def test_notebook_runs_small(notebook):
     nb = nbformat.read(notebook, as_version=4)
     (params,) = _parameter_cells(nb)
