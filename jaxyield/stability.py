@@ -1067,7 +1067,8 @@ def sgr_ageing_stability(gdot, tw, *, x=None, eta=0.05, w=0.05, delta=1e-3, stre
     x, default 0.3) along its homogeneous base state: the tangent of the cohort form
     (steps of strain ``dstrain``, ``n_cells`` cells in E) with force balance, from the seed
     delta sin(2 pi y) and from the sampling noise of M = ``elements`` elements a streamline
-    (``noise_samples`` realisations of the linear noise approximation).  strain_max:
+    (``noise_samples`` realisations of the linear noise approximation), the coupling w acting
+    on each one's mode (:func:`coupling_eigenvalues`).  strain_max:
     default the renewal curve's first peak + 1.5 (past the drop).  An
     :class:`SGRAgeingStability`."""
     from . import sgr as _sgr

@@ -254,6 +254,18 @@ def test_tangent_with_force_balance_equals_two_nonlinear_streamlines():
     assert np.max(np.abs(R[4.0] - R[0.0])) > 1e-2 * np.max(np.abs(R[0.0]))
 
 
+def test_coupling_eigenvalues_cover_the_modes():
+    """The seed's lam is mode 1's; with K = N - 1 realisations each non-zero mode is taken
+    once, so their mean lam is 2N/(N - 1) (the sum of cos(2 pi k/N) over k = 1..N-1 is -1);
+    with K = 16 < 19 the stratified mean is within 5% of it."""
+    n = 20
+    seed, lam = st.coupling_eigenvalues(n, n - 1)
+    assert seed == pytest.approx(2 - 2 * np.cos(2 * np.pi / n), rel=1e-14)
+    np.testing.assert_allclose(np.sort(lam), np.sort(2 - 2 * np.cos(2 * np.pi * np.arange(1, n) / n)), rtol=1e-14)
+    assert np.mean(lam) == pytest.approx(2 * n / (n - 1), rel=1e-12)
+    assert abs(np.mean(st.coupling_eigenvalues(n, 16)[1]) / (2 * n / (n - 1)) - 1) < 0.05
+
+
 @pytest.fixture(scope="module")
 def ageing_banded():  # the paper scheme at x = 0.3 (40 s): slow
     return st.sgr_stability(1e-2, 1e4, protocol="age", streamlines=16, elements=1000, seeds=4, banded=True)
