@@ -111,13 +111,26 @@ def cell_edges(centres):
     return np.exp(np.concatenate([[2 * x[0] - mid[0]], mid, [2 * x[-1] - mid[-1]]]))
 
 
+def unresolved_drops(ds, threshold=0.5):
+    """(gdot, annealing) bool array: the points whose seed-mean ``drop_in_one_save`` exceeds
+    ``threshold`` (more than half the stress drop in one save interval: S_max and B_max read
+    there are lower bounds set by the save grid).  All False for stores without it."""
+    ann = ds.attrs["annealing"]
+    if "drop_in_one_save" not in ds:
+        return np.zeros((ds.sizes["gdot"], ds.sizes[ann]), bool)
+    with np.errstate(invalid="ignore"):
+        share = ds.drop_in_one_save.mean("seed").transpose("gdot", ann).values
+    return np.nan_to_num(share, nan=0.0) > threshold
+
+
 def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
     """Figs. 3 and 5 of the paper from a phase-diagram Dataset: S_max (left) and B_max
     (right, log colour) as seed means over (annealing, gdot), both on log colour scales,
     with the homogeneous overshoot contours (``levels``, default the model's; none
     registered: chosen from the data).  contour:
-    another Dataset (e.g. a finer homogeneous-only grid) to take the contours from.
-    Saves to ``path`` if given; returns the figure."""
+    another Dataset (e.g. a finer homogeneous-only grid) to take the contours from.  A
+    white x marks the points whose drop falls mostly within one save
+    (:func:`unresolved_drops`).  Saves to ``path`` if given; returns the figure."""
     import matplotlib
 
     if path is not None:
@@ -177,11 +190,18 @@ def phase_diagram_figure(ds, path=None, contour=None, levels=None, title=None):
         ax.set_ylabel(r"shear rate $\bar{\dot\gamma}$ [$1/\tau_0$]")
         ax.set_title(f"{name}, mean of {ds.sizes['seed']} seed(s); contours: homogeneous overshoot",
                      loc="left", fontsize=9)
+    under = unresolved_drops(ds)
+    if under.any():  # the drop is narrower than the save grid there: S_max, B_max are lower bounds
+        cx, cy = np.meshgrid(xs(values), gdot)
+        for ax in axes:
+            ax.plot(cx[under], cy[under], "wx", ms=5, mew=1.0, path_effects=outline)
     n_failed = int(ds.n_failed.sum())
     note = (f"{model.name}, method={ds.attrs['method']}, {ds.attrs['streamlines']} streamlines, "
             f"{ds.sizes['gdot']} x {ds.sizes[ann]} points" + (f"; {n_failed} failed run(s) left out" if n_failed else ""))
-    fig.text(0.01, 0.005, title or note, fontsize=7, ha="left", va="bottom")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    marks = (f"\nx: more than half the stress drop within one save interval, so S_max and B_max there are lower "
+             f"bounds set by the save grid ({int(under.sum())} point(s))" if under.any() else "")
+    fig.text(0.01, 0.005, (title or note) + marks, fontsize=7, ha="left", va="bottom")
+    fig.tight_layout(rect=(0, 0.055 if marks else 0.03, 1, 1))
     if path is not None:
         fig.savefig(path, dpi=130)
         plt.close(fig)

@@ -50,14 +50,17 @@ from .models import get_model
 __all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "crossover", "fit_crossover"]
 
 FORMAT = "jaxyield-phase-diagram/1"
-OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max")
+OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max",
+               "drop_in_one_save")
 UNITS = dict(peak_stress="G", strain_at_peak="1", steady_stress="G", overshoot="G", S_max="G",
-             B_max="1")
+             B_max="1", drop_in_one_save="1")
 LONG_NAMES = dict(
     peak_stress="stress overshoot peak", strain_at_peak="strain at the peak",
     steady_stress="steady stress (mean over the window's tail; SGR homogeneous: the exact limit)",
     overshoot="overshoot height (peak - steady)", S_max="steepest stress drop max(-dSigma/dgamma)",
-    B_max="largest degree of banding over the run")
+    B_max="largest degree of banding over the run",
+    drop_in_one_save="share of the stress drop in the save interval of S_max (near 1: S_max, B_max are lower "
+                     "bounds set by the save grid)")
 
 
 # --------------------------------------------------------------------------- inputs
@@ -286,7 +289,15 @@ def _merge(parts):
     if not parts:
         return {}
     out = {}
-    for k in parts[0]:
+    # an observable added since a chunk was written (drop_in_one_save, session 22) is NaN there
+    keys = list(parts[0]) + sorted(set().union(*parts) - set(parts[0]))
+    for k in keys:
+        if not all(k in p for p in parts):
+            if k not in OBSERVABLES:
+                raise ValueError(f"phase-diagram store: chunk records disagree on {k!r}")
+            arrs = [p[k] if k in p else np.full(len(p["key"]), np.nan) for p in parts]
+            out[k] = np.concatenate(arrs)
+            continue
         arrs = [p[k] for p in parts]
         if arrs[0].ndim == 2:
             t = max(a.shape[1] for a in arrs)
@@ -754,7 +765,8 @@ def _dataset(plan, rec, hom, st):
         wall[i, j, s] = rec["wall_s"][r]
         if rec["status"][r] == Status.OK:  # failed members stay NaN: never averaged in
             for k in OBSERVABLES:
-                data[k][i, j, s] = rec[k][r]
+                if k in rec:  # a store written before the observable existed: NaN
+                    data[k][i, j, s] = rec[k][r]
         if with_curves:
             curves["stress"][i, j, s] = rec["stress"][r]
             curves["banding"][i, j, s] = rec["banding"][r]
@@ -777,7 +789,8 @@ def _dataset(plan, rec, hom, st):
         hstat[i, j] = hom["status"][r]
         if hom["status"][r] == Status.OK:
             for k in hdata:
-                hdata[k][i, j] = hom[k][r]
+                if k in hom:
+                    hdata[k][i, j] = hom[k][r]
     for k, v in hdata.items():
         vars_[k + "_hom"] = (("gdot", ann), v, dict(units=UNITS[k], long_name=LONG_NAMES[k] + ", homogeneous flow"))
     vars_["status_hom"] = (("gdot", ann), hstat, dict(long_name="status of the homogeneous run"))

@@ -107,7 +107,7 @@ def main(argv=None):
     mean = lambda k: ds[k].mean("seed").values  # failed seeds are NaN, skipped
     result = dict(figure=name, protocol=protocol, quick=q, gdot=gdot.tolist(), **{ann: list(map(float, values))},
                   seeds=seeds, streamlines=args.streamlines, elements=elements, method=ds.attrs["method"],
-                  **{k: mean(k).tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress")},
+                  **{k: mean(k).tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress", "drop_in_one_save")},
                   overshoot_hom=ds.overshoot_hom.values.tolist(), S_max_hom=ds.S_max_hom.values.tolist(),
                   levels=levels, n_contour=nc, n_failed=n_failed, n_computed=ds.attrs["n_computed"],
                   n_reused=ds.attrs["n_reused"], devices=ds.attrs["devices"], compile_s=ds.attrs["compile_s"],

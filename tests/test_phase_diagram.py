@@ -21,7 +21,7 @@ EPM = dict(streamlines=4, elements=500, strain_max=2.0)
 GDOT, LTILDE, SEEDS = [1e-2, 1e-3], [0.1, 0.3], 2
 CLI_EPM = ["phase-diagram", "epm", "--gdot", "1e-2,1e-3", "--ltilde", "0.1,0.3", "--seeds", "2",
            "--streamlines", "4", "--elements", "500", "--strain-max", "2", "--quiet"]
-OBS = ("S_max", "B_max", "peak_stress", "strain_at_peak", "steady_stress", "overshoot")
+OBS = ("S_max", "B_max", "peak_stress", "strain_at_peak", "steady_stress", "overshoot", "drop_in_one_save")
 
 
 @pytest.fixture(scope="module")
@@ -215,6 +215,45 @@ def test_store_refuses_other_settings(epm_diagram, tmp_path, capsys):
     for f in os.listdir(store / "chunks"):
         with np.load(store / "chunks" / f, allow_pickle=False) as z:
             assert all(z[k].dtype != object for k in z.files)
+
+
+def test_store_written_before_drop_in_one_save_still_loads(epm_diagram, tmp_path):
+    store = tmp_path / "old"
+    ds = jy.phase_diagram("epm", [1e-2], ltilde=LTILDE, seeds=1, progress=False, store=store, **EPM)
+    files = sorted(f for f in os.listdir(store / "chunks") if f.startswith("banded-"))
+    with np.load(store / "chunks" / files[0], allow_pickle=False) as z:  # as session 21's code wrote it
+        old = {k: z[k] for k in z.files if k != "drop_in_one_save"}
+        stripped = set(np.ravel(z["annealing"]).tolist())
+    np.savez(store / "chunks" / files[0], **old)
+    back = jy.load(store)
+    for l in LTILDE:
+        cell, ref = back.sel(gdot=1e-2, ltilde=l), ds.sel(gdot=1e-2, ltilde=l)
+        np.testing.assert_array_equal(cell.S_max.values, ref.S_max.values)
+        if l in stripped:
+            assert np.isnan(cell.drop_in_one_save.values).all()
+        else:
+            np.testing.assert_array_equal(cell.drop_in_one_save.values, ref.drop_in_one_save.values)
+    assert stripped
+
+
+def test_plot_marks_drops_within_one_save(epm_diagram):
+    from jaxyield.plotting import phase_diagram_figure, unresolved_drops
+
+    ds = epm_diagram.copy(deep=True)
+    share = np.full(ds.drop_in_one_save.shape, 0.1)
+    share[1, 0, :] = [0.9, 0.7]    # one point resolved by one save in both seeds
+    share[0, 1, :] = [0.9, np.nan]  # a failed seed is left out of the mean
+    ds["drop_in_one_save"] = (ds.drop_in_one_save.dims, share)
+    want = np.zeros((2, 2), bool)
+    want[1, 0] = want[0, 1] = True
+    np.testing.assert_array_equal(unresolved_drops(ds), want)
+    fig = phase_diagram_figure(ds)
+    marks = [ln for ax in fig.axes[:4] for ln in ax.lines if ln.get_marker() == "x"]
+    assert len(marks) == 2 and all(len(ln.get_xdata()) == 2 for ln in marks)
+    assert not unresolved_drops(epm_diagram.drop_vars("drop_in_one_save")).any()
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
 
 
 def test_parse_values_ranges_and_lists():
