@@ -20,7 +20,7 @@
     jaxyield stability epm --gdot G --ltilde L [--eta E] [--w W] [--streamlines N] [--elements M]
         [--seeds K] [--seed S] [--banded [--dt DT]] [--json] [--plot FILE]
     jaxyield stability sgr --protocol age|cool|quench --gdot G (--tw T [--x X] | --x0 X0 | --alpha A [--x0 X0]) [--delta D]
-        [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--json] [--plot FILE]
+        [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--noise-samples K (age)] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
     jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...] [--method exact|ode]
@@ -158,6 +158,9 @@ def _sweep_parsers(sub):
     gp.add_argument("--strain-max", default=None, help="window (default: the renewal curve's peak + 0.3)")
     gp.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
     gp.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
+    gp.add_argument("--noise-samples", default=None,
+                    help="age: realisations of the linear noise approximation (default 16; its rms has a relative "
+                         "error of about 1/sqrt(2K))")
     _report_args(gp)
     ft = sub.add_parser("fit", help="gradient-based fits (optax)")
     fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
@@ -402,9 +405,9 @@ def _stability_sgr(a):
     if protocol not in ("age", "cool", "quench"):
         raise ValueError(f"protocol must be age, cool or quench (got {protocol!r})")
     if protocol != "age":
-        for name in ("tw", "x"):
+        for name in ("tw", "x", "noise_samples"):
             if getattr(a, name) is not None:
-                raise ValueError(f"{name} does not apply to protocol {protocol}")
+                raise ValueError(f"{name.replace('_', '-')} does not apply to protocol {protocol}")
     if protocol == "age":
         for name in ("alpha", "x0"):
             if getattr(a, name) is not None:
@@ -427,7 +430,9 @@ def _stability_sgr(a):
                         streamlines=_int_arg("streamlines", a.streamlines, lo=3),
                         elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
                         seed=_int_arg("seed", a.seed), strain_max=num("strain-max", a.strain_max),
-                        banded=a.banded, dt=num("dt", a.dt))
+                        banded=a.banded, dt=num("dt", a.dt),
+                        **({} if a.noise_samples is None else
+                           dict(noise_samples=_int_arg("noise-samples", a.noise_samples, lo=2))))
     s = res.summary()
     if not _figure_and_json(a, "sgr_stability_figure", res, s):
         print(f"sgr stability ({protocol}) gdot={s['gdot']:g} (N={s['streamlines']}, M={s['elements']})")

@@ -1043,6 +1043,8 @@ class SGRAgeingStability(_MeasuredHeterogeneity):
                    predicted_B_max=float(self.banding_linear.max()),
                    predicted_B_capped=bool(self.banding_linear.max() >= B_CAP * (1 - 1e-9)),
                    predicted_B_at_peak=float(self.banding_linear[ip]),
+                   # the noise part is an rms over noise_samples Gaussian realisations
+                   predicted_noise_rel_se=float(1.0 / np.sqrt(2.0 * self.noise_samples)),
                    measured_B_max=None, wall_s=self.wall_s)
         out["ok"], out["failure"] = self.health(Sigma=self.Sigma, response=self.response,
                                                 dgamma_seed=self.dgamma_seed, dgamma_noise=self.dgamma_noise,
@@ -1068,7 +1070,10 @@ def sgr_ageing_stability(gdot, tw, *, x=None, eta=0.05, w=0.05, delta=1e-3, stre
     (steps of strain ``dstrain``, ``n_cells`` cells in E) with force balance, from the seed
     delta sin(2 pi y) and from the sampling noise of M = ``elements`` elements a streamline
     (``noise_samples`` realisations of the linear noise approximation), the coupling w acting
-    on each one's mode (:func:`coupling_eigenvalues`).  strain_max:
+    on each one's mode (:func:`coupling_eigenvalues`).  The noise part is an rms over those
+    realisations, so it carries a relative sampling error of about 1/sqrt(2 noise_samples)
+    (18% at the default 16; the summary's predicted_noise_rel_se): use a few hundred to
+    compare with banded runs.  strain_max:
     default the renewal curve's first peak + 1.5 (past the drop).  An
     :class:`SGRAgeingStability`."""
     from . import sgr as _sgr

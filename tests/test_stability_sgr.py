@@ -274,7 +274,7 @@ def ageing_banded():  # the paper scheme at x = 0.3 (40 s): slow
 @pytest.mark.slow
 def test_linear_noise_prediction_follows_the_banded_runs(ageing_banded):
     """The rms strain heterogeneity of 4 x 16 thermal streamlines (rms se ~9%) against the
-    linear prediction (seed and the linear noise approximation, 16 realisations: se ~9%)
+    linear prediction (seed and the linear noise approximation, 16 realisations: se ~18%)
     from where it reaches 1e-4 to 0.2 before the peak: the mean ratio within 20%, every save
     within a factor 2; the omega over the drop exceeds -d_t Sigma several-fold."""
     r = ageing_banded
@@ -300,12 +300,28 @@ def test_ageing_analysis_compiles_once_for_windows_of_one_padded_length():
     assert b.summary()["peak_stress"] > a.summary()["peak_stress"]   # older: the higher peak
 
 
+def test_ageing_prediction_states_its_own_sampling_error():
+    """The noise part of the prediction is an rms over noise_samples realisations: across
+    independent noise keys its relative scatter is the stated 1/sqrt(2K) (12 keys: the
+    scatter's own error is ~21%, so within a factor 1.6 either way)."""
+    kw = dict(protocol="age", dstrain=0.05, n_cells=64, noise_samples=4)   # the compile of the test above
+    runs = [st.sgr_stability(1e-2, 1e4, strain_max=3.5, seed=s, **kw) for s in range(12)]
+    se = runs[0].summary()["predicted_noise_rel_se"]
+    assert se == pytest.approx(1 / np.sqrt(8))
+    for q in (1.0, 1.5):
+        v = np.array([np.interp(q, r.strain, r.dgamma_noise) for r in runs])
+        assert se / 1.6 < v.std(ddof=1) / v.mean() < 1.6 * se, (q, v)
+
+
 def test_cli_stability_sgr_age_refusals():
     base = ["stability", "sgr", "--gdot", "1e-2", "--protocol", "age"]
     for bad in (["--tw", "1e4", "--x0", "2"], [], ["--tw", "-1"], ["--tw", "1e4", "--x", "0"],
-                ["--tw", "1e4", "--alpha", "1"]):
+                ["--tw", "1e4", "--alpha", "1"], ["--tw", "1e4", "--noise-samples", "1"],
+                ["--tw", "1e4", "--noise-samples", "many"]):
         assert cli.main(base + bad) == 2
     assert cli.main(["stability", "sgr", "--gdot", "1e-2", "--protocol", "quench", "--x0", "2", "--tw", "1"]) == 2
+    assert cli.main(["stability", "sgr", "--gdot", "1e-2", "--protocol", "quench", "--x0", "2",
+                     "--noise-samples", "64"]) == 2
 
 
 @pytest.mark.slow
