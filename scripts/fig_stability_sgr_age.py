@@ -7,10 +7,13 @@ form with force balance, over a grid of (gdot, tw) at x = 0.3 and over x at one 
     exp(Delta Sigma) (slope 1, stress in G);
 (b) c = omega / (-d_t Sigma) over the drop (least squares) and the growth per unit drop
     against x: the SI's omega = -d_t Sigma is c = 1;
-the one-point figure with banded runs (the paper's scheme) is DIR/stability_sgr_age_lsa.png.
+the one-point figure with banded runs (the paper's scheme) is DIR/stability_sgr_age_lsa.png; its
+prediction uses --lsa-noise-samples realisations (default 256; the grid's 16 leave its noise
+part with an 18% sampling error, which is enough for (a) and (b), set by the seed's tangent).
 
 Writes DIR/stability_sgr_age.png, .json and DIR/stability_sgr_age_lsa.png.  Usage:
-    python scripts/fig_stability_sgr_age.py [--out DIR] [--elements M] [--seeds K] [--quick]
+    python scripts/fig_stability_sgr_age.py [--out DIR] [--elements M] [--seeds K] [--lsa-noise-samples K]
+        [--quick]
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ def main(argv=None):
     ap.add_argument("--elements", type=int, default=4000, help="elements per streamline (default 4000)")
     ap.add_argument("--streamlines", type=int, default=20, help="streamlines (default 20)")
     ap.add_argument("--seeds", type=int, default=4, help="banded realisations at the one point (default 4)")
+    ap.add_argument("--lsa-noise-samples", type=int, default=256,
+                    help="noise realisations at the banded point (default 256: the prediction's rms within ~4%%)")
     ap.add_argument("--quick", action="store_true", help="a few points at tiny sizes (a smoke test)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
@@ -62,7 +67,8 @@ def main(argv=None):
               f"c {s['omega_over_minus_dSigma_dt']}", flush=True)
     one = st.sgr_stability(*LSA_POINT, protocol="age", banded=True, seeds=2 if args.quick else args.seeds,
                            elements=100 if args.quick else args.elements, streamlines=args.streamlines,
-                           noise_samples=kw["noise_samples"], n_cells=kw["n_cells"])
+                           noise_samples=kw["noise_samples"] if args.quick else args.lsa_noise_samples,
+                           n_cells=kw["n_cells"])
     plotting.sgr_stability_figure(one, os.path.join(args.out, "stability_sgr_age_lsa.png"))
     summary_one = one.summary()
     # the growth against the drop: a slope through the origin over the points with a drop
