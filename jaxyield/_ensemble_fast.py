@@ -508,8 +508,9 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
              key if thermal else st.key))
 
 
-def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
-    """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok)."""
+def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=False):
+    """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok).
+    native (thermal laws only): phase 2 by the C++ queue of :mod:`jaxyield._native`."""
     n = st.gamma.shape[0]
     s = n * m
     tau0 = p.tau0.astype(jnp.float32)
@@ -555,6 +556,10 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         cap = qpos.shape[0]
         sizes = _window_sizes(chunk, cap)
         qpos, qty, _ = _sort_window(qpos, qty, 0, qlen, sizes)
+
+    if thermal and native:
+        return _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate,
+                              wc, wq, qpos, qty, qlen)
 
     # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
     max_chunks = 4 * (s // chunk) + 16
@@ -754,26 +759,67 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0):
         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.array(False), jnp.zeros((), jnp.int32)))
     (head, qlen, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty, jumps, _, wthr, wq,
      cpos, cty, _, clive, over, _) = c
+    st = _finish(p, st, h, m, predict, g_end, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
+                 jumps, key, wthr, wq, cpos, cty)
+    return st, (head >= qlen) & (clive == 0) & ~over
+
+
+QUEUES = ("auto", "native", "xla")
+
+
+def resolve_queue(queue):
+    """Whether a thermal run uses the native queue, for the option ``queue`` (see solve)."""
+    from . import _native
+
+    if queue not in QUEUES:
+        raise ValueError(f"queue must be one of {', '.join(QUEUES)}, got {queue!r}")
+    if queue == "native" and not _native.available():
+        raise ValueError(f"queue='native' is unavailable here: {_native.why_unavailable()}")
+    return queue == "native" or (queue == "auto" and _native.available())
+
+
+def _finish(p, st, h, m, predict, g_end, l_rel, clock, slot, owner, wi, wl, wc, wlen, qpos, qty,
+            jumps, key, wthr, wq, cpos, cty):
+    """The state after a step's phase 2 (jumps (n, 2): each streamline's stress-jump strain,
+    plain and decayed to the step end)."""
     jump, jump_w = jumps[:, 0], jumps[:, 1]
     scale = p.G / m
     jrate, jpred = st.jrate, st.jpred
     if predict > 0:  # the jump rate predicted for the next step: an average over steps
         jpred = h * jrate
         jrate = (1.0 - predict) * jrate + predict * (scale * jump) / h
-    st = FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
-                   st.lsum + jump, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
-                   st.t_left - h, wq, jrate, jpred, cpos, cty)
-    return st, (head >= qlen) & (clive == 0) & ~over
+    return FastState(l_rel, clock, slot, owner, wi, wl, wc, wlen, st.margin, g_end, st.gref,
+                     st.lsum + jump, qpos, qty, h, scale * jump, scale * jump_w, key, st.thr, wthr,
+                     st.t_left - h, wq, jrate, jpred, cpos, cty)
+
+
+def _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate, wc, wq, qpos, qty, qlen):
+    """Phase 2 of a thermal step by the native queue (one yield at a time in exact time
+    order, so no chunk cut and no second queue): the same physics as the chunked loop."""
+    from . import _native
+
+    key, sub = _rng.split(st.key)
+    l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, jumps, over = _native.thermal_queue(
+        st.l_rel, st.clock, st.slot, st.wi, st.wl, wc, wq, st.wthr, st.wlen, st.thr, qpos, qty, qlen,
+        ge32, gd32, gref32, st.margin, h, p.tau0, law.x, law.k, law.xg, p.w, decay_rate,
+        st.t_left, sub)
+    st = _finish(p, st, h, m, predict, g_end, l_rel, clock, slot, st.owner, wi, wl, wc, wlen, qpos, qty,
+                 jumps, key, wthr, wq, st.cpos, st.cty)
+    return st, ~over
 
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
-          block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000, predict=0.0):
+          block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000, predict=0.0,
+          queue="auto"):
     """One run of the fast method; (Sigma, B) saved at the strains ``strain`` (uniform
     from 0; repeats of the last value are padding and take no steps).
     predict (0 <= predict < 1; 0: off): the rates of a step include its stress jumps,
     predicted as h times a running average of the jump rate (weight ``predict`` for the
     last step); lag_max then bounds the prediction's error instead of the jumps.
+    queue (thermal laws): "native" (the C++ queue, :mod:`jaxyield._native`), "xla" (the
+    chunked loop) or "auto" (native where it is available).
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
+    native = resolve_queue(queue) if law.thermal else False
     s = n * m
     pad = max(block, 3 * chunk)
     w_target = min(s, max(2 * block, s // 256)) if w_target is None else w_target
@@ -817,7 +863,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
             lambda q: q[1],
             lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h), False),
             (st, need))
-        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict)
+        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict, native=native)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 
     def save(c, k):

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ensemble
+from . import _ensemble, _ensemble_fast
 from . import _validate as V
 from ._ensemble import FAST_COMPILER_OPTIONS, YieldLaw
 from ._runtime import as_f64 as _f64
@@ -644,12 +644,15 @@ HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
 def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
             homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
             seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
-            h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9):
+            h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9,
+            queue=None):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
-    :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper")."""
+    :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper").
+    queue (fast method, ``age``): "native" (the C++ yield queue), "xla" (the chunked loop)
+    or None (native where it builds; :mod:`jaxyield._native`)."""
     with x64():
         p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
                        delta=delta)
@@ -658,6 +661,8 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
         allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
         method = allowed[0] if method is None else V.choice("method", method, allowed)
+        if queue is not None and (method != "fast" or p.protocol != "age"):
+            raise ValueError("queue applies to method='fast' with protocol='age' only")
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()
@@ -675,6 +680,9 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
             opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
                                                                 predict=predict),
                         max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+            if p.protocol == "age":
+                opts["queue"] = "native" if _ensemble_fast.resolve_queue("auto" if queue is None else queue) else "xla"
+                cfg["queue"] = opts["queue"]
             batch = seeds
         else:
             opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))

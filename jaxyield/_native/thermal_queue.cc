@@ -1,0 +1,309 @@
+// The thermal yield queue of the fast ensemble stepper (phase 2 of one step), as an XLA
+// FFI custom call on the CPU.  It does what the chunked queue loop of
+// jaxyield/_ensemble_fast.py:step does for a thermal law (SGR at x > 0), one yield at a
+// time in exact time order (a binary heap), so it needs no chunk cut and no second queue.
+// Units: time in tau0 units as in the Python code (h, ty, rest), clocks in Exp(1) units of
+// the integrated hazard, strains in units of the yield strain, float32 per element.
+//
+// Why native code: the chunked loop costs about 1.5 us a yield in some 380 small XLA
+// operations; here a yield is a few random accesses and three kicks (README, SGR, "Where a
+// step's time goes").  Built on first use by jaxyield/_native/__init__.py with the C++
+// compiler and the FFI headers that jaxlib ships.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <functional>
+#include <queue>
+#include <utility>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr float BIG = 3.0e38f;  // clock of an element queued to yield in this step
+
+struct Law {
+  float x, k, tau0;
+  float log_rate(float l, float E) const {
+    float xs = std::max(x, 1e-30f);
+    float v = (0.5f * k * l * l - E) / xs;
+    return std::min(std::max(v, -80.0f), 0.0f);
+  }
+  float threshold(float E) const { return std::sqrt(2.0f * std::max(E, 0.0f) / k); }
+};
+
+float above_time(float x0, float x1, float dur, float lc) {
+  float ad = std::max(std::fabs(x1 - x0), 1e-30f);
+  float up = std::min(std::max((std::max(x0, x1) - lc) / ad, 0.0f), 1.0f);
+  float lo = std::min(std::max((-lc - std::min(x0, x1)) / ad, 0.0f), 1.0f);
+  return dur * (up + lo);
+}
+
+float mean_exp(float a, float b) {
+  float d = std::fabs(b - a);
+  float f = d > 1e-4f ? -std::expm1(-d) / d : 1.0f - 0.5f * d;
+  return std::exp(std::max(a, b)) * f;
+}
+
+// tau0 x the integrated hazard along the linear path x0 -> x1 taking dur
+float hazard(const Law& law, float x0, float x1, float dur, float E) {
+  float up = above_time(x0, x1, dur, law.threshold(E));
+  return up + (dur - up) * mean_exp(law.log_rate(x0, E), law.log_rate(x1, E));
+}
+
+// first t in [0, dur] with int_0^t exp(a + (b - a) s / dur) ds = c (dur if never)
+float grow_time(float c, float dur, float a, float b) {
+  float z = c * std::exp(-a);
+  float sl = (b - a) / std::max(dur, 1e-30f);
+  float q = sl * z;
+  float t;
+  if (std::fabs(q) < 1e-4f) {
+    t = z * (1.0f - 0.5f * q);
+  } else {
+    t = std::log1p(std::max(q, -1.0f)) / (sl == 0.0f ? 1.0f : sl);
+  }
+  if (std::isfinite(t) && q > -1.0f) return std::min(std::max(t, 0.0f), dur);
+  return dur;
+}
+
+// the instant in [0, dur] at which the hazard along the path reaches c [time]
+float hit(const Law& law, float x0, float x1, float dur, float E, float c) {
+  float a = law.log_rate(x0, E), b = law.log_rate(x1, E);
+  float up = above_time(x0, x1, dur, law.threshold(E));
+  float low = dur - up;
+  if (a >= 0.0f) return c <= up ? c : up + grow_time(c - up, low, 0.0f, b);
+  float low_hazard = low * mean_exp(a, b);
+  return c <= low_hazard ? grow_time(c, low, a, b) : low + (c - low_hazard);
+}
+
+// splitmix64 seeded xoshiro256** (a stream per call from the step's key words)
+struct Rng {
+  uint64_t s[4];
+  static uint64_t splitmix(uint64_t& z) {
+    uint64_t r = (z += 0x9E3779B97F4A7C15ULL);
+    r = (r ^ (r >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    r = (r ^ (r >> 27)) * 0x94D049BB133111EBULL;
+    return r ^ (r >> 31);
+  }
+  explicit Rng(uint64_t seed) {
+    for (auto& v : s) v = splitmix(seed);
+  }
+  static uint64_t rotl(uint64_t v, int r) { return (v << r) | (v >> (64 - r)); }
+  uint64_t next() {
+    uint64_t out = rotl(s[1] * 5, 7) * 9, t = s[1] << 17;
+    s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45);
+    return out;
+  }
+  float exponential() {  // Exp(1) from a uniform on (0, 1]
+    double u = (static_cast<double>(next() >> 11) + 1.0) * 0x1.0p-53;
+    return static_cast<float>(-std::log(u));
+  }
+  int32_t below(int32_t m) {  // uniform on [0, m)
+    return static_cast<int32_t>(((next() >> 32) * static_cast<uint64_t>(m)) >> 32);
+  }
+};
+
+template <typename T>
+T* inplace(ffi::AnyBuffer in, ffi::Result<ffi::AnyBuffer> out) {
+  T* dst = out->typed_data<T>();
+  const T* src = in.typed_data<T>();
+  if (dst != src) std::memcpy(dst, src, in.size_bytes());
+  return dst;
+}
+
+ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ffi::AnyBuffer slot_in,
+                            ffi::AnyBuffer wi_in, ffi::AnyBuffer wl_in, ffi::AnyBuffer wc_in,
+                            ffi::AnyBuffer wq_in, ffi::AnyBuffer wthr_in, ffi::AnyBuffer wlen_in,
+                            ffi::AnyBuffer thr_b, ffi::AnyBuffer qpos_b, ffi::AnyBuffer qty_b,
+                            ffi::AnyBuffer qlen_b, ffi::AnyBuffer rowpar_b, ffi::AnyBuffer par_b,
+                            ffi::AnyBuffer seed_b,
+                            ffi::Result<ffi::AnyBuffer> l_rel_out, ffi::Result<ffi::AnyBuffer> clock_out,
+                            ffi::Result<ffi::AnyBuffer> slot_out, ffi::Result<ffi::AnyBuffer> wi_out,
+                            ffi::Result<ffi::AnyBuffer> wl_out, ffi::Result<ffi::AnyBuffer> wc_out,
+                            ffi::Result<ffi::AnyBuffer> wq_out, ffi::Result<ffi::AnyBuffer> wthr_out,
+                            ffi::Result<ffi::AnyBuffer> wlen_out, ffi::Result<ffi::AnyBuffer> jumps_out,
+                            ffi::Result<ffi::AnyBuffer> stats_out) {
+  float* l_rel = inplace<float>(l_rel_in, l_rel_out);
+  float* clock = inplace<float>(clock_in, clock_out);
+  int32_t* slot = inplace<int32_t>(slot_in, slot_out);
+  int32_t* wi = inplace<int32_t>(wi_in, wi_out);
+  float* wl = inplace<float>(wl_in, wl_out);
+  float* wc = inplace<float>(wc_in, wc_out);
+  float* wq = inplace<float>(wq_in, wq_out);
+  float* wthr = inplace<float>(wthr_in, wthr_out);
+  int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out);
+  const float* thr = thr_b.typed_data<float>();
+  const int32_t* qpos = qpos_b.typed_data<int32_t>();
+  const float* qty = qty_b.typed_data<float>();
+  const int64_t qlen = qlen_b.typed_data<int32_t>()[0];
+  const float* rowpar = rowpar_b.typed_data<float>();
+  const float* par = par_b.typed_data<float>();
+  const uint32_t* seed = seed_b.typed_data<uint32_t>();
+  double* jumps = jumps_out->typed_data<double>();
+  int32_t* stats = stats_out->typed_data<int32_t>();
+
+  const int64_t s = static_cast<int64_t>(l_rel_in.element_count());
+  const int64_t cap = static_cast<int64_t>(wi_in.element_count());
+  const int64_t n = static_cast<int64_t>(rowpar_b.element_count()) / 4;
+  if (n < 1 || s % n != 0) return ffi::Error::InvalidArgument("thermal_queue: bad sizes");
+  const int64_t m = s / n;
+  const float* ge = rowpar;
+  const float* gd = rowpar + n;
+  const float* gref = rowpar + 2 * n;
+  const float* margin = rowpar + 3 * n;
+  const float h = par[0], tau0 = par[1], w = par[5], decay_rate = par[6], t_left = par[7];
+  const Law law{par[2], par[3], tau0};
+  const float xg = par[4];
+  const float kw[3] = {-1.0f, 2.0f, -1.0f};
+  Rng rng((static_cast<uint64_t>(seed[0]) << 32) | seed[1]);
+
+  std::fill(jumps, jumps + 2 * n, 0.0);
+  int64_t wlen = wlen_p[0];
+  bool over = false;
+  int64_t events = 0;
+  const int64_t max_events = 8 * s + 1024;  // an endless same-instant avalanche is an error
+
+  // later yields (cascades, re-yields): a min-heap of (instant, W position); the first
+  // yields come sorted in qpos/qty and are merged with it
+  using Entry = std::pair<float, int32_t>;
+  std::priority_queue<Entry, std::vector<Entry>, std::greater<Entry>> heap;
+  int64_t head = 0;
+
+  auto push = [&](float t, int32_t pos) { heap.emplace(t, pos); };
+
+  while (head < qlen || !heap.empty()) {
+    float ty;
+    int32_t wp;
+    if (head < qlen && (heap.empty() || qty[head] <= heap.top().first)) {
+      ty = qty[head];
+      wp = qpos[head];
+      ++head;
+    } else {
+      ty = heap.top().first;
+      wp = heap.top().second;
+      heap.pop();
+    }
+    if (!(wc[wp] >= 0.5f * BIG && wq[wp] == ty)) continue;  // cancelled by a kick
+    if (++events > max_events) { over = true; break; }
+    const int64_t e = std::min<int64_t>(wi[wp], s - 1);
+    const int64_t row = e / m;
+    // yield: the strain released, reborn at ty (l = 0) and advected to the step end
+    const float after = gd[row] * (h - ty);
+    const float l_y = wl[wp] + ge[row] - after;
+    wl[wp] = after - ge[row];
+    const float fresh = rng.exponential();
+    const float e_new = xg * rng.exponential();
+    wthr[wp] = e_new;
+    const float rest_r = h - ty;
+    const float left_r = fresh - hazard(law, 0.0f, after, rest_r, e_new) / tau0;
+    if (left_r <= 0.0f) {  // it yields again before the step ends
+      const float t_r = std::min(ty + hit(law, 0.0f, after, rest_r, e_new, fresh * tau0), h);
+      wc[wp] = BIG;
+      wq[wp] = t_r;
+      push(t_r, wp);
+    } else {
+      wc[wp] = left_r;
+      wq[wp] = ty;
+    }
+    const float decay = std::exp(-decay_rate * (h - ty));
+    jumps[2 * row] += -static_cast<double>(l_y);
+    jumps[2 * row + 1] += -static_cast<double>(l_y) * static_cast<double>(decay);
+    const float rest = h - ty;
+    for (int kk = 0; kk < 3; ++kk) {
+      const int64_t trow = (row + kk - 1 + n) % n;
+      const int64_t tgt = trow * m + rng.below(static_cast<int32_t>(m));
+      const float kick = w * l_y * kw[kk];
+      jumps[2 * trow] += static_cast<double>(kick);
+      jumps[2 * trow + 1] += static_cast<double>(kick) * static_cast<double>(decay);
+      int32_t tp = slot[tgt];
+      bool joined = false;
+      if (tp >= 0) {
+        wl[tp] += kick;
+      } else {
+        // an outsider: joins W if its clock is within the hazard bound over the rest of the
+        // horizon at its new strain, else that bound is spent from its clock
+        l_rel[tgt] += kick;
+        const float lt = l_rel[tgt];
+        const float thr_t = thr[tgt];
+        const float l_far = std::fabs(lt + gref[trow]) + margin[trow];
+        const float rest_h = std::max(t_left - ty, 0.0f);
+        const float bound = rest_h / tau0 * std::exp(law.log_rate(l_far, thr_t));
+        if (!(clock[tgt] <= bound)) {
+          clock[tgt] -= bound;
+          continue;
+        }
+        if (wlen >= cap) { over = true; continue; }
+        tp = static_cast<int32_t>(wlen++);
+        wi[tp] = static_cast<int32_t>(tgt);
+        wl[tp] = lt;
+        wc[tp] = clock[tgt];
+        wq[tp] = 0.0f;
+        wthr[tp] = thr_t;
+        slot[tgt] = tp;
+        joined = true;
+      }
+      // the kicked member's clock restarts at the kick (a fresh one: its old clock is
+      // conditioned by the list's bound on the unkicked path); one queued to yield at this
+      // very instant keeps its yield
+      float ck = wc[tp];
+      if (!joined) {
+        if (ck >= 0.5f * BIG && wq[tp] <= ty) continue;
+        ck = rng.exponential();
+      }
+      const float xe = wl[tp] + ge[trow];
+      const float xn = xe - gd[trow] * rest;
+      const float lc = wthr[tp];
+      const float left = ck - hazard(law, xn, xe, rest, lc) / tau0;
+      if (left <= 0.0f) {
+        const float t_new = std::min(ty + hit(law, xn, xe, rest, lc, ck * tau0), h);
+        wc[tp] = BIG;
+        wq[tp] = t_new;
+        push(t_new, tp);
+      } else {
+        wc[tp] = left;
+        wq[tp] = ty;  // not queued (a queue entry of an earlier decision no longer matches)
+      }
+    }
+  }
+  wlen_p[0] = static_cast<int32_t>(wlen);
+  stats[0] = over ? 1 : 0;
+  stats[1] = static_cast<int32_t>(std::min<int64_t>(events, INT32_MAX));
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JyThermalQueue, ThermalQueueImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // l_rel
+                                  .Arg<ffi::AnyBuffer>()  // clock
+                                  .Arg<ffi::AnyBuffer>()  // slot
+                                  .Arg<ffi::AnyBuffer>()  // wi
+                                  .Arg<ffi::AnyBuffer>()  // wl
+                                  .Arg<ffi::AnyBuffer>()  // wc
+                                  .Arg<ffi::AnyBuffer>()  // wq
+                                  .Arg<ffi::AnyBuffer>()  // wthr
+                                  .Arg<ffi::AnyBuffer>()  // wlen
+                                  .Arg<ffi::AnyBuffer>()  // thr
+                                  .Arg<ffi::AnyBuffer>()  // qpos
+                                  .Arg<ffi::AnyBuffer>()  // qty
+                                  .Arg<ffi::AnyBuffer>()  // qlen
+                                  .Arg<ffi::AnyBuffer>()  // rowpar (4, n)
+                                  .Arg<ffi::AnyBuffer>()  // par (8,)
+                                  .Arg<ffi::AnyBuffer>()  // seed (2,)
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()  // jumps (n, 2) float64
+                                  .Ret<ffi::AnyBuffer>());  // stats: (overflow, yields)
