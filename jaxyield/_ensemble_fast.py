@@ -799,13 +799,13 @@ def _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_r
     from . import _native
 
     key, sub = _rng.split(st.key)
-    l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, jumps, over = _native.thermal_queue(
+    l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, jumps, stats = _native.thermal_queue(
         st.l_rel, st.clock, st.slot, st.wi, st.wl, wc, wq, st.wthr, st.wlen, st.thr, qpos, qty, qlen,
         ge32, gd32, gref32, st.margin, h, p.tau0, law.x, law.k, law.xg, p.w, decay_rate,
         st.t_left, sub)
     st = _finish(p, st, h, m, predict, g_end, l_rel, clock, slot, st.owner, wi, wl, wc, wlen, qpos, qty,
                  jumps, key, wthr, wq, st.cpos, st.cty)
-    return st, ~over
+    return st, stats[0] == 0
 
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,

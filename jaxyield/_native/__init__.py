@@ -107,7 +107,8 @@ def thermal_queue(l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, thr, qpos, qty
     gref (strain at the last rebuild), margin; scalars h (step) and tau0 [tau0], x, k, xg,
     w, decay_rate = G/eta [1/tau0], t_left (time to the horizon); seed uint32[2].
     Returns (l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, jumps (n, 2) float64 (plain,
-    decayed to the step end), overflow (bool))."""
+    decayed to the step end), stats int32[3]: (overflow (0/1), yields processed, argument
+    buffers XLA did not alias and the kernel copied))."""
     if not available():
         raise RuntimeError(f"the native thermal queue is unavailable: {why_unavailable()}")
     n = ge.shape[0]
@@ -116,10 +117,10 @@ def thermal_queue(l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, thr, qpos, qty
     par = jnp.stack([f32(v) for v in (h, tau0, x, k, xg, w, decay_rate, t_left)])
     mut = (l_rel, clock, slot, wi, wl, wc, wq, wthr, jnp.asarray(wlen, jnp.int32).reshape(1))
     out_types = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in mut] + [
-        jax.ShapeDtypeStruct((n, 2), jnp.float64), jax.ShapeDtypeStruct((2,), jnp.int32)]
+        jax.ShapeDtypeStruct((n, 2), jnp.float64), jax.ShapeDtypeStruct((3,), jnp.int32)]
     call = jax.ffi.ffi_call(TARGET, out_types, input_output_aliases={i: i for i in range(len(mut))},
                             vmap_method="sequential")
     out = call(*mut, thr, qpos, qty, jnp.asarray(qlen, jnp.int32).reshape(1), rowpar, par,
                jnp.asarray(seed).astype(jnp.uint32))
     (*arrays, wlen_o, jumps, stats) = out
-    return (*arrays, wlen_o[0], jumps, stats[0] != 0)
+    return (*arrays, wlen_o[0], jumps, stats)

@@ -6,11 +6,15 @@
 // the integrated hazard, strains in units of the yield strain, float32 per element.
 //
 // Why native code: the chunked loop costs about 1.5 us a yield in some 380 small XLA
-// operations; here a yield is a few random accesses and three kicks (README, SGR, "Where a
-// step's time goes").  Built on first use by jaxyield/_native/__init__.py with the C++
+// operations; here a yield costs about 0.5 us, most of it waiting for the kicked elements'
+// data (random reads of the 1.6M-element arrays; prefetching them a few yields ahead was
+// tried and gained nothing measurable: README, SGR, "Where a step's time goes").  Built on first use by jaxyield/_native/__init__.py with the C++
 // compiler and the FFI headers that jaxlib ships.
 
 #include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -108,11 +112,16 @@ struct Rng {
   }
 };
 
+// the output buffer of an aliased argument: XLA normally hands over the same memory; where
+// it did not (the input still live elsewhere), the input is copied first
 template <typename T>
-T* inplace(ffi::AnyBuffer in, ffi::Result<ffi::AnyBuffer> out) {
+T* inplace(ffi::AnyBuffer in, ffi::Result<ffi::AnyBuffer> out, int& copies) {
   T* dst = out->typed_data<T>();
   const T* src = in.typed_data<T>();
-  if (dst != src) std::memcpy(dst, src, in.size_bytes());
+  if (dst != src) {
+    std::memcpy(dst, src, in.size_bytes());
+    ++copies;
+  }
   return dst;
 }
 
@@ -128,15 +137,17 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
                             ffi::Result<ffi::AnyBuffer> wq_out, ffi::Result<ffi::AnyBuffer> wthr_out,
                             ffi::Result<ffi::AnyBuffer> wlen_out, ffi::Result<ffi::AnyBuffer> jumps_out,
                             ffi::Result<ffi::AnyBuffer> stats_out) {
-  float* l_rel = inplace<float>(l_rel_in, l_rel_out);
-  float* clock = inplace<float>(clock_in, clock_out);
-  int32_t* slot = inplace<int32_t>(slot_in, slot_out);
-  int32_t* wi = inplace<int32_t>(wi_in, wi_out);
-  float* wl = inplace<float>(wl_in, wl_out);
-  float* wc = inplace<float>(wc_in, wc_out);
-  float* wq = inplace<float>(wq_in, wq_out);
-  float* wthr = inplace<float>(wthr_in, wthr_out);
-  int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out);
+  const auto t_start = std::chrono::steady_clock::now();
+  int copies = 0;
+  float* l_rel = inplace<float>(l_rel_in, l_rel_out, copies);
+  float* clock = inplace<float>(clock_in, clock_out, copies);
+  int32_t* slot = inplace<int32_t>(slot_in, slot_out, copies);
+  int32_t* wi = inplace<int32_t>(wi_in, wi_out, copies);
+  float* wl = inplace<float>(wl_in, wl_out, copies);
+  float* wc = inplace<float>(wc_in, wc_out, copies);
+  float* wq = inplace<float>(wq_in, wq_out, copies);
+  float* wthr = inplace<float>(wthr_in, wthr_out, copies);
+  int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out, copies);
   const float* thr = thr_b.typed_data<float>();
   const int32_t* qpos = qpos_b.typed_data<int32_t>();
   const float* qty = qty_b.typed_data<float>();
@@ -273,6 +284,13 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
   wlen_p[0] = static_cast<int32_t>(wlen);
   stats[0] = over ? 1 : 0;
   stats[1] = static_cast<int32_t>(std::min<int64_t>(events, INT32_MAX));
+  stats[2] = copies;
+  if (std::getenv("JAXYIELD_NATIVE_DEBUG")) {  // one line a call: for profiling by hand
+    const double us = std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - t_start).count();
+    std::fprintf(stderr, "thermal_queue: %lld first, %lld yields, %d copies, W %lld, %.0f us\n",
+                 static_cast<long long>(qlen), static_cast<long long>(events), copies,
+                 static_cast<long long>(wlen), us);
+  }
   return ffi::Error::Success();
 }
 
@@ -306,4 +324,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JyThermalQueue, ThermalQueueImpl,
                                   .Ret<ffi::AnyBuffer>()
                                   .Ret<ffi::AnyBuffer>()
                                   .Ret<ffi::AnyBuffer>()  // jumps (n, 2) float64
-                                  .Ret<ffi::AnyBuffer>());  // stats: (overflow, yields)
+                                  .Ret<ffi::AnyBuffer>());  // stats: (overflow, yields, copied buffers)
