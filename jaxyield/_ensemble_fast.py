@@ -20,7 +20,10 @@ go to a second, unsorted queue; each chunk takes from it the entries no later th
 main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a chunk, the
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
-an earlier entry of the same chunk.  Measured bias and cost: README, SGR.
+an earlier entry of the same chunk.  Measured bias and cost: README, SGR.  With
+``queue="native"`` (the default where it builds) a thermal step's queue runs instead in
+:mod:`jaxyield._native`: one yield at a time in exact time order from a binary heap, the
+same physics, its own random streams, about 3x cheaper a yield.
 
 What makes it fast:
 

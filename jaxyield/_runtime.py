@@ -75,7 +75,9 @@ def _compile(key, fn, args, out, compiler_options):
             if exported is None:
                 try:
                     exported = jax.export.export(jax.jit(flat))(*leaves)
-                except NotImplementedError:  # e.g. a host callback: no disk copy of the trace
+                except (NotImplementedError, ValueError):
+                    # a host callback or a custom call (jaxyield._native, whose target a new
+                    # process registers only when it traces): no disk copy of the trace
                     exported = None
                 else:
                     _store_exported(path, exported)  # best effort: a failure only costs a retrace

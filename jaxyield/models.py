@@ -232,7 +232,9 @@ def _register_sgr(sgr):
         Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
         Option("dstrain", "save spacing in strain (default 0.005)"),
     ) + _ENSEMBLE_STEPPER_OPTIONS
-    own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),),
+    own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
+                    Option("queue", "fast method's thermal yield queue: native (C++, the default where it "
+                           "builds) or xla", kind="str")),
                cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
                quench=())
     helps = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",
@@ -251,7 +253,7 @@ def _register_sgr(sgr):
             banding=obs.banding_std, banding_name="banding_std",
             default_strain_max=sgr.default_strain_max, dstrain=sgr.DSTRAIN,
             streamlines=dict(fast=20, paper=20), tail=0.3,
-            physical=tuple(o.name for o in own[protocol]) + ("eta", "w", "delta"),
+            physical=dict(age=("x",), cool=("x0",), quench=())[protocol] + ("eta", "w", "delta"),
             annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
             member_bytes=sgr.member_bytes, cost=sgr.run_cost,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,

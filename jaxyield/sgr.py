@@ -636,6 +636,10 @@ def check_sweep(p, method, streamlines, options):
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
+    if "queue" in options:
+        if method != "fast" or p.protocol != "age":
+            raise ValueError("queue applies to method='fast' with protocol='age' only")
+        _ensemble_fast.resolve_queue(options["queue"])
 
 
 HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")

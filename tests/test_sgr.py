@@ -184,14 +184,15 @@ def test_cli_json_keys(capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("protocol, value", [("quench", 1.5), ("cool", 1e-2), ("age", 1e4)])
-def test_fast_against_paper_in_distribution(protocol, value):
+@pytest.mark.parametrize("protocol, value, queue", [("quench", 1.5, None), ("cool", 1e-2, None), ("age", 1e4, None),
+                                                    ("age", 1e4, "xla")])
+def test_fast_against_paper_in_distribution(protocol, value, queue):
     """Ours against the paper's scheme (Dt = 0.05) at one point per protocol (age at
-    x = 0.3): the seed means of the peak stress, its strain and S_max agree within 4
-    combined standard errors (the paper's B saturates in a brittle drop, see DESIGN: not
-    compared)."""
+    x = 0.3, with the native and with the XLA thermal queue): the seed means of the peak
+    stress, its strain and S_max agree within 4 combined standard errors (the paper's B
+    saturates in a brittle drop, see DESIGN: not compared)."""
     kw = dict(protocol=protocol, streamlines=8, elements=4000, seeds=8, strain_max=4.0)
-    fast = jy.run("sgr", 1e-2, value, method="fast", **kw)
+    fast = jy.run("sgr", 1e-2, value, method="fast", **kw, **({} if queue is None else dict(queue=queue)))
     paper = jy.run("sgr", 1e-2, value, method="paper", **kw)
     assert fast.ok.all() and paper.ok.all()
     of, op = fast.observables(), paper.observables()

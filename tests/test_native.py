@@ -1,0 +1,99 @@
+"""The native thermal yield queue (jaxyield._native, C++ through XLA's FFI) against the
+bookkeeping the rest of the stepper relies on, and against the pure-XLA chunked queue in
+distribution, one step at a time from the same state."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxyield as jy
+from jaxyield import _ensemble, _native, sgr
+from jaxyield import _ensemble_fast as F
+from jaxyield._runtime import x64
+
+N, M, BLOCK, CHUNK = 8, 2000, 1024, 256
+H = 4.0  # tau0: one step of a young sample yields a few percent of its elements
+
+
+def test_the_kernel_builds_and_is_the_default_for_ageing():
+    assert _native.available(), _native.why_unavailable()
+    assert F.resolve_queue("auto") and not F.resolve_queue("xla")
+    with pytest.raises(ValueError, match="queue must be one of"):
+        F.resolve_queue("gpu")
+    with pytest.raises(ValueError, match="queue applies to"):
+        jy.run("sgr", 1e-2, 1.5, protocol="quench", queue="native", streamlines=4, elements=500)
+
+
+@pytest.fixture(scope="module")
+def young():
+    """A young sample (t_w = 10, x = 0.3) after one rebuild: (params, law, state), and a
+    jitted step(state, key words, native) -> (state, ok)."""
+    with x64():
+        p = sgr.sgr_params(1e-2, 10.0, protocol="age", x=0.3)
+        law = sgr.sgr_law(p)
+        st = F.init(p, law, jax.random.PRNGKey(3), N, M, pad=max(BLOCK, 3 * CHUNK))
+        m_floor = jnp.full((N,), 8 * p.gdot * H)
+        st = jax.jit(lambda s: F.rebuild(p, s, M, 4 * BLOCK, m_floor, block=BLOCK, law=law, t_h=8 * H))(st)
+
+        def step(s, words, native):
+            s = eqx.tree_at(lambda t: t.key, s, words)
+            return F.step(p, law, s, jnp.float64(H), M, False, block=BLOCK, chunk=CHUNK, native=native)
+
+        fns = {nat: _ensemble.epm_jit(lambda s, w, nat=nat: step(s, w, nat)) for nat in (True, False)}
+        yield p, law, st, fns
+
+
+def _element_strains(st):
+    """Every element's l_rel with the watch list's entries (authoritative there) put back."""
+    l = np.asarray(st.l_rel).copy()
+    wlen = int(st.wlen)
+    l[np.asarray(st.wi)[:wlen]] = np.asarray(st.wl)[:wlen]
+    return l
+
+
+def test_native_step_keeps_the_books(young):
+    """After native steps: each streamline's running sum of strains (lsum, updated from the
+    step's jumps) equals the sum over its elements; slot and the watch list point at each
+    other; clocks are finite and non-negative; trap depths stay positive."""
+    p, law, st, fns = young
+    with x64():
+        for i in range(3):
+            st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(100 + i)).astype(jnp.uint32))
+            assert bool(ok)
+        assert float(jnp.sum(jnp.abs(st.jump))) > 0  # there were yields
+        rows = _element_strains(st).reshape(N, M).astype(np.float64).sum(axis=1)
+        np.testing.assert_allclose(np.asarray(st.lsum), rows, rtol=0, atol=2e-3)
+        wlen = int(st.wlen)
+        wi, slot = np.asarray(st.wi)[:wlen], np.asarray(st.slot)
+        np.testing.assert_array_equal(slot[wi], np.arange(wlen))
+        assert np.sum(slot >= 0) == wlen
+        wc = np.asarray(st.wc)[:wlen]
+        assert np.all(np.isfinite(wc)) and np.all(wc >= 0) and np.all(np.asarray(st.clock) >= 0)
+        assert np.all(np.asarray(st.wthr)[:wlen] > 0) and np.all(np.asarray(st.thr) > 0)
+
+
+def test_native_and_xla_queues_agree_step_by_step(young):
+    """One step from the same state with 48 keys per queue: the mean stress-jump strain of
+    each streamline (yields and their kicks) agrees within 4 standard errors, and so does
+    the total yielded strain; the two differ only in the random streams and in the chunked
+    queue's cut (a kick reaching an element later in its own chunk)."""
+    p, law, st, fns = young
+    keys = 48
+    with x64():
+        out = {}
+        for nat in (True, False):
+            jumps = []
+            for i in range(keys):
+                words = jax.random.key_data(jax.random.PRNGKey(1000 * nat + i)).astype(jnp.uint32)
+                s2, ok = fns[nat](st, words)
+                assert bool(ok)
+                jumps.append(np.asarray(s2.jump))
+            out[nat] = np.array(jumps)
+    a, b = out[True], out[False]
+    se = np.sqrt(a.var(axis=0, ddof=1) / keys + b.var(axis=0, ddof=1) / keys)
+    assert np.all(np.abs(a.mean(0) - b.mean(0)) < 4 * se + 1e-9), (a.mean(0), b.mean(0), se)
+    ta, tb = a.sum(1), b.sum(1)
+    assert abs(ta.mean() - tb.mean()) < 4 * np.sqrt(ta.var(ddof=1) / keys + tb.var(ddof=1) / keys)
+    assert np.all(ta < 0)  # yields release strain
