@@ -741,7 +741,9 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=Fal
             t_new = jnp.minimum(tyt + _entry_time(xn, xe, rest, lc) + ck * tau0, h32)
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
-            wq = wq.at[jnp.where(cy, tp, wl.shape[0])].set(t_new, mode="drop")
+            # decided not to yield: wq becomes the kick's instant, not the cancelled yield's
+            # (kept until session 23, it made a later kick in the step skip the element)
+            wq = wq.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, t_new, tyt), mode="drop")
         if thermal:  # the second queue, its dead entries removed when they are the most
             cpos, cty = _append(clen, cy, (cpos, tp), (cty, t_new))
             clen, clive = clen + jnp.sum(cy, dtype=jnp.int32), clive + jnp.sum(cy, dtype=jnp.int32)

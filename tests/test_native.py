@@ -75,12 +75,16 @@ def test_native_step_keeps_the_books(young):
 
 
 def test_native_and_xla_queues_agree_step_by_step(young):
-    """One step from the same state with 48 keys per queue: the mean stress-jump strain of
+    """One step from the same state with 160 keys per queue: the mean stress-jump strain of
     each streamline (yields and their kicks) agrees within 4 standard errors, and so does
-    the total yielded strain; the two differ only in the random streams and in the chunked
-    queue's cut (a kick reaching an element later in its own chunk)."""
+    the total yielded strain (standard error about 0.2% of it).  The two queues differ only
+    in the random streams and in the chunked queue's cut.  This caught a bias of the XLA
+    queue (until session 23): a member whose queued yield a kick cancelled, and which was
+    then decided not to yield, kept the stale instant, so a later kick in the same step
+    left its clock alone; the XLA queue yielded 1.1% less strain here (z = -4.8 at 96
+    keys)."""
     p, law, st, fns = young
-    keys = 48
+    keys = 160
     with x64():
         out = {}
         for nat in (True, False):

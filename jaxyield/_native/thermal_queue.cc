@@ -7,8 +7,9 @@
 //
 // Why native code: the chunked loop costs about 1.5 us a yield in some 380 small XLA
 // operations; here a yield costs about 0.5 us, most of it waiting for the kicked elements'
-// data (random reads of the 1.6M-element arrays; prefetching them a few yields ahead was
-// tried and gained nothing measurable: README, SGR, "Where a step's time goes").  Built on first use by jaxyield/_native/__init__.py with the C++
+// data (random reads of the 1.6M-element arrays).  Tried and not kept, no gain measured:
+// prefetching the kicked elements a few yields ahead, and 2 MB pages for the element
+// arrays (madvise); README, SGR, "The native thermal queue".  Built on first use by jaxyield/_native/__init__.py with the C++
 // compiler and the FFI headers that jaxlib ships.
 
 #include <algorithm>
@@ -21,11 +22,7 @@
 #include <functional>
 #include <queue>
 #include <utility>
-#include <mutex>
-#include <unordered_set>
 #include <vector>
-
-#include <sys/mman.h>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -116,27 +113,6 @@ struct Rng {
   }
 };
 
-// Ask the kernel to back a large element array with 2 MB pages: the kicks read random
-// elements of 1.6M-element arrays, and with 4 kB pages nearly every read also misses the
-// TLB.  Once per buffer (XLA keeps a loop-carried buffer in place); best effort.
-void huge_pages(void* data, size_t bytes) {
-  static std::mutex mu;
-  static std::unordered_set<uintptr_t> done;
-  constexpr uintptr_t HUGE = 2u << 20;
-  const uintptr_t lo = (reinterpret_cast<uintptr_t>(data) + HUGE - 1) & ~(HUGE - 1);
-  const uintptr_t hi = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(HUGE - 1);
-  if (hi <= lo) return;
-  {
-    std::lock_guard<std::mutex> lock(mu);
-    if (!done.insert(lo).second) return;
-    if (done.size() > 4096) done.clear();
-  }
-  madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
-#ifdef MADV_COLLAPSE
-  madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_COLLAPSE);
-#endif
-}
-
 // the output buffer of an aliased argument: XLA normally hands over the same memory; where
 // it did not (the input still live elsewhere), the input is copied first
 template <typename T>
@@ -174,11 +150,6 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
   float* wthr = inplace<float>(wthr_in, wthr_out, copies);
   int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out, copies);
   const float* thr = thr_b.typed_data<float>();
-  if (!std::getenv("JAXYIELD_NATIVE_NO_HUGE")) {
-    for (auto* p : {static_cast<void*>(l_rel), static_cast<void*>(clock), static_cast<void*>(slot),
-                    const_cast<void*>(static_cast<const void*>(thr))})
-      huge_pages(p, l_rel_in.size_bytes());
-  }
   const int32_t* qpos = qpos_b.typed_data<int32_t>();
   const float* qty = qty_b.typed_data<float>();
   const int64_t qlen = qlen_b.typed_data<int32_t>()[0];
