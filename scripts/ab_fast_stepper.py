@@ -7,7 +7,11 @@ whether the two runs are bit-identical (stress and B curves, step and rebuild co
 a change meant only to make the step cheaper must keep "same": true.
 
     python scripts/ab_fast_stepper.py [--against REV] [--protocol quench|cool|age]
-        [--points G:A,G:A,...] [--elements M] [--repeats R]
+        [--points G:A,G:A,...] [--elements M] [--repeats R] [--queues]
+
+--queues (ageing): instead of a revision, the working tree's XLA thermal queue ("old")
+against its native one ("new"); their random streams differ, so "same" is false and the
+columns S_max / B_max show the two runs' values.
 
 Defaults: --against HEAD, quench, points 0.1:10,1e-4:10,1e-2:1.25,1e-3:1.5 (gdot:annealing),
 M = 80000 (N = 20), 2 repeats.  One core is enough (``taskset -c 0``); run two at once only
@@ -69,6 +73,7 @@ def main(argv=None):
     ap.add_argument("--points", default="0.1:10,1e-4:10,1e-2:1.25,1e-3:1.5", help="gdot:annealing,...")
     ap.add_argument("--elements", type=int, default=80_000, help="M per streamline (N = 20)")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs of each version per point")
+    ap.add_argument("--queues", action="store_true", help="XLA (old) against native (new) thermal queue")
     args = ap.parse_args(argv)
     points = parse_points(args.points)
     if args.repeats < 1 or args.elements < 10:
@@ -82,11 +87,18 @@ def main(argv=None):
     from jaxyield import _ensemble, _ensemble_fast, sgr
     from jaxyield._runtime import save_grid
 
-    old = load_revision(args.against)
     cfg = dict(sgr.FAST_DEFAULTS, h_max=10.0)
     m = args.elements
-    fns = {name: _ensemble.epm_jit(lambda p, law, key, strain, mod=mod: mod.solve(p, law, key, strain, 20, m, False, **cfg))
-           for name, mod in (("old", old), ("new", _ensemble_fast))}
+    if args.queues:
+        if args.protocol != "age":
+            print("ab_fast_stepper.py: --queues needs --protocol age", file=sys.stderr)
+            sys.exit(2)
+        versions = (("old", _ensemble_fast, dict(queue="xla")), ("new", _ensemble_fast, dict(queue="native")))
+    else:
+        versions = (("old", load_revision(args.against), {}), ("new", _ensemble_fast, {}))
+    fns = {name: _ensemble.epm_jit(lambda p, law, key, strain, mod=mod, kw=kw: mod.solve(p, law, key, strain, 20, m, False,
+                                                                                    **cfg, **kw))
+           for name, mod, kw in versions}
     for g, a in points:
         try:
             p = sgr.sgr_params(g, a, protocol=args.protocol)
@@ -97,7 +109,7 @@ def main(argv=None):
         law, strain = sgr.sgr_law(p), jnp.asarray(strain)
         for f in fns.values():  # compile and warm
             jax.block_until_ready(f(p, law, jax.random.PRNGKey(0), strain))
-        walls, sig = {"old": [], "new": []}, {}
+        walls, sig, peaks = {"old": [], "new": []}, {}, {}
         for r in range(args.repeats):
             for name in (("old", "new") if r % 2 == 0 else ("new", "old")):
                 t0 = time.perf_counter()
@@ -105,10 +117,13 @@ def main(argv=None):
                 walls[name].append(time.perf_counter() - t0)
                 digest = hashlib.md5(np.asarray(out[0]).tobytes() + np.asarray(out[1]).tobytes()).hexdigest()[:8]
                 sig[name] = (digest, int(out[2]), int(out[3]))
+                peaks[name] = (float(np.max(out[0])), float(np.max(out[1])))
         ratio = float(np.median(walls["old"]) / np.median(walls["new"]))
         print(f"{args.protocol} gdot={g:g} {ANNEALING[args.protocol]}={a:g}: "
               f"old {', '.join(f'{w:.2f}' for w in walls['old'])} s, new {', '.join(f'{w:.2f}' for w in walls['new'])} s, "
-              f"old/new {ratio:.3f}, same: {sig['old'] == sig['new']} (steps {sig['new'][1]}, rebuilds {sig['new'][2]})",
+              f"old/new {ratio:.3f}, same: {sig['old'] == sig['new']} (steps {sig['new'][1]}, rebuilds {sig['new'][2]})"
+              + ("" if sig["old"] == sig["new"] else
+                 f"; max stress old/new {peaks['old'][0]:.4g}/{peaks['new'][0]:.4g}, max B^2 {peaks['old'][1]:.4g}/{peaks['new'][1]:.4g}"),
               flush=True)
 
 

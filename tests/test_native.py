@@ -13,6 +13,10 @@ from jaxyield import _ensemble, _native, sgr
 from jaxyield import _ensemble_fast as F
 from jaxyield._runtime import x64
 
+# without any C++ compiler the stepper runs its XLA queue (tested elsewhere); with one, the
+# kernel must build and load
+pytestmark = pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler here")
+
 N, M, BLOCK, CHUNK = 8, 2000, 1024, 256
 H = 4.0  # tau0: one step of a young sample yields a few percent of its elements
 
