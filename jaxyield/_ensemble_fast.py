@@ -21,7 +21,7 @@ main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a c
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
 an earlier entry of the same chunk.  Measured bias and cost: README, SGR.  With
-``queue="native"`` (the default where it builds) a thermal step's queue runs instead in
+``queue="native"`` (opt-in, see README) a thermal step's queue runs instead in
 :mod:`jaxyield._native`: one yield at a time in exact time order from a binary heap, the
 same physics, its own random streams, about 3x cheaper a yield.
 
@@ -815,14 +815,15 @@ def _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_r
 
 def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, lag_max=None,
           block=1024, chunk=256, w_target=None, margin_steps=8, max_steps=2_000_000, predict=0.0,
-          queue="auto"):
+          queue="xla"):
     """One run of the fast method; (Sigma, B) saved at the strains ``strain`` (uniform
     from 0; repeats of the last value are padding and take no steps).
     predict (0 <= predict < 1; 0: off): the rates of a step include its stress jumps,
     predicted as h times a running average of the jump rate (weight ``predict`` for the
     last step); lag_max then bounds the prediction's error instead of the jumps.
-    queue (thermal laws): "native" (the C++ queue, :mod:`jaxyield._native`), "xla" (the
-    chunked loop) or "auto" (native where it is available).
+    queue (thermal laws): "xla" (the chunked loop, the default), "native" (the C++ queue,
+    :mod:`jaxyield._native`; opt-in until its S_max excess at long steps is understood,
+    README) or "auto" (native where it is available).
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
     native = resolve_queue(queue) if law.thermal else False
     s = n * m

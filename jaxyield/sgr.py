@@ -655,8 +655,10 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper").
-    queue (fast method, ``age``): "native" (the C++ yield queue), "xla" (the chunked loop)
-    or None (native where it builds; :mod:`jaxyield._native`)."""
+    queue (fast method, ``age``): None or "xla" (the chunked loop, the default), "native"
+    (the C++ yield queue, :mod:`jaxyield._native`: 1.7-1.8x faster a run, opt-in until its
+    S_max excess at the default long steps is understood, README) or "auto" (native where
+    it builds)."""
     with x64():
         p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
                        delta=delta)
@@ -685,7 +687,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
                                                                 predict=predict),
                         max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
             if p.protocol == "age":
-                opts["queue"] = "native" if _ensemble_fast.resolve_queue("auto" if queue is None else queue) else "xla"
+                opts["queue"] = "native" if _ensemble_fast.resolve_queue("xla" if queue is None else queue) else "xla"
                 cfg["queue"] = opts["queue"]
             batch = seeds
         else:

@@ -11,9 +11,9 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the default before
   session 9), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
   stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
-  Ageing runs our native thermal yield queue (jaxyield._native, where it builds); its row
-  "ours, default, XLA queue" is the same setting with the pure-XLA chunked queue, at both
-  sizes, for the native queue's speed-up and for its errors beside it.
+  Ageing's row "ours, default, native queue" is the default setting with the opt-in
+  native thermal yield queue (jaxyield._native) instead of the XLA one, at both sizes,
+  for its speed-up and for its errors beside it.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -227,13 +227,13 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (warm batches {[round(x, 2) for x in ws]} s), ok={st['ok']}")
         if name == "default":
             default_wall = w / k
-    if case[0] == "age":  # the thermal yield queue: ours runs the native one; the XLA one beside it
-        rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, queue="xla"), repeats)
+    if case[0] == "age":  # the thermal yield queue: the opt-in native one beside the default
+        rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, queue="native"), repeats)
         st = stats(rf)
-        rows.append(row(case, m, window, "ours, default, XLA queue", setting(*DEFAULT[1:4]), w / k, st, ref,
+        rows.append(row(case, m, window, "ours, default, native queue", setting(*DEFAULT[1:4]), w / k, st, ref,
                         compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k),
-                        xla_over_native=ratio(w / k, default_wall)))
-        log(f"{tag}: ours, default, XLA queue: {w / k:.3g} s/run (native {default_wall:.3g}), ok={st['ok']}")
+                        xla_over_native=ratio(default_wall, w / k)))
+        log(f"{tag}: ours, default, native queue: {w / k:.3g} s/run (XLA {default_wall:.3g}), ok={st['ok']}")
     if big:
         rows += big_block(case, big, repeats, short_steps, default_wall * big / m, big_budget, (calib, m),
                           measure_paper)
@@ -298,12 +298,12 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
     if protocol == "age":
-        log(f"{tag}: ours, {name}, XLA queue, 1 seed")
-        rx, wx, wxs = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, queue="xla"), 1)
-        rows.append(row(case, mb, window, f"ours, {name}, XLA queue", setting(dl, hm, pr), wx, stats(rx),
+        log(f"{tag}: ours, {name}, native queue, 1 seed")
+        rx, wx, wxs = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, queue="native"), 1)
+        rows.append(row(case, mb, window, f"ours, {name}, native queue", setting(dl, hm, pr), wx, stats(rx),
                         timing="measured, 1 seed", compile_s=rx.compile_s, walls=wxs, ratio=ratio(paper_wall, wx),
-                        ratio_est_lo=ratio(est, wx), ratio_est_hi=ratio(est_hi, wx), xla_over_native=ratio(wx, w)))
-        log(f"{tag}: ours, XLA queue: {wx:.3g} s/run (native {w:.3g}: {wx / w:.3g}x), ok={bool(np.all(rx.ok))}")
+                        ratio_est_lo=ratio(est, wx), ratio_est_hi=ratio(est_hi, wx), xla_over_native=ratio(w, wx)))
+        log(f"{tag}: ours, native queue: {wx:.3g} s/run (XLA {w:.3g}: {w / wx:.3g}x), ok={bool(np.all(rx.ok))}")
     return rows
 
 

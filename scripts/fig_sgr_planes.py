@@ -67,6 +67,8 @@ def main(argv=None):
                     help="homogeneous contour grid per axis (default 15, --quick 0: the plane's own points)")
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--queue", choices=("xla", "native"), default=None,
+                    help="age: the fast stepper's thermal yield queue (default xla; native: opt-in, C++)")
     args = ap.parse_args(argv)
     q, protocol = args.quick, args.protocol
     elements = args.elements or (2000 if q else 80_000)
@@ -83,7 +85,8 @@ def main(argv=None):
     try:
         ds = jy.phase_diagram("sgr", gdot, protocol=protocol, seeds=seeds, streamlines=args.streamlines,
                               elements=elements, store=os.path.join(args.out, f"sgr_{protocol}_plane"),
-                              progress=False if args.quiet else None, **{ann: values})
+                              progress=False if args.quiet else None, **{ann: values},
+                              **({} if args.queue is None else dict(queue=args.queue)))
         nc = (0 if q else 15) if args.n_contour is None else args.n_contour
         contour = None
         if nc > 0:

@@ -21,9 +21,11 @@ N, M, BLOCK, CHUNK = 8, 2000, 1024, 256
 H = 4.0  # tau0: one step of a young sample yields a few percent of its elements
 
 
-def test_the_kernel_builds_and_is_the_default_for_ageing():
+def test_the_kernel_builds_and_is_opt_in():
     assert _native.available(), _native.why_unavailable()
-    assert F.resolve_queue("auto") and not F.resolve_queue("xla")
+    assert F.resolve_queue("auto") and F.resolve_queue("native") and not F.resolve_queue("xla")
+    r = jy.run("sgr", 1e-2, 1e3, protocol="age", queue="native", streamlines=4, elements=500, strain_max=0.2)
+    assert r.ok.all() and r.config["queue"] == "native"
     with pytest.raises(ValueError, match="queue must be one of"):
         F.resolve_queue("gpu")
     with pytest.raises(ValueError, match="queue applies to"):

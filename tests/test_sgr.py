@@ -185,7 +185,7 @@ def test_cli_json_keys(capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("protocol, value, queue", [("quench", 1.5, None), ("cool", 1e-2, None), ("age", 1e4, None),
-                                                    ("age", 1e4, "xla")])
+                                                    ("age", 1e4, "native")])
 def test_fast_against_paper_in_distribution(protocol, value, queue):
     """Ours against the paper's scheme (Dt = 0.05) at one point per protocol (age at
     x = 0.3, with the native and with the XLA thermal queue): the seed means of the peak
