@@ -21,7 +21,7 @@ main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a c
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
 an earlier entry of the same chunk.  Measured bias and cost: README, SGR.  With
-``queue="native"`` (opt-in, see README) a thermal step's queue runs instead in
+``queue="native"`` (ageing's default where it builds, see jaxyield.sgr.fast_config) a thermal step's queue runs instead in
 :mod:`jaxyield._native`: one yield at a time in exact time order from a binary heap, the
 same physics, its own random streams, about 3x cheaper a yield.
 
@@ -821,9 +821,9 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
     predict (0 <= predict < 1; 0: off): the rates of a step include its stress jumps,
     predicted as h times a running average of the jump rate (weight ``predict`` for the
     last step); lag_max then bounds the prediction's error instead of the jumps.
-    queue (thermal laws): "xla" (the chunked loop, the default), "native" (the C++ queue,
-    :mod:`jaxyield._native`; opt-in until its S_max excess at long steps is understood,
-    README) or "auto" (native where it is available).
+    queue (thermal laws): "xla" (the chunked loop, this function's default), "native"
+    (the C++ queue, :mod:`jaxyield._native`; SGR ageing's default where it builds, with a
+    smaller lag_max: jaxyield.sgr.fast_config) or "auto" (native where it is available).
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
     native = resolve_queue(queue) if law.thermal else False
     s = n * m

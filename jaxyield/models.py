@@ -233,8 +233,8 @@ def _register_sgr(sgr):
         Option("dstrain", "save spacing in strain (default 0.005)"),
     ) + _ENSEMBLE_STEPPER_OPTIONS
     own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
-                    Option("queue", "fast method's thermal yield queue: xla (default) or native (C++, opt-in, "
-                           "1.7-1.8x faster a run)", kind="str")),
+                    Option("queue", "fast method's thermal yield queue: auto (default: native where it builds, "
+                           "else xla), native (C++, 1.7-1.8x faster a run) or xla", kind="str")),
                cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
                quench=())
     helps = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",

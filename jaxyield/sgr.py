@@ -310,6 +310,30 @@ def sgr_law(p: SGRParams):
 # without prediction) in 3-4x fewer steps (README, SGR speed against error).
 FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
 
+# Ageing (thermal) runs the native yield queue where it builds (queue "auto"), else the XLA
+# one.  Its default lag_max is smaller: with exact in-step cascades, steps of 0.0025
+# stress-drop strain gave S_max 10% high at M = 2000 (z = 2.4 against the paper's scheme);
+# at 1e-3 it is within noise of the paper's and of the XLA queue's (README, "The native
+# thermal queue"), at 15-20% more steps at M = 80000 and none more at slow shear.
+AGE_QUEUE = "auto"
+NATIVE_LAG_MAX = 1e-3
+
+
+def fast_config(p, fast):
+    """The fast method's options for a run of ``p`` with the given ones (dict; None or
+    absent: the default): FAST_DEFAULTS, and for ageing the queue that runs ("native" or
+    "xla", from ``queue``, default AGE_QUEUE) with its lag_max.  ValueError for a queue
+    given to another protocol, an unknown one, or native where it cannot build."""
+    fast = {k: v for k, v in fast.items() if v is not None}
+    queue = fast.pop("queue", None)
+    if p.protocol != "age":
+        if queue is not None:
+            raise ValueError("queue applies to method='fast' with protocol='age' only")
+        return dict(FAST_DEFAULTS, **fast)
+    native = _ensemble_fast.resolve_queue(AGE_QUEUE if queue is None else queue)
+    lag = NATIVE_LAG_MAX if native else FAST_DEFAULTS["lag_max"]
+    return {**FAST_DEFAULTS, "lag_max": lag, **fast, "queue": "native" if native else "xla"}
+
 
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
               homogeneous=False, dt=PAPER_DT, chunk=512, **fast):
@@ -324,7 +348,7 @@ def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, eleme
     strain = jnp.asarray(strain, jnp.float64)
     law = sgr_law(p)
     if method == "fast":
-        cfg = tuple(sorted({**FAST_DEFAULTS, **fast}.items()))
+        cfg = tuple(sorted(fast_config(p, fast).items()))
         curves = _ensemble.fast_solver(n, m, homogeneous, cfg)(p, law, key, strain)
     else:
         V.choice("method", method, ("fast", "paper"))
@@ -636,7 +660,7 @@ def check_sweep(p, method, streamlines, options):
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
-    if "queue" in options:
+    if options.get("queue") is not None:
         if method != "fast" or p.protocol != "age":
             raise ValueError("queue applies to method='fast' with protocol='age' only")
         _ensemble_fast.resolve_queue(options["queue"])
@@ -655,10 +679,10 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper").
-    queue (fast method, ``age``): None or "xla" (the chunked loop, the default), "native"
-    (the C++ yield queue, :mod:`jaxyield._native`: 1.7-1.8x faster a run, opt-in until its
-    S_max excess at the default long steps is understood, README) or "auto" (native where
-    it builds)."""
+    queue (fast method, ``age``): None or "auto" (the default: the C++ yield queue of
+    :mod:`jaxyield._native` where it builds, 1.7-1.8x faster a run, else the XLA one),
+    "native" or "xla" (the chunked loop).  lag_max defaults to NATIVE_LAG_MAX with the
+    native queue (see :func:`fast_config`); ``config["queue"]`` says which ran."""
     with x64():
         p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
                        delta=delta)
@@ -683,11 +707,10 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
                        reported=reported(p.protocol), banding_measure="banding_std", steady=steady_value(p))
         keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
         if method == "fast":
-            opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
-                                                                predict=predict),
-                        max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+            opts = fast_config(p, dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
+                                                              predict=predict), queue=queue))
+            opts["max_steps"] = V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2)
             if p.protocol == "age":
-                opts["queue"] = "native" if _ensemble_fast.resolve_queue("xla" if queue is None else queue) else "xla"
                 cfg["queue"] = opts["queue"]
             batch = seeds
         else:

@@ -11,9 +11,10 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the default before
   session 9), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
   stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
-  Ageing's row "ours, default, native queue" is the default setting with the opt-in
-  native thermal yield queue (jaxyield._native) instead of the XLA one, at both sizes,
-  for its speed-up and for its errors beside it.
+  Ageing runs these four settings on the XLA thermal yield queue (queue="xla"), and adds
+  the row "ours, default, native queue": the run with no fast option given, i.e. the
+  native queue (jaxyield._native, where it builds) with its own lag_max
+  (jaxyield.sgr.NATIVE_LAG_MAX), at both sizes, for its speed-up and its errors.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -105,8 +106,22 @@ def run(case, method, m, k, seed, window, **opts):
                   seeds=k, seed=seed, strain_max=window, **extra, **opts)
 
 
-def setting(dl, hm, pr):
-    return f"dl {dl:g}, h {hm:g}" + (f", predict {pr:g}" if pr else "")
+def setting(dl, hm, pr, lag=None):
+    return f"dl {dl:g}, h {hm:g}" + (f", predict {pr:g}" if pr else "") + ("" if lag is None else f", lag {lag:g}")
+
+
+def queue_opts(case):
+    """Ageing's settings rows run the XLA thermal queue (the default picks the native one)."""
+    return dict(queue="xla") if case[0] == "age" else {}
+
+
+def native_default(case, m, k, window, repeats):
+    """Ageing's default run (no fast option given: the native queue where it builds, with
+    its lag_max): (runs, warm wall of a batch, warm walls, the setting, the queue that ran)."""
+    rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window), repeats)
+    q = rf.config.get("queue", "xla")
+    lag = sgr.NATIVE_LAG_MAX if q == "native" else DEFAULT[4]
+    return rf, w, ws, setting(*DEFAULT[1:4], lag), q
 
 
 def paper_steps(window):
@@ -219,7 +234,7 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
     for name, dl, hm, pr, lag in FAST:
         log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}, predict {pr:g}, lag_max {lag:g}), {k} seeds")
         fn = lambda dl=dl, hm=hm, pr=pr, lag=lag: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm,
-                                                      predict=pr, lag_max=lag)
+                                                      predict=pr, lag_max=lag, **queue_opts(case))
         rf, w, ws = timed_batch(fn, repeats)
         st = stats(rf)
         rows.append(row(case, m, window, f"ours, {name}", setting(dl, hm, pr), w / k, st, ref,
@@ -227,13 +242,13 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (warm batches {[round(x, 2) for x in ws]} s), ok={st['ok']}")
         if name == "default":
             default_wall = w / k
-    if case[0] == "age":  # the thermal yield queue: the opt-in native one beside the default
-        rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, queue="native"), repeats)
+    if case[0] == "age":  # the default run: the native thermal queue (beside the XLA one's rows)
+        rf, w, ws, st_name, q = native_default(case, m, k, window, repeats)
         st = stats(rf)
-        rows.append(row(case, m, window, "ours, default, native queue", setting(*DEFAULT[1:4]), w / k, st, ref,
+        rows.append(row(case, m, window, f"ours, default, {q} queue", st_name, w / k, st, ref,
                         compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k),
                         xla_over_native=ratio(default_wall, w / k)))
-        log(f"{tag}: ours, default, native queue: {w / k:.3g} s/run (XLA {default_wall:.3g}), ok={st['ok']}")
+        log(f"{tag}: ours, default, {q} queue: {w / k:.3g} s/run (XLA {default_wall:.3g}), ok={st['ok']}")
     if big:
         rows += big_block(case, big, repeats, short_steps, default_wall * big / m, big_budget, (calib, m),
                           measure_paper)
@@ -292,15 +307,15 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
         return rows
     log(f"{tag}: ours, {name}, 1 seed")
     rf, w, ws = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, dl_max=dl, h_max=hm,
-                                        predict=pr, lag_max=lag), 1)
+                                        predict=pr, lag_max=lag, **queue_opts(case)), 1)
     rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr), w, stats(rf),
                     timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
     if protocol == "age":
         log(f"{tag}: ours, {name}, native queue, 1 seed")
-        rx, wx, wxs = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, queue="native"), 1)
-        rows.append(row(case, mb, window, f"ours, {name}, native queue", setting(dl, hm, pr), wx, stats(rx),
+        rx, wx, wxs, st_name, q = native_default(case, mb, 1, window, 1)
+        rows.append(row(case, mb, window, f"ours, {name}, {q} queue", st_name, wx, stats(rx),
                         timing="measured, 1 seed", compile_s=rx.compile_s, walls=wxs, ratio=ratio(paper_wall, wx),
                         ratio_est_lo=ratio(est, wx), ratio_est_hi=ratio(est_hi, wx), xla_over_native=ratio(w, wx)))
         log(f"{tag}: ours, native queue: {wx:.3g} s/run (XLA {w:.3g}: {w / wx:.3g}x), ok={bool(np.all(rx.ok))}")

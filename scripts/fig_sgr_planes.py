@@ -67,8 +67,8 @@ def main(argv=None):
                     help="homogeneous contour grid per axis (default 15, --quick 0: the plane's own points)")
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
-    ap.add_argument("--queue", choices=("xla", "native"), default=None,
-                    help="age: the fast stepper's thermal yield queue (default xla; native: opt-in, C++)")
+    ap.add_argument("--queue", choices=("auto", "xla", "native"), default=None,
+                    help="age: the fast stepper's thermal yield queue (default auto: native, C++, where it builds)")
     args = ap.parse_args(argv)
     q, protocol = args.quick, args.protocol
     elements = args.elements or (2000 if q else 80_000)

@@ -21,11 +21,17 @@ N, M, BLOCK, CHUNK = 8, 2000, 1024, 256
 H = 4.0  # tau0: one step of a young sample yields a few percent of its elements
 
 
-def test_the_kernel_builds_and_is_opt_in():
+def test_the_kernel_builds_and_is_agings_default():
     assert _native.available(), _native.why_unavailable()
     assert F.resolve_queue("auto") and F.resolve_queue("native") and not F.resolve_queue("xla")
-    r = jy.run("sgr", 1e-2, 1e3, protocol="age", queue="native", streamlines=4, elements=500, strain_max=0.2)
+    r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
     assert r.ok.all() and r.config["queue"] == "native"
+    # each queue with its own default lag_max; a given one is kept
+    age = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
+    assert sgr.fast_config(age, {})["lag_max"] == sgr.NATIVE_LAG_MAX < sgr.FAST_DEFAULTS["lag_max"]
+    assert sgr.fast_config(age, {"queue": "xla"}) == dict(sgr.FAST_DEFAULTS, queue="xla")
+    assert sgr.fast_config(age, {"lag_max": 0.01, "queue": None})["lag_max"] == 0.01
+    assert "queue" not in sgr.fast_config(sgr.sgr_params(1e-2, 1.5, protocol="quench"), {"queue": None})
     with pytest.raises(ValueError, match="queue must be one of"):
         F.resolve_queue("gpu")
     with pytest.raises(ValueError, match="queue applies to"):

@@ -185,10 +185,11 @@ def test_cli_json_keys(capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("protocol, value, queue", [("quench", 1.5, None), ("cool", 1e-2, None), ("age", 1e4, None),
-                                                    ("age", 1e4, "native")])
+                                                    ("age", 1e4, "xla")])
 def test_fast_against_paper_in_distribution(protocol, value, queue):
     """Ours against the paper's scheme (Dt = 0.05) at one point per protocol (age at
-    x = 0.3, with the native and with the XLA thermal queue): the seed means of the peak
+    x = 0.3, with the default (native where it builds) and with the XLA thermal queue,
+    each at its own default lag_max): the seed means of the peak
     stress, its strain and S_max agree within 4 combined standard errors (the paper's B
     saturates in a brittle drop, see DESIGN: not compared)."""
     kw = dict(protocol=protocol, streamlines=8, elements=4000, seeds=8, strain_max=4.0)
