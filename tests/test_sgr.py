@@ -404,3 +404,32 @@ def test_homogeneous_overshoot_uses_the_exact_steady_stress_whatever_the_window(
     assert abs(float(short.overshoot_hom[0, 0]) - (stress.max() - exact)) < 1e-9
     r = jy.run("sgr", 1e-2, 1.1, protocol="quench", homogeneous=True, dstrain=0.01)
     assert abs(r.summary()["overshoot"] - float(short.overshoot_hom[0, 0])) < 1e-9
+
+
+_FALLBACK = """
+import jaxyield as jy
+from jaxyield import sgr
+r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
+assert r.ok.all() and r.config["queue"] == "xla", r.config
+p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
+assert sgr.fast_config(p, {})["lag_max"] == sgr.FAST_DEFAULTS["lag_max"]
+try:
+    jy.run("sgr", 1e-2, 1e3, protocol="age", queue="native", streamlines=4, elements=500, strain_max=0.2)
+except ValueError as e:
+    assert "queue='native' is unavailable here" in str(e), e
+else:
+    raise AssertionError("queue='native' ran without the kernel")
+print("fallback ok")
+"""
+
+
+def test_ageing_falls_back_to_the_xla_queue_without_the_kernel():
+    """Where the native kernel is unavailable (here: turned off), ageing's default runs the
+    XLA queue at its own lag_max, and asking for native is a clear ValueError."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAXYIELD_NATIVE="0")
+    out = subprocess.run([sys.executable, "-c", _FALLBACK], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "fallback ok" in out.stdout, out.stderr[-2000:]
