@@ -77,6 +77,10 @@ class Model:
     # tail mean; SGR's deep quenches settle long after their window's peak and drop)
     steady: Callable = None
     check: Callable = lambda params, method, streamlines, options: None
+    # resolve(params, method, options) -> options: the options a sweep stores and runs, with
+    # any default that depends on the machine made explicit (SGR ageing: the yield queue),
+    # so that a store is never resumed with other physics
+    resolve: Callable = lambda params, method, options: options
     annealing_axis: tuple = ("annealing", False)
     # settings(params) -> {name: float}: the physical parameters a sweep records and passes
     # back to params() (default: every field but gdot and the annealing one)
@@ -258,7 +262,7 @@ def _register_sgr(sgr):
             member_bytes=sgr.member_bytes, cost=sgr.run_cost,
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
             overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
-            steady=sgr.steady_value, check=sgr.check_sweep,
+            steady=sgr.steady_value, check=sgr.check_sweep, resolve=sgr.resolve_sweep_options,
             annealing_axis=axes[ann], options=own[protocol] + common,
             settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
     register(Model(

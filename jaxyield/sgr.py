@@ -650,6 +650,14 @@ def member_bytes(method, streamlines, options, capacity):
     return _ensemble.member_bytes(method, streamlines, options, capacity, per_element_bytes=4)
 
 
+def resolve_sweep_options(p, method, options):
+    """A sweep's options with ageing's yield queue made explicit ("native" or "xla", see
+    :func:`fast_config`): a store made with one queue is not resumed with the other."""
+    if method != "fast" or p.protocol != "age":
+        return options
+    return dict(options, queue=fast_config(p, {"queue": options.get("queue")})["queue"])
+
+
 def check_sweep(p, method, streamlines, options):
     """ValueError where a sweep's settings cannot run (checked once, before tracing)."""
     _ensemble.check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))

@@ -143,6 +143,7 @@ class Plan:
         self.physical = (model.settings(p0) if model.settings is not None else
                          {f: float(getattr(p0, f)) for f in _fields(p0) if f not in ("gdot", model.annealing)})
         model.check(p0, method, streamlines, options)
+        self.options = options = model.resolve(p0, method, options)
         if strain_max is None:
             self.strain_max = np.array([[round(model.default_strain_max(p), 9) for p in row] for row in self.params])
         else:

@@ -113,3 +113,15 @@ def test_native_and_xla_queues_agree_step_by_step(young):
     ta, tb = a.sum(1), b.sum(1)
     assert abs(ta.mean() - tb.mean()) < 4 * np.sqrt(ta.var(ddof=1) / keys + tb.var(ddof=1) / keys)
     assert np.all(ta < 0)  # yields release strain
+
+
+def test_a_sweep_stores_the_queue_it_ran(tmp_path):
+    """A phase-diagram store records ageing's queue as it resolved (native here), so that
+    it is never resumed with the other queue's physics: that is refused in one line."""
+    kw = dict(protocol="age", tw=[1e3], seeds=1, streamlines=4, elements=500, strain_max=0.2, progress=False)
+    ds = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **kw)
+    assert ds.attrs["option_queue"] == "native" and bool(np.isfinite(ds.S_max).all())
+    again = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", queue="native", **kw)
+    assert again.attrs["n_reused"] == 1
+    with pytest.raises(ValueError, match="other settings"):
+        jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", queue="xla", **kw)
