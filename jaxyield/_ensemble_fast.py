@@ -21,9 +21,10 @@ main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a c
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
 an earlier entry of the same chunk.  Measured bias and cost: README, SGR.  With
-``queue="native"`` (ageing's default where it builds, see jaxyield.sgr.fast_config) a thermal step's queue runs instead in
-:mod:`jaxyield._native`: one yield at a time in exact time order from a binary heap, the
-same physics, its own random streams, about 3x cheaper a yield.
+``queue="native"`` (SGR ageing's default where it builds, see jaxyield.sgr.fast_config) a
+thermal step's queue runs instead in :mod:`jaxyield._native`: one yield at a time in exact
+time order from a binary heap, the same physics, its own random streams, about 3x cheaper
+a yield.
 
 What makes it fast:
 

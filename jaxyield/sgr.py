@@ -319,6 +319,13 @@ AGE_QUEUE = "auto"
 NATIVE_LAG_MAX = 1e-3
 
 
+def _check_queue(p, method, queue):
+    """ValueError for a yield queue given where none applies (only the fast method at
+    protocol age has one)."""
+    if queue is not None and (method != "fast" or p.protocol != "age"):
+        raise ValueError("queue applies to method='fast' with protocol='age' only")
+
+
 def fast_config(p, fast):
     """The fast method's options for a run of ``p`` with the given ones (dict; None or
     absent: the default): FAST_DEFAULTS, and for ageing the queue that runs ("native" or
@@ -326,9 +333,8 @@ def fast_config(p, fast):
     given to another protocol, an unknown one, or native where it cannot build."""
     fast = {k: v for k, v in fast.items() if v is not None}
     queue = fast.pop("queue", None)
+    _check_queue(p, "fast", queue)
     if p.protocol != "age":
-        if queue is not None:
-            raise ValueError("queue applies to method='fast' with protocol='age' only")
         return dict(FAST_DEFAULTS, **fast)
     native = _ensemble_fast.resolve_queue(AGE_QUEUE if queue is None else queue)
     lag = NATIVE_LAG_MAX if native else FAST_DEFAULTS["lag_max"]
@@ -668,9 +674,8 @@ def check_sweep(p, method, streamlines, options):
         if bad:
             raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
+    _check_queue(p, method, options.get("queue"))
     if options.get("queue") is not None:
-        if method != "fast" or p.protocol != "age":
-            raise ValueError("queue applies to method='fast' with protocol='age' only")
         _ensemble_fast.resolve_queue(options["queue"])
 
 
@@ -699,8 +704,7 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
         n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
         allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
         method = allowed[0] if method is None else V.choice("method", method, allowed)
-        if queue is not None and (method != "fast" or p.protocol != "age"):
-            raise ValueError("queue applies to method='fast' with protocol='age' only")
+        _check_queue(p, method, queue)
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
         t0 = time.perf_counter()

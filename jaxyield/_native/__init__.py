@@ -7,10 +7,10 @@ headers that jaxlib ships, into a cache folder (``$JAXYIELD_NATIVE_DIR``, else
 ``~/.cache/jaxyield``), named by a hash of the source, the jaxlib version and the
 compiler, so a rebuild happens only when one of them changes.  ``make venv`` builds it.
 
-Opt-in: the stepper uses it with ``queue="native"`` (or "auto": where it builds).  Where
-no compiler is found or the build fails, :func:`available` is False (the reason:
-:func:`why_unavailable`) and "auto" falls back to the pure-XLA queue, which gives the same
-law (other random streams).  ``JAXYIELD_NATIVE=0`` turns the kernel off.
+SGR ageing uses it by default (``queue="auto"``: where it builds, see
+jaxyield.sgr.fast_config), or on request (``queue="native"``).  Where no compiler is found
+or the build fails, :func:`available` is False (the reason: :func:`why_unavailable`) and
+"auto" falls back to the pure-XLA queue, which gives the same law (other random streams).  ``JAXYIELD_NATIVE=0`` turns the kernel off.
 """
 
 from __future__ import annotations
