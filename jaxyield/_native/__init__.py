@@ -52,7 +52,7 @@ def build(verbose=False):
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
-    flags = ["-O2", "-std=c++17", "-shared", "-fPIC"]
+    flags = ["-O2", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
     src = SOURCE.read_bytes()
     tag = hashlib.sha256(b" ".join([src, jaxlib.__version__.encode(), cxx.encode(), *map(str.encode, flags)]))
     out = _cache_dir() / f"thermal_queue-{tag.hexdigest()[:16]}.so"

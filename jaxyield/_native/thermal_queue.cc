@@ -104,9 +104,9 @@ struct Rng {
     s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45);
     return out;
   }
-  float exponential() {  // Exp(1) from a uniform on (0, 1]
-    double u = (static_cast<double>(next() >> 11) + 1.0) * 0x1.0p-53;
-    return static_cast<float>(-std::log(u));
+  float exponential() {  // Exp(1) from a uniform on (0, 1) (32 bits), in float: the clocks are float32
+    const float u = static_cast<float>((static_cast<double>(next() >> 32) + 0.5) * 0x1.0p-32);
+    return 0.0f - std::log(u);  // +0 where u rounds to 1
   }
   int32_t below(int32_t m) {  // uniform on [0, m)
     return static_cast<int32_t>(((next() >> 32) * static_cast<uint64_t>(m)) >> 32);
