@@ -204,6 +204,18 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
     if (++events > max_events) { over = true; break; }
     const int64_t e = std::min<int64_t>(wi[wp], s - 1);
     const int64_t row = e / m;
+    // the kicked elements (one on each of rows n-1, n, n+1), drawn first so that their data
+    // is on its way while the rebirth is computed: those random reads are most of a
+    // yield's cost (perf: about 70% of the kernel's samples follow them)
+    int64_t tgts[3];
+    for (int kk = 0; kk < 3; ++kk) {
+      const int64_t trow = (row + kk - 1 + n) % n;
+      tgts[kk] = trow * m + rng.below(static_cast<int32_t>(m));
+      __builtin_prefetch(&slot[tgts[kk]]);
+      __builtin_prefetch(&l_rel[tgts[kk]]);
+      __builtin_prefetch(&thr[tgts[kk]]);
+      __builtin_prefetch(&clock[tgts[kk]]);
+    }
     // yield: the strain released, reborn at ty (l = 0) and advected to the step end
     const float after = gd[row] * (h - ty);
     const float l_y = wl[wp] + ge[row] - after;
@@ -228,7 +240,7 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
     const float rest = h - ty;
     for (int kk = 0; kk < 3; ++kk) {
       const int64_t trow = (row + kk - 1 + n) % n;
-      const int64_t tgt = trow * m + rng.below(static_cast<int32_t>(m));
+      const int64_t tgt = tgts[kk];
       const float kick = w * l_y * kw[kk];
       jumps[2 * trow] += static_cast<double>(kick);
       jumps[2 * trow + 1] += static_cast<double>(kick) * static_cast<double>(decay);
