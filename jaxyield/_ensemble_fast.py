@@ -556,14 +556,13 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=Fal
 
     wc, qpos, qty, qlen, wq = _blocks(st.wlen, block, phase1,
                                       (st.wc, st.qpos, st.qty, jnp.zeros((), jnp.int32), st.wq))
+    if thermal and native:  # the kernel sorts the first yields itself
+        return _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate,
+                              wc, wq, qpos, qty, qlen)
     if thermal:  # the first yields in time order, once; a chunk's own go to the second queue
         cap = qpos.shape[0]
         sizes = _window_sizes(chunk, cap)
         qpos, qty, _ = _sort_window(qpos, qty, 0, qlen, sizes)
-
-    if thermal and native:
-        return _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate,
-                              wc, wq, qpos, qty, qlen)
 
     # ---- phase 2: the yield queue, in chunks; kicks may queue more yields (cascade)
     max_chunks = 4 * (s // chunk) + 16

@@ -103,8 +103,9 @@ def thermal_queue(l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, thr, qpos, qty
                   ge, gd, gref, margin, h, tau0, x, k, xg, w, decay_rate, t_left, seed):
     """Phase 2 of a thermal fast step (see jaxyield._ensemble_fast.step): every queued yield
     and the yields it causes, in time order.  Element arrays as in FastState (float32 l_rel,
-    clock, trap depths; int32 slot, wi, wlen); qpos/qty: the step's first yields sorted by
-    instant [tau0], qlen of them; per streamline ge (strain at the step end), gd (rate),
+    clock, trap depths; int32 slot, wi, wlen); qpos/qty: the step's first yields (W
+    positions and instants [tau0]) in ascending position, qlen of them (the kernel sorts
+    them by instant); per streamline ge (strain at the step end), gd (rate),
     gref (strain at the last rebuild), margin; scalars h (step) and tau0 [tau0], x, k, xg,
     w, decay_rate = G/eta [1/tau0], t_left (time to the horizon); seed uint32[2].
     Returns (l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, jumps (n, 2) float64 (plain,

@@ -113,6 +113,38 @@ struct Rng {
   }
 };
 
+// Sorts the first yields by instant, ties by W position: (qty, qpos) come in ascending
+// position (phase 1's order), so a stable LSD radix sort on the instants' bits (>= 0, so
+// they order as their bits do; the sign bit cleared, as XLA's sort key did) gives that
+// order.  Three passes of 11 bits: a few times cheaper than XLA's sort of a padded window.
+void sort_first(const float* qty, const int32_t* qpos, int64_t n, std::vector<uint32_t>& key,
+                std::vector<int32_t>& pos) {
+  thread_local std::vector<uint32_t> k2;
+  thread_local std::vector<int32_t> p2;
+  key.resize(n);
+  pos.resize(n);
+  k2.resize(n);
+  p2.resize(n);
+  for (int64_t j = 0; j < n; ++j) {
+    uint32_t b;
+    std::memcpy(&b, &qty[j], 4);
+    key[j] = b & 0x7FFFFFFFu;
+    pos[j] = qpos[j];
+  }
+  for (int shift = 0; shift < 33; shift += 11) {
+    int64_t count[2049] = {0};
+    for (int64_t j = 0; j < n; ++j) ++count[((key[j] >> shift) & 2047u) + 1];
+    for (int d = 0; d < 2048; ++d) count[d + 1] += count[d];
+    for (int64_t j = 0; j < n; ++j) {
+      const int64_t at = count[(key[j] >> shift) & 2047u]++;
+      k2[at] = key[j];
+      p2[at] = pos[j];
+    }
+    key.swap(k2);
+    pos.swap(p2);
+  }
+}
+
 // the output buffer of an aliased argument: XLA normally hands over the same memory; where
 // it did not (the input still live elsewhere), the input is copied first
 template <typename T>
@@ -150,8 +182,8 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
   float* wthr = inplace<float>(wthr_in, wthr_out, copies);
   int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out, copies);
   const float* thr = thr_b.typed_data<float>();
-  const int32_t* qpos = qpos_b.typed_data<int32_t>();
-  const float* qty = qty_b.typed_data<float>();
+  const int32_t* qpos_u = qpos_b.typed_data<int32_t>();  // unsorted (W order)
+  const float* qty_u = qty_b.typed_data<float>();
   const int64_t qlen = qlen_b.typed_data<int32_t>()[0];
   const float* rowpar = rowpar_b.typed_data<float>();
   const float* par = par_b.typed_data<float>();
@@ -180,8 +212,18 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
   int64_t events = 0;
   const int64_t max_events = 8 * s + 1024;  // an endless same-instant avalanche is an error
 
-  // later yields (cascades, re-yields): a min-heap of (instant, W position); the first
-  // yields come sorted in qpos/qty and are merged with it
+  // the first yields in time order (phase 1 found them in W order)
+  thread_local std::vector<uint32_t> fkey;
+  thread_local std::vector<int32_t> fpos;
+  sort_first(qty_u, qpos_u, qlen, fkey, fpos);
+  auto first_t = [&](int64_t j) {
+    float t;
+    std::memcpy(&t, &fkey[j], 4);
+    return t;
+  };
+
+  // later yields (cascades, re-yields): a min-heap of (instant, W position), merged with
+  // the sorted first yields
   using Entry = std::pair<float, int32_t>;
   std::priority_queue<Entry, std::vector<Entry>, std::greater<Entry>> heap;
   int64_t head = 0;
@@ -191,9 +233,9 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
   while (head < qlen || !heap.empty()) {
     float ty;
     int32_t wp;
-    if (head < qlen && (heap.empty() || qty[head] <= heap.top().first)) {
-      ty = qty[head];
-      wp = qpos[head];
+    if (head < qlen && (heap.empty() || first_t(head) <= heap.top().first)) {
+      ty = first_t(head);
+      wp = fpos[head];
       ++head;
     } else {
       ty = heap.top().first;
