@@ -253,10 +253,10 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
     // the kicked elements (one on each of rows n-1, n, n+1), drawn first so that their data
     // is on its way while the rebirth is computed: those random reads are most of a
     // yield's cost (perf: about 70% of the kernel's samples follow them)
-    int64_t tgts[3];
+    int64_t trows[3], tgts[3];
     for (int kk = 0; kk < 3; ++kk) {
-      const int64_t trow = (row + kk - 1 + n) % n;
-      tgts[kk] = trow * m + rng.below(static_cast<int32_t>(m));
+      trows[kk] = (row + kk - 1 + n) % n;
+      tgts[kk] = trows[kk] * m + rng.below(static_cast<int32_t>(m));
       __builtin_prefetch(&slot[tgts[kk]]);
       __builtin_prefetch(&l_rel[tgts[kk]]);
       __builtin_prefetch(&thr[tgts[kk]]);
@@ -285,7 +285,7 @@ ffi::Error ThermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer clock_in, ff
     jumps[2 * row + 1] += -static_cast<double>(l_y) * static_cast<double>(decay);
     const float rest = h - ty;
     for (int kk = 0; kk < 3; ++kk) {
-      const int64_t trow = (row + kk - 1 + n) % n;
+      const int64_t trow = trows[kk];
       const int64_t tgt = tgts[kk];
       const float kick = w * l_y * kw[kk];
       jumps[2 * trow] += static_cast<double>(kick);
