@@ -38,7 +38,7 @@ from ._ensemble import (FAST_COMPILER_OPTIONS, EnsembleState, GaussianStart, che
                         epm_jit, paper_init, paper_step, readout, resync)
 from ._ensemble import check_sizes as _check_sizes
 from ._ensemble import geometric as _geometric
-from ._epm_master import master_equation_curve
+from ._epm_master import master_equation_curve, steady_stress_renewal
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid, x64
 from .results import Curves, Run, Status, make_curves, trim
@@ -195,6 +195,30 @@ def master_curves(p: EPMParams, strain, *, strain_cap=MASTER_CAP, n_per_lc=1000)
     return make_curves(strain, stress, jnp.zeros_like(stress), jnp.asarray(g.shape[0] - 1))
 
 
+def steady_value(p: EPMParams):
+    """The master equation's exact long-time stress [G] at p's gdot and eta (renewal theory,
+    :func:`jaxyield.steady_stress_renewal`): its curve oscillates for many strains, so no
+    window's tail gives it."""
+    return steady_stress_renewal(float(p.gdot), eta=float(p.eta), tau0=float(p.tau0), G=float(p.G))
+
+
+def meanfield_steady(strain, stress):
+    """(steady stress [G], settled) of a mean-field curve, read off the curve itself: the
+    Hann-weighted mean over the second half of its window (its oscillation decays, so the
+    curve tends to its own long-time state, which kicks lower below the renewal value);
+    settled where the Hann means over the window's third and fourth quarters agree to
+    SETTLE_ABS_RTOL of the stress (else the window is too short to tell)."""
+    from . import observables as obs
+
+    strain, stress = np.asarray(strain), np.asarray(stress)
+    W = float(strain[-1])
+    ss = float(obs.hann_mean(strain, stress, 0.5 * W))
+    third = strain <= 0.75 * W
+    a = float(obs.hann_mean(strain[third], stress[third], 0.5 * W))
+    b = float(obs.hann_mean(strain, stress, 0.75 * W))
+    return ss, abs(a - b) <= obs.SETTLE_ABS_RTOL * abs(ss)
+
+
 REPORTED = ("gdot", "ltilde", "eta", "w")
 HOMOGENEOUS_METHODS = ("master", "meanfield", "fast", "ensemble", "paper")
 
@@ -247,6 +271,8 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
                             np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
             cfg = dict(homogeneous=True, method="meanfield", streamlines=1, elements=0)
+            steady, settled = meanfield_steady(strain, stress)
+            source = "Hann mean over the second half of the window"
         elif method == "master":
             n_per_lc = 1000
             cap = MASTER_CAP * max(1, int(-(-strain_max // MASTER_CAP)))
@@ -262,6 +288,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
                             np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
             cfg = dict(homogeneous=True, method="master", streamlines=1, elements=0)
+            steady, settled, source = steady_value(p), None, "exact"
         else:
             strain, t_real = save_grid(strain_max, DSTRAIN if dstrain is None else dstrain, CAPACITY)
             keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
@@ -282,9 +309,11 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
                                                one, p, keys, strain, batch, core == "fast")
             curves = trim(curves, t_real)
             cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+            steady, settled, source = None, None, None  # an ensemble's: measured on each seed's tail
         wall = time.perf_counter() - t0
         return Run("epm", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
-                   reported=REPORTED, banding_measure="banding_variance")
+                   reported=REPORTED, banding_measure="banding_variance", steady=steady, steady_settled=settled,
+                   steady_source=source)
 
 
 EPMResult = Run  # the result class of earlier versions (one class for every model now)

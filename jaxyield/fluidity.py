@@ -126,8 +126,14 @@ def homogeneous_tau_exact(p: FluidityParams, strain):
 
 
 def steady_stress_exact(p: FluidityParams):
-    """Homogeneous steady state Sigma_ss = G (1 + gdot tau0) + eta gdot."""
+    """Homogeneous steady state Sigma_ss = G (1 + gdot tau0) + eta gdot [G]."""
     return p.G * (1.0 + p.gdot * p.tau0) + p.eta * p.gdot
+
+
+def steady_value(p: FluidityParams):
+    """:func:`steady_stress_exact` as a float [G]: the long-time stress of the homogeneous
+    curve, whose decay from the peak of an old sample outlasts any short window."""
+    return float(p.G * (1.0 + float(p.gdot) * float(p.tau0)) + float(p.eta) * float(p.gdot))
 
 
 def _homog_vf(t, y, p):
@@ -139,8 +145,8 @@ def _homog_vf(t, y, p):
 
 # The homogeneous system is not stiff: its rates, 1/tau and gdot/(1 + gdot tau0), are at
 # most ~gdot once the stress matters (tau >= 1/gdot on the way down from tw), so an
-# explicit solver is right: Tsit5 against Kvaerno5 at rtol 1e-10 (session 14, six points
-# gdot 1e-5 ... 1, tw 1e-3 ... 1e30): errors against the closed form 50-300x smaller,
+# explicit solver is right: Tsit5 against Kvaerno5 at rtol 1e-10 (six points gdot
+# 1e-5 ... 1, tw 1e-3 ... 1e30): errors against the closed form 50-300x smaller,
 # warm solves 1 ms against 8-130 ms.  The step is capped at a strain of DSTRAIN_MAX: on
 # the loading ramp of an old sample (sigma = G gdot t exactly, tau ~ tw) the error
 # estimate vanishes and an uncapped step would jump past the peak.
@@ -153,14 +159,15 @@ def homogeneous_controller(p, rtol, atol):
 
 
 HOMOGENEOUS_SOLVERS = {"tsit5": dfx.Tsit5, "kvaerno5": dfx.Kvaerno5}
+HOMOGENEOUS_METHOD = "adaptive-tsit5"  # the label of the default homogeneous solve (what runs)
 
 
 def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtype=jnp.float64,
                       max_steps=100_000, solver="tsit5"):
     """Homogeneous ("banding forbidden") run: adaptive Tsit5 on (sigma, log tau), steps
     of at most DSTRAIN_MAX strain.  Returns :class:`jaxyield.Curves` (banding 0) on the
-    saved strains ``strain``.  solver: "tsit5" (default) or "kvaerno5" (implicit, the
-    default before session 14; kept for comparison, see scripts/bench_fluidity.py).
+    saved strains ``strain``.  solver: "tsit5" (default) or "kvaerno5" (implicit, kept for
+    comparison, see scripts/bench_fluidity.py).
 
     float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
     agrees with float64 to ~1e-5 relative with rtol >= 1e-6.
@@ -221,7 +228,12 @@ def _fast_mode_std(p, phi, tau):
     """Std of the noise-driven shear-rate fluctuation -zeta*phi/eta in each cell.
 
     zeta, the cos(pi y) amplitude of the sigma noise, is an Ornstein-Uhlenbeck process
-    relaxing at kappa = G/eta + 1/tau with stationary variance c^2 / (2 kappa)."""
+    relaxing at kappa = G/eta + 1/tau (force balance plus the cell's own Maxwell decay)
+    with stationary variance c^2 / (2 kappa).  The sampled path of zeta
+    (:func:`_fast_mode_path`) relaxes at G/eta alone: it is one amplitude for every cell,
+    drawn before the solve, when no tau is known.  They differ by (1/tau)/(G/eta): in a
+    cell flowing at rate gd, 1/tau relaxes to gd/(1 + gd tau0), so the difference is
+    eta gd/(1 + gd tau0), 0.5% at gd = 0.1 and below eta/tau0 = 5% in any band."""
     kappa = p.G / p.eta + 1.0 / tau
     return jnp.abs(phi) * _noise_amplitude(p) / (jnp.sqrt(2.0 * kappa) * p.eta)
 
@@ -249,7 +261,7 @@ def _slow_diffusion(t, y, args):
     """Seed noise on log tau: the strain the fast mode leaves behind, int dgdot dt =
     -(c/G) phi W, acts on u through the slope of the rejuvenation term,
     d/dgdot [gdot/(1 + gdot tau0)] = 1/(1 + gdot tau0)^2 at the imposed rate (0.83 at
-    gdot = 0.1: without it B_max came out 10-30% high there; scripts/bias_high_rate.py).
+    gdot = 0.1: without it B_max comes out 10-30% high there).
     Taken at the mean rate, which is what every cell shears at before banding sets in,
     so the noise stays additive."""
     p, phi = args[0], args[1]
@@ -274,7 +286,8 @@ def _noise_amplitude(p):
 
 
 def _fast_mode_path(p, key, ts):
-    """Exact OU samples of the fast cos-mode amplitude zeta at the saved times."""
+    """Exact OU samples of the fast cos-mode amplitude zeta at the saved times, relaxing
+    at G/eta (the cells' 1/tau left out: see :func:`_fast_mode_std`)."""
     kappa = p.G / p.eta
     v = _noise_amplitude(p) ** 2 / (2.0 * kappa)
     decay = jnp.exp(-kappa * jnp.diff(ts))
@@ -479,7 +492,7 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         t0 = time.perf_counter()
         if homogeneous:
             rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
-            cfg = dict(homogeneous=True, method="adaptive-kvaerno5", streamlines=1, rtol=rtol)
+            cfg = dict(homogeneous=True, method=HOMOGENEOUS_METHOD, streamlines=1, rtol=rtol)
             fn = lambda q, s: homogeneous_curves(q, s, rtol=rtol, max_steps=max_steps)
             exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain, out=lambda leaves: Curves(*leaves))
             run = jax.tree_util.tree_map(lambda a: a[None], exe(p, strain))
@@ -503,7 +516,8 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         run = jax.block_until_ready(run)
         wall = time.perf_counter() - t0
         return Run("fluidity", p, trim(jax.tree_util.tree_map(np.asarray, run), t_real), config=cfg,
-                   wall_s=wall, compile_s=comp, tail=0.1, reported=REPORTED, banding_measure="banding_range")
+                   wall_s=wall, compile_s=comp, tail=0.1, reported=REPORTED, banding_measure="banding_range",
+                   steady=steady_value(p) if homogeneous else None)
 
 
 FluidityResult = Run  # the result class of earlier versions (one class for every model now)

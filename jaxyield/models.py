@@ -73,8 +73,9 @@ class Model:
     homogeneous_options: Callable = lambda strain_max: {}
     overshoot_levels: tuple = ()
     # steady(params) -> float: the exact long-time stress of the deterministic homogeneous
-    # curve, used for its steady_stress and overshoot in place of the tail mean (None: the
-    # tail mean; SGR's deep quenches settle long after their window's peak and drop)
+    # curve, used for its steady_stress and overshoot in place of the tail mean, which no
+    # short window gives (the EPM's curve oscillates, an old fluidity sample and SGR's deep
+    # quenches settle long after their peak); None: the tail mean
     steady: Callable = None
     check: Callable = lambda params, method, streamlines, options: None
     # resolve(params, method, options) -> options: the options a sweep stores and runs, with
@@ -169,13 +170,13 @@ def _register_builtin():
         annealing="tw", annealing_help="sample age before shear [tau0] (>= 1e-3)",
         params=fluidity.fluidity_params, solve=fluidity.solve_banded,
         solve_homogeneous=fluidity.homogeneous_curves, run=fluidity.run_fluidity,
-        methods=("fast", "paper"), homogeneous_methods=("adaptive-kvaerno5",),
+        methods=("fast", "paper"), homogeneous_methods=(fluidity.HOMOGENEOUS_METHOD,),
         banding=obs.banding_range, banding_name="banding_range",
         default_strain_max=fluidity.default_strain_max, dstrain=fluidity.DSTRAIN,
         streamlines=dict(fluidity.STREAMLINES), tail=0.1, physical=("eta", "l0", "delta"),
         annealing_units="tau0", capacity=fluidity.CAPACITY, lockstep=lambda method: True,
         member_bytes=fluidity.member_bytes, cost=fluidity.run_cost,
-        overshoot_levels=tuple(range(2, 41, 2)), check=fluidity.check_sweep,
+        overshoot_levels=tuple(range(2, 41, 2)), steady=fluidity.steady_value, check=fluidity.check_sweep,
         annealing_axis=(r"sample age $t_w$ [$\tau_0$]", False),
         options=(
             Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
@@ -200,7 +201,8 @@ def _register_builtin():
         member_bytes=epm.member_bytes, cost=epm.run_cost,
         compiler_options=lambda method: epm.FAST_COMPILER_OPTIONS if method == "fast" else None,
         homogeneous_options=epm.master_options,
-        overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), check=epm.check_sweep,
+        overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), steady=epm.steady_value,
+        check=epm.check_sweep,
         annealing_axis=(r"annealing $1/\tilde l$", True),
         options=(
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),

@@ -21,70 +21,132 @@ def _xp(*arrays):
     return jnp if any(isinstance(a, jax.Array) or isinstance(a, jax.core.Tracer) for a in arrays) else np
 
 
-def peak_stress(stress):
-    """Maximum of Sigma(gamma) over the run."""
-    return _xp(stress).max(stress, axis=-1)
+# "The peak" of a stress-strain curve, everywhere in the package (sweeps, runs, fits,
+# stability): the FIRST maximum, i.e. the largest stress before the curve first falls more
+# than PEAK_RTOL (relative) below its running maximum.  On a deterministic curve this is its
+# first local maximum; on an ensemble's noisy curve, fluctuations smaller than PEAK_RTOL do
+# not count as a fall.  The first maximum does not depend on the window once the window holds
+# it (the EPM's homogeneous curves oscillate forever, and for weak annealing their later
+# maxima exceed the first).  The global maximum is :func:`max_stress`.
+PEAK_RTOL = 1e-3
 
 
 def _take(xp, a, j):
     return xp.take_along_axis(a, j[..., None], axis=-1)[..., 0]
 
 
-def strain_at_peak(strain, stress):
-    """Strain at the stress maximum, refined by a parabola through the three saved
-    points around it (exact for a locally quadratic peak)."""
+def _cummax(xp, a):
+    if xp is np:
+        return np.maximum.accumulate(a, axis=-1)
+    return jax.lax.cummax(a, axis=a.ndim - 1)
+
+
+def peak_index(stress, rtol=PEAK_RTOL):
+    """(i, found): the saved index of the peak (the first maximum, see PEAK_RTOL) and
+    whether the curve falls more than ``rtol`` below it inside the window (False: the
+    window holds no complete peak, and i is that of the global maximum, often the last
+    point).  Last axis: strain."""
+    xp = _xp(stress)
+    s = jax.lax.stop_gradient(stress) if xp is jnp else stress
+    run = _cummax(xp, s)
+    fell = s < run - rtol * xp.abs(run)
+    found = xp.any(fell, axis=-1)
+    n = s.shape[-1]
+    j = xp.where(found, xp.argmax(fell, axis=-1), n)
+    before = xp.arange(n) < j[..., None]
+    return xp.argmax(xp.where(before, s, -xp.inf), axis=-1), found
+
+
+def _refine(xp, stress, i):
+    """(value, shift in grid steps) of the parabola through the points i-1, i, i+1 (no
+    refinement at the window's ends or where the three points are not concave)."""
+    n = stress.shape[-1]
+    k = xp.clip(i, 1, n - 2)
+    s0, s1, s2 = _take(xp, stress, k - 1), _take(xp, stress, k), _take(xp, stress, k + 1)
+    den = s0 - 2.0 * s1 + s2
+    ok = (den < 0.0) & (k == i)
+    safe = xp.where(ok, den, -1.0)
+    shift = xp.where(ok, xp.clip(0.5 * (s0 - s2) / safe, -1.0, 1.0), 0.0)
+    return xp.where(ok, s1 - 0.25 * (s0 - s2) * shift, _take(xp, stress, i)), shift
+
+
+def peak(strain, stress, rtol=PEAK_RTOL):
+    """(peak stress [G], strain at the peak, found) of curves sampled on a uniform strain
+    grid: the first maximum (see PEAK_RTOL), refined by the parabola through it and its two
+    neighbours (exact for a locally quadratic peak; smooth in the curve's values while the
+    peak's point stays the same one, so gradients through it are the peak's).  found: the
+    curve falls past the peak inside the window.  Broadcasts over leading axes."""
     xp = _xp(strain, stress)
+    i, found = peak_index(stress, rtol)
+    value, shift = _refine(xp, stress, i)
     strain = xp.broadcast_to(strain, stress.shape)
-    i = xp.clip(xp.argmax(stress, axis=-1), 1, stress.shape[-1] - 2)
-    s0, s1, s2 = _take(xp, stress, i - 1), _take(xp, stress, i), _take(xp, stress, i + 1)
     h = strain[..., 1] - strain[..., 0]
-    denom = s0 - 2.0 * s1 + s2
-    shift = xp.where(denom < 0, 0.5 * (s0 - s2) / xp.where(denom < 0, denom, -1.0), 0.0)
-    return _take(xp, strain, i) + xp.clip(shift, -1.0, 1.0) * h
+    return value, _take(xp, strain, i) + shift * h, found
+
+
+def first_peak(strain, stress, rtol=PEAK_RTOL):
+    """:func:`peak` (the one definition of a curve's peak), under the name fits use."""
+    return peak(strain, stress, rtol)
+
+
+def peak_stress(stress, rtol=PEAK_RTOL):
+    """The peak stress [G]: the curve's first maximum, refined (see :func:`peak`)."""
+    xp = _xp(stress)
+    return _refine(xp, stress, peak_index(stress, rtol)[0])[0]
+
+
+def strain_at_peak(strain, stress, rtol=PEAK_RTOL):
+    """Strain at the peak (the first maximum, see :func:`peak`), refined by a parabola."""
+    return peak(strain, stress, rtol)[1]
+
+
+def max_stress(stress):
+    """The global maximum of Sigma(gamma) over the window (the saved values, unrefined).
+    It differs from :func:`peak_stress` where a later maximum exceeds the first."""
+    return _xp(stress).max(stress, axis=-1)
 
 
 def peak_stress_refined(stress):
-    """Maximum of a sampled curve refined by a parabola through the three points around
-    it (smooth in the parameters while the argmax stays put, hence differentiable).
-    Global maximum: for weak annealing (ltilde >~ 0.2) at slow shear the later maxima of
-    the EPM's persistent oscillation exceed the first one, so pass a truncated curve for
-    the first.  Last axis: strain."""
-    xp = _xp(stress)
-    i = xp.clip(xp.argmax(stress, axis=-1), 1, stress.shape[-1] - 2)
-    s0, s1, s2 = _take(xp, stress, i - 1), _take(xp, stress, i), _take(xp, stress, i + 1)
-    den = s0 - 2.0 * s1 + s2
-    safe = xp.where(den < 0.0, den, -1.0)
-    return xp.where(den < 0.0, s1 - (s2 - s0) ** 2 / (8.0 * safe), s1)
-
-
-def first_peak(strain, stress):
-    """(peak, strain at peak, found) of the first local maximum of a curve sampled on a
-    uniform grid: the first point above both neighbours (the first downcrossing of
-    d Sigma/d gamma), refined by the parabola through it and its neighbours.  Smooth in
-    the curve's values while that point stays the same one, so gradients through it are
-    the peak's (to the parabola's O(h^3)).  found False (and the curve's last value) when
-    the curve has no interior local maximum.  1-D curves (vmap for batches)."""
-    xp = _xp(strain, stress)
-    d = stress[1:] - stress[:-1]
-    is_max = (d[:-1] > 0) & (d[1:] <= 0)
-    found = xp.any(is_max)
-    i = xp.where(found, xp.argmax(is_max) + 1, stress.shape[-1] - 2)
-    s0, s1, s2 = stress[i - 1], stress[i], stress[i + 1]
-    den = s0 - 2.0 * s1 + s2
-    safe = xp.where(den < 0.0, den, -1.0)
-    shift = xp.where(den < 0.0, xp.clip(0.5 * (s0 - s2) / safe, -1.0, 1.0), 0.0)
-    peak = xp.where(den < 0.0, s1 - 0.25 * (s0 - s2) * shift, s1)
-    h = strain[1] - strain[0]
-    return (xp.where(found, peak, stress[-1]), xp.where(found, strain[i] + shift * h, strain[-1]), found)
+    """:func:`peak_stress` (kept under the name of earlier versions)."""
+    return peak_stress(stress)
 
 
 def steady_stress(stress, tail=0.1):
-    """Steady-state stress: mean of Sigma over the last ``tail`` fraction of the saved
-    points.  Averaging over a window (rather than taking the last point) keeps
-    persistent oscillations or noise from biasing the estimate."""
+    """Measured steady-state stress [G]: mean of Sigma over the last ``tail`` fraction of
+    the saved points.  Averaging over a window (rather than taking the last point) keeps
+    noise and weak oscillations from biasing it; :func:`steady_settled` says whether the
+    window's tail is flat enough to be read as the steady state."""
     n = stress.shape[-1]
     k = max(1, int(round(tail * n)))
     return _xp(stress).mean(stress[..., n - k:], axis=-1)
+
+
+def steady_drift(stress, tail=0.1):
+    """Mean of Sigma over the second half of the tail window minus that over its first half
+    [G]: how much the curve still moves where its steady state is read."""
+    n = stress.shape[-1]
+    k = max(2, int(round(tail * n)))
+    xp = _xp(stress)
+    h = k // 2
+    return xp.mean(stress[..., n - h:], axis=-1) - xp.mean(stress[..., n - k:n - h], axis=-1)
+
+
+# a tail whose halves differ by more than this share of the overshoot (or, for tiny
+# overshoots, of SETTLE_ABS_RTOL of the stress) has not settled: the window is too short
+SETTLE_RTOL = 0.05
+SETTLE_ABS_RTOL = 2e-3
+
+
+def steady_settled(stress, tail=0.1, rtol=PEAK_RTOL):
+    """True where the measured steady state can be trusted: the tail's drift
+    (:func:`steady_drift`) is at most SETTLE_RTOL of the overshoot it is subtracted from,
+    or SETTLE_ABS_RTOL of the steady stress, whichever is larger.  False flags a window too
+    short for the curve to settle (lengthen strain_max)."""
+    xp = _xp(stress)
+    ss = steady_stress(stress, tail)
+    over = peak_stress(stress, rtol) - ss
+    bound = xp.maximum(SETTLE_RTOL * xp.abs(over), SETTLE_ABS_RTOL * xp.abs(ss))
+    return xp.abs(steady_drift(stress, tail)) <= bound
 
 
 def hann_mean(strain, stress, start):
@@ -97,9 +159,11 @@ def hann_mean(strain, stress, start):
     return xp.sum(w * stress, axis=-1) / xp.sum(w)
 
 
-def overshoot(stress, tail=0.1):
-    """Overshoot height: peak stress minus steady-state stress."""
-    return peak_stress(stress) - steady_stress(stress, tail)
+def overshoot(stress, tail=0.1, steady=None):
+    """Overshoot height [G]: peak stress (the first maximum) minus the steady-state stress,
+    ``steady`` where it is known exactly, else the measured :func:`steady_stress`."""
+    ss = steady_stress(stress, tail) if steady is None else steady
+    return peak_stress(stress) - ss
 
 
 def stress_slope(strain, stress):
@@ -125,9 +189,9 @@ def drop_in_one_save(strain, stress):
     strain = xp.broadcast_to(strain, stress.shape)
     fall = -xp.diff(stress, axis=-1)
     j = xp.argmax(fall / xp.diff(strain, axis=-1), axis=-1)
-    ip = xp.argmax(stress, axis=-1)
+    ip = peak_index(stress)[0]
     after = xp.arange(stress.shape[-1]) >= ip[..., None]
-    total = peak_stress(stress) - xp.min(xp.where(after, stress, xp.inf), axis=-1)
+    total = _take(xp, stress, ip) - xp.min(xp.where(after, stress, xp.inf), axis=-1)
     one = _take(xp, fall, j)
     return xp.where((total > 0) & (one > 0), xp.clip(one / xp.where(total > 0, total, 1.0), 0.0, 1.0), 0.0)
 
@@ -156,17 +220,27 @@ def banding_std(gdot_profile, gdot_mean):
 
 def summarize(strain, stress, banding, tail=0.1, steady=None):
     """All scalar observables of one curve (or a batch of curves) as a dict.  ``steady``:
-    the exact long-time stress where it is known (a deterministic homogeneous curve whose
-    window ends before it settles); it then replaces the tail mean in steady_stress and
-    overshoot.  Default: the mean over the last ``tail`` of the window."""
-    pk = peak_stress(stress)
-    ss = steady_stress(stress, tail) if steady is None else _xp(stress).broadcast_to(steady, pk.shape)
+    the exact long-time stress where it is known (a deterministic homogeneous curve, whose
+    window may end long before it settles); it then replaces the measured tail mean in
+    steady_stress and overshoot, and steady_settled is True.  peak_found: the window holds
+    the whole peak (the curve falls past it); steady_settled: the steady state is exact or
+    its tail is flat (:func:`steady_settled`)."""
+    xp = _xp(strain, stress)
+    pk, at, found = peak(strain, stress)
+    if steady is None:
+        ss, settled = steady_stress(stress, tail), steady_settled(stress, tail)
+    else:
+        ss = xp.broadcast_to(xp.asarray(steady, dtype=pk.dtype), pk.shape)
+        settled = xp.ones(pk.shape, bool)
     return dict(
         peak_stress=pk,
-        strain_at_peak=strain_at_peak(strain, stress),
+        strain_at_peak=at,
         steady_stress=ss,
         overshoot=pk - ss,
         S_max=s_max(strain, stress),
         B_max=b_max(banding),
         drop_in_one_save=drop_in_one_save(strain, stress),
+        max_stress=max_stress(stress),
+        peak_found=found,
+        steady_settled=settled,
     )

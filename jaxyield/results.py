@@ -110,6 +110,15 @@ def dumps(obj, **kw):
     return json.dumps(json_safe(obj), allow_nan=False, **kw)
 
 
+# the observables that are flags (a run's summary: True where every finished seed has it)
+FLAGS = ("peak_found", "steady_settled")
+WARNINGS = dict(
+    peak_found="the window ends before the curve falls past its peak: the peak and overshoot are those of "
+               "a rising curve (lengthen strain_max)",
+    steady_settled="the stress has not settled where the steady state is read (the tail still drifts): "
+                   "steady_stress and overshoot are uncertain (lengthen strain_max)")
+
+
 class Run:
     """One state point of any model over K seeds: curves, per-seed status, timings.
 
@@ -123,7 +132,7 @@ class Run:
     the seeds that finished (None when none did)."""
 
     def __init__(self, model, params, curves: Curves, *, config, wall_s, compile_s, tail,
-                 reported, banding_measure, steady=None):
+                 reported, banding_measure, steady=None, steady_settled=None, steady_source="exact"):
         self.model = model
         self.params = params
         self.curves = jax.tree_util.tree_map(np.asarray, curves)
@@ -134,6 +143,10 @@ class Run:
         self.reported = tuple(reported)
         self.banding_measure = banding_measure
         self.steady = None if steady is None else float(steady)  # exact long-time stress, if known
+        # where that long-time stress comes from, and (for one read off the curve itself)
+        # whether it had settled (False: a window too short to tell)
+        self.steady_source = "measured" if steady is None else str(steady_source)
+        self.steady_settled = None if steady is None or steady_settled is None else bool(steady_settled)
 
     strain = property(lambda self: self.curves.strain)
     stress = property(lambda self: self.curves.stress)
@@ -158,6 +171,8 @@ class Run:
         with x64(), np.errstate(invalid="ignore", over="ignore"):  # failed seeds may hold NaN/inf
             o = obs.summarize(self.strain, self.stress, self.banding, self.tail if tail is None else tail,
                               steady=self.steady)
+            if self.steady_settled is not None:
+                o["steady_settled"] = np.full(np.shape(o["peak_stress"]), self.steady_settled)
             return {k: np.asarray(v) for k, v in o.items()}
 
     def failures(self):
@@ -175,7 +190,10 @@ class Run:
 
     def summary(self):
         """JSON-ready dict: parameters, settings, means of the observables over the seeds
-        that finished OK (std of S_max and B_max when more than one), ``n_seeds``,
+        that finished OK (std of S_max and B_max when more than one; the flags peak_found
+        and steady_settled: True where every such seed has them), ``steady_source``
+        ("exact", "measured" on each seed's tail, or the deterministic curve's own
+        "long-time limit"), ``warnings`` (a sentence per flag that is False), ``n_seeds``,
         ``n_failed``, ``failures`` ({status name: count}), ``status`` (the first failing
         status name, or "OK"), ``ok`` (no seed failed), ``n_steps`` (max over seeds),
         ``wall_s``, ``compile_s``.  Non-finite values come out as None."""
@@ -184,7 +202,12 @@ class Run:
         out = dict(model=self.model, **{n: float(getattr(self.params, n)) for n in self.reported},
                    **self.config)
         for name, v in o.items():
-            out[name] = _num(np.mean(v[good])) if good.any() else None
+            if name in FLAGS:
+                out[name] = bool(np.all(v[good])) if good.any() else None
+            else:
+                out[name] = _num(np.mean(v[good])) if good.any() else None
+        out["steady_source"] = self.steady_source
+        out["warnings"] = [WARNINGS[k] for k in FLAGS if out.get(k) is False]
         if good.sum() > 1:
             out["S_max_std"] = _num(np.std(o["S_max"][good], ddof=1))
             out["B_max_std"] = _num(np.std(o["B_max"][good], ddof=1))

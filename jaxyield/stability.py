@@ -46,6 +46,7 @@ import optimistix as optx
 from . import _validate as V
 from . import fluidity as fl
 from ._runtime import compiled, padded_length, save_grid, x64
+from .observables import peak_index
 
 __all__ = ["FluidityStability", "fluidity_mode_matrix", "fluidity_si_omega", "fluidity_stability",
            "diffusive_cutoff", "EPMStability", "epm_slow_curve", "epm_slow_peak", "epm_stability",
@@ -183,7 +184,7 @@ class FluidityStability:
 
     @property
     def i_peak(self):
-        return int(np.argmax(self.Sigma))
+        return int(peak_index(self.Sigma)[0])
 
     def summary(self):
         """Scalars (JSON-ready): omega_max, strain_omega_positive (first strain where
@@ -228,7 +229,7 @@ class FluidityStability:
 
 def _growth(an, strain, Sigma):
     """growth (linear system), growth_si and growth_drop, each 1 at the peak."""
-    ip = int(np.argmax(Sigma))
+    ip = int(peak_index(np.asarray(Sigma))[0])
     dg = np.abs(np.asarray(an["dgdot_tangent"]))
     growth = dg / dg[ip]
     t = np.asarray(strain) / float(an["gdot"])
@@ -446,6 +447,24 @@ class _MeasuredHeterogeneity:
         """rms over every axis but the last (seeds, streamlines)."""
         return np.sqrt(np.mean(np.asarray(a) ** 2, axis=tuple(range(a.ndim - 1))))
 
+    def rel_err(self, pred, against=None, start=0.2, before=0.15):
+        """max |a / pred - 1| over the saves from ``start`` to ``before`` short of the peak,
+        a = ``against`` on self.strain (default: the measured rms dgamma of the banded runs,
+        on their own saves): how well a prediction of the heterogeneity holds on its way to
+        the peak (None without those curves or without a window)."""
+        if against is None:
+            if self.measured_dgamma is None:
+                return None
+            s, a = self.measured_strain, self.rms(self.measured_dgamma)
+        else:
+            s, a = self.strain, np.asarray(against)
+        stop = (self.strain_peak if self.strain_peak is not None else float(self.strain[-1])) - before
+        want = np.interp(s, self.strain, pred)
+        idx = (s >= start) & (s < stop) & (want > 0)
+        if not idx.any():
+            return None
+        return float(np.max(np.abs(a[idx] / want[idx] - 1.0)))
+
     def holds_until(self, pred, tol=0.25, start=0.2):
         """The strain (from ``start``, before the peak) after which the measured rms dgamma
         leaves the band [1/(1+tol), 1+tol] x ``pred`` for good: the last save within it
@@ -492,19 +511,20 @@ class EPMStability(_MeasuredHeterogeneity):
         gp = self.strain_peak
         eps = float(p.eta * p.gdot)
         om = -self.dSigma / float(p.eta)          # growth rate of dgamma in time [1/tau0] (G = 1)
-        dsdt = float(p.gdot) * self.dSigma        # d_t Sigma
         pos = om > 0
-        scale = float(np.max(np.abs(dsdt)))
         b_pred = self.banding_linear
         out = dict(model="epm", gdot=float(p.gdot), ltilde=float(p.ltilde), eta=float(p.eta), w=float(p.w),
                    streamlines=self.streamlines, elements=self.elements, seeds=int(self.dgamma_linear.shape[0]),
                    strain_at_peak=gp, strain_at_peak_master=self.master_strain_peak,
-                   peak_stress=float(np.max(self.Sigma)),
+                   peak_stress=float(self.Sigma[peak_index(self.Sigma)[0]]),
                    omega_max=float(om.max()),
                    strain_omega_positive=float(self.strain[np.argmax(pos)]) if pos.any() else None,
-                   rel_err_omega_vs_minus_dSigma_dt=(float((np.abs(om + dsdt) / scale)[pos].max())
-                                                     if pos.any() else None),
-                   omega_over_minus_dSigma_dt=1.0 / eps,
+                   # the SI's dgamma d_gamma Sigma = dgamma(0), constant towards the peak, against the
+                   # linear response with eps = eta gdot kept and against the banded runs' streamlines
+                   rel_err_linear_vs_si=self.rel_err(self.dgamma_si, self.rms(self.dgamma_linear)),
+                   rel_err_measured_vs_si=self.rel_err(self.dgamma_si),
+                   rel_err_measured_vs_linear=self.rel_err(self.rms(self.dgamma_linear)),
+                   eps=eps,
                    dgamma0=float(self.dgamma_si[0]),
                    predicted_B_max=float(np.mean(b_pred.max(axis=-1))),
                    predicted_B_capped=bool(np.any(b_pred.max(axis=-1) >= B_CAP * (1 - 1e-9))),
@@ -746,21 +766,26 @@ class SGRStability(_MeasuredHeterogeneity):
         p = self.params
         eps = float(p.eta * p.gdot)
         om = -self.dSigma / float(p.eta)
-        dsdt = float(p.gdot) * self.dSigma
         pos = om > 0
-        scale = float(np.max(np.abs(dsdt)))
         ann = ANNEALING_SGR[p.protocol]
+        qs = self.dgamma_quasistatic()
+        # from where the prediction reaches 1e-4 (a few yields a streamline: before, the
+        # measured heterogeneity is a handful of discrete events)
+        start = float(self.strain[np.argmax(qs >= 1e-4)]) if np.any(qs >= 1e-4) else 0.2
         out = dict(model="sgr", protocol=p.protocol, gdot=float(p.gdot), **{ann: float(getattr(p, ann))},
                    eta=float(p.eta), w=float(p.w), delta=float(p.delta), streamlines=self.streamlines,
-                   elements=self.elements, strain_at_peak=self.strain_peak, peak_stress=float(np.max(self.Sigma)),
+                   elements=self.elements, strain_at_peak=self.strain_peak,
+                   peak_stress=float(self.Sigma[peak_index(self.Sigma)[0]]),
                    omega_max=float(om.max()),
                    strain_omega_positive=float(self.strain[np.argmax(pos)]) if pos.any() else None,
-                   rel_err_omega_vs_minus_dSigma_dt=(float((np.abs(om + dsdt) / scale)[pos].max())
-                                                     if pos.any() else None),
-                   omega_over_minus_dSigma_dt=1.0 / eps, seeds=int(self.banding_linear.shape[0]),
+                   # the quasi-static dgamma = -(seed + noise stress) / d_gamma Sigma towards the peak,
+                   # against the linear response (eps kept) and against the banded runs' streamlines
+                   rel_err_linear_vs_quasistatic=self.rel_err(qs, self.rms(self.dgamma_linear), start, 0.4),
+                   rel_err_measured_vs_quasistatic=self.rel_err(qs, None, start, 0.4),
+                   eps=eps, seeds=int(self.banding_linear.shape[0]),
                    predicted_B_max=float(np.mean(self.banding_linear.max(axis=-1))),
                    predicted_B_capped=bool(np.any(self.banding_linear.max(axis=-1) >= B_CAP * (1 - 1e-9))),
-                   predicted_B_at_peak=(float(np.mean(self.banding_linear[:, int(np.argmax(self.Sigma))]))),
+                   predicted_B_at_peak=(float(np.mean(self.banding_linear[:, peak_index(self.Sigma)[0]]))),
                    predicted_B_max_seed=float(self.banding_seed.max()),
                    measured_B_max=None, wall_s=self.wall_s)
         out["ok"], out["failure"] = self.health(Sigma=self.Sigma, dSigma=self.dSigma, dSeed=self.dSeed,
@@ -769,10 +794,6 @@ class SGRStability(_MeasuredHeterogeneity):
                                                 banding_seed=self.banding_seed)
         if self.measured_dgamma is not None:
             out["measured_B_max"] = float(np.mean(np.max(self.measured_banding, axis=-1)))
-            # from where the prediction reaches 1e-4 (a few yields a streamline: before, the
-            # measured heterogeneity is a handful of discrete events)
-            qs = self.dgamma_quasistatic()
-            start = float(self.strain[np.argmax(qs >= 1e-4)]) if np.any(qs >= 1e-4) else 0.2
             out["compared_from"] = start
             for name, pred in (("quasistatic", qs), ("seed", self.dgamma_seed),
                                ("linear", self.rms(self.dgamma_linear))):
@@ -1009,7 +1030,7 @@ class SGRAgeingStability(_MeasuredHeterogeneity):
         """(i_peak, i_grow): the stress peak and, after it, the largest |response| (the
         end of the linear growth over the drop; later the mode decays as the stress
         levels off)."""
-        ip = int(np.argmax(self.Sigma))
+        ip = int(peak_index(self.Sigma)[0])
         return ip, ip + int(np.argmax(np.abs(self.response[ip:])))
 
     def omega_factor(self):

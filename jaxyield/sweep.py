@@ -49,18 +49,23 @@ from .models import get_model
 
 __all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "crossover", "fit_crossover"]
 
-FORMAT = "jaxyield-phase-diagram/1"
+# format 2: the peak is the first maximum (refined), the homogeneous steady states of every
+# model are exact, and the flags peak_found / steady_settled are stored
+FORMAT = "jaxyield-phase-diagram/2"
 OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max",
-               "drop_in_one_save")
+               "drop_in_one_save", "max_stress", "peak_found", "steady_settled")
 UNITS = dict(peak_stress="G", strain_at_peak="1", steady_stress="G", overshoot="G", S_max="G",
-             B_max="1", drop_in_one_save="1")
+             B_max="1", drop_in_one_save="1", max_stress="G", peak_found="1", steady_settled="1")
 LONG_NAMES = dict(
-    peak_stress="stress overshoot peak", strain_at_peak="strain at the peak",
-    steady_stress="steady stress (mean over the window's tail; SGR homogeneous: the exact limit)",
+    peak_stress="peak stress (the curve's first maximum)", strain_at_peak="strain at the peak",
+    steady_stress="steady stress (homogeneous: the exact long-time limit; banded: the mean over the window's tail)",
     overshoot="overshoot height (peak - steady)", S_max="steepest stress drop max(-dSigma/dgamma)",
     B_max="largest degree of banding over the run",
     drop_in_one_save="share of the stress drop in the save interval of S_max (near 1: S_max, B_max are lower "
-                     "bounds set by the save grid)")
+                     "bounds set by the save grid)",
+    max_stress="largest stress over the window (the peak unless a later maximum exceeds it)",
+    peak_found="1 where the window holds the whole peak (the curve falls past it), else 0",
+    steady_settled="1 where the steady stress is exact or read off a settled tail, else 0 (window too short)")
 
 
 # --------------------------------------------------------------------------- inputs

@@ -13,11 +13,18 @@ up to 1e16 (l0/1e-3)^-2, to show where brittle yielding stops: tau diffusion dam
 banding mode cos(pi y) at rate pi^2 l0^2/tau0.  The cutoff rate is where the row maximum
 of B_max crosses --level.
 
-Defaults: 9 gdot (1e-5 ... 1e-1) x 11 t_w (1e2 ... 1e12) x 10 seeds on 300 streamlines (the
-resolution the fluidity bench found converged); --quick: 4 x 5 x 3 on 100.
-Writes DIR/fig3.png, DIR/fig3.json (seed means, crossover fit, cutoff rows).  Usage:
-    python scripts/fig3_fluidity.py [--out DIR] [--seeds K] [--streamlines N] [--quick]
-        [--cutoff] [--level B] [--workers K | --scheduler ADDRESS] [--quiet]
+Defaults: 9 gdot (1e-5 ... 1e-1) x 19 t_w (1e2 ... 1e20, one a decade) x 10 seeds on 300
+streamlines (the resolution the fluidity bench found converged); --tw-max 1e12 gives the
+11-column plane of the paper's axis.  The caption's contours 2, 4, ..., 40 need the wider
+axis: the homogeneous overshoot grows by about 2.2 per decade of gdot t_w and reaches 40
+only at gdot t_w ~ 1e19 (on the paper's axis it stops at 22).  The contours come from a
+fine grid of homogeneous curves (--n-contour per decade, default 4: 17 x 73 points,
+DIR/fig3_contours), not from the banded grid.  --quick: 4 x 5 x 3 on 100 cells.
+Writes DIR/fig3.png, DIR/fig3.json (seed means, crossover fit, contour levels on the
+plane, cutoff rows).  Usage:
+    python scripts/fig3_fluidity.py [--out DIR] [--seeds K] [--streamlines N] [--tw-max T]
+        [--n-contour D] [--quick] [--cutoff] [--level B] [--workers K | --scheduler ADDRESS]
+        [--quiet]
 """
 
 from __future__ import annotations
@@ -33,9 +40,8 @@ import jaxyield as jy
 from jaxyield.plotting import phase_diagram_figure
 from jaxyield.results import dumps
 
-FULL = dict(gdot="1e-5:1e-1:9", tw="1e2:1e12:11", seeds=10, streamlines=300)
+FULL = dict(gdot="1e-5:1e-1:9", tw="1e2:1e20:19", seeds=10, streamlines=300)
 QUICK = dict(gdot="1e-4:1e-1:4", tw="1e2:1e10:5", seeds=3, streamlines=100)
-
 
 
 def cutoff_grid(l0):
@@ -58,6 +64,14 @@ def cutoff_rate(gdot, bmax_rows, level):
     return float(10.0 ** (lg[j - 1] + f * (lg[j] - lg[j - 1])))
 
 
+def contour_grid(gdot, tw, per_decade):
+    """A log-uniform grid over the plane's range, ``per_decade`` points a decade per axis."""
+    def axis(v):
+        lo, hi = np.log10(np.min(v)), np.log10(np.max(v))
+        return np.logspace(lo, hi, int(round((hi - lo) * per_decade)) + 1)
+    return axis(gdot), axis(tw)
+
+
 def seed_means(ds):
     return {k: ds[k].mean("seed").values.tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress")}
 
@@ -67,6 +81,10 @@ def main(argv=None):
     ap.add_argument("--out", default="out", help="output folder (default: out)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per point (default 10; 3 with --quick)")
     ap.add_argument("--streamlines", type=int, default=None, help="cells across the gap (default 300; 100 --quick)")
+    ap.add_argument("--tw-max", type=float, default=None,
+                    help="oldest sample of the plane, one column a decade from 1e2 (default 1e20)")
+    ap.add_argument("--n-contour", type=int, default=None,
+                    help="homogeneous contour points per decade on both axes (default 4; 1 with --quick)")
     ap.add_argument("--quick", action="store_true", help="a small plane (a smoke test, about a minute)")
     ap.add_argument("--cutoff", action="store_true", help="add the diffusive-cutoff rows at l0 = 1e-3 and 1e-4")
     ap.add_argument("--level", type=float, default=10.0, help="B_max level of the crossover line (default 10)")
@@ -80,6 +98,11 @@ def main(argv=None):
     for k in ("seeds", "streamlines"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
+    if args.tw_max is not None:
+        decades = int(round(np.log10(args.tw_max))) - 2
+        if decades < 1:
+            ap.error("--tw-max must be at least 1e3")
+        cfg["tw"] = f"1e2:1e{decades + 2}:{decades + 1}"
     os.makedirs(args.out, exist_ok=True)
     if args.workers is None and args.scheduler is None:
         jy.use_host_devices()  # one JAX device a core: chunks are sharded over them
@@ -87,19 +110,35 @@ def main(argv=None):
     run = dict(seeds=cfg["seeds"], streamlines=cfg["streamlines"], client=args.scheduler, workers=args.workers,
                progress=False if args.quiet else None)
     t0 = time.perf_counter()
-    ds = jy.phase_diagram("fluidity", jy.parse_values("gdot", cfg["gdot"]), tw=jy.parse_values("tw", cfg["tw"]),
-                          store=os.path.join(args.out, "fig3_pd"), **run)
+    gdot, tw = jy.parse_values("gdot", cfg["gdot"]), jy.parse_values("tw", cfg["tw"])
+    ds = jy.phase_diagram("fluidity", gdot, tw=tw, store=os.path.join(args.out, "fig3_pd"), **run)
     wall = time.perf_counter() - t0
+    cg, ct = contour_grid(gdot, tw, args.n_contour or (1 if args.quick else 4))
+    contour = jy.phase_diagram("fluidity", cg, tw=ct, banded=False, progress=False,
+                               store=os.path.join(args.out, "fig3_contours"))
+    wall_contour = time.perf_counter() - t0 - wall
     png = os.path.join(args.out, "fig3.png")
-    phase_diagram_figure(ds, png)
+    levels = jy.get_model("fluidity").overshoot_levels
+    over = contour.overshoot_hom.values
+    on_plane = [lv for lv in levels if np.nanmin(over) < lv < np.nanmax(over)]
+    phase_diagram_figure(ds, png, contour=contour,
+                         title=f"{ds.sizes['gdot']} x {ds.sizes['tw']} banded points x {cfg['seeds']} seeds, "
+                               f"{cfg['streamlines']} cells, fast method; contours: homogeneous overshoot on "
+                               f"{cg.size} x {ct.size} points ({len(on_plane)} of the levels {levels[0]:g} ... "
+                               f"{levels[-1]:g} on the plane)")
     fit = jy.fit_crossover(ds, level=args.level, gdot_min=args.gdot_min)
     result = dict(figure="fig3", quick=args.quick, gdot=ds.gdot.values.tolist(), tw=ds.tw.values.tolist(),
                   seeds=cfg["seeds"], streamlines=cfg["streamlines"], **seed_means(ds),
                   overshoot_hom=ds.overshoot_hom.values.tolist(), n_failed=int(ds.n_failed.sum()),
                   n_computed=ds.attrs["n_computed"], n_reused=ds.attrs["n_reused"], wall_s=wall,
+                  contour=dict(gdot=cg.tolist(), tw=ct.tolist(), overshoot=over.tolist(), levels=list(levels),
+                               levels_on_plane=on_plane, overshoot_range=[float(np.nanmin(over)), float(np.nanmax(over))],
+                               wall_s=wall_contour),
                   crossover=fit)
     print(f"fig3: {ds.sizes['gdot']} x {ds.sizes['tw']} x {cfg['seeds']} runs in {wall:.1f} s "
-          f"({ds.attrs['n_computed']} computed, {ds.attrs['n_reused']} reused, {result['n_failed']} failed)")
+          f"({ds.attrs['n_computed']} computed, {ds.attrs['n_reused']} reused, {result['n_failed']} failed); "
+          f"contours from {cg.size} x {ct.size} homogeneous curves in {wall_contour:.1f} s, overshoot "
+          f"{np.nanmin(over):.3g} ... {np.nanmax(over):.3g}: {len(on_plane)} of {len(levels)} levels on the plane")
     print(f"crossover (B_max = {args.level:g}): gdot = 10^m / t_w with m = {fit['m']:.3f} +- {fit['m_std']:.3f} "
           f"(bootstrap over seeds, {fit['n_rows']} rows with {fit['gdot_min']:g} <= gdot <= {fit['gdot_max']:g}); free slope "
           f"{fit['slope']:.3f} +- {fit['slope_std']:.3f} (paper: m ~ 4.5, slope -1)")

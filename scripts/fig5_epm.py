@@ -9,8 +9,9 @@ a finer grid for the contours (DIR/fig5_contours).
 Defaults: 9 x 9 points, ltilde log-spaced 0.0562 ... 0.562, gdot = 10^-n for n = 2 ... 4;
 N = 20, M = 80000, eta = w = 0.05, method fast, 1 seed, banded window 3 (S_max and B_max
 come with the first yield wave, before strain 2 at every point); contours on 25 x 25
-points, each in the model's default window (3 l_c + 4 ltilde + 2; steady stress: the mean
-over its last 30%).  Every local device is used (the CLI's and make's default: one a
+points of the caption's quantity, peak minus steady state: the master equation's first
+peak minus its exact steady stress (renewal theory; the curve itself oscillates for many
+strains, so no window's tail gives it).  Every local device is used (the CLI's and make's default: one a
 core); --workers K / --scheduler ADDRESS spread the chunks over Dask workers instead.
 
 Writes DIR/fig5.png and DIR/fig5.json.  Usage:
@@ -76,12 +77,16 @@ def main(argv=None):
     note = (f"{ng} x {nl} banded runs (N={args.streamlines}, M={elements}, fast method, {args.seeds} seed(s), "
             f"window {strain_max:g}); contours: {nc} x {nc} master-equation points, default windows")
     phase_diagram_figure(ds, png, contour=contour, title=note)
+    over = contour.overshoot_hom.values
+    levels = list(jy.get_model("epm").overshoot_levels)
+    on_plane = [lv for lv in levels if np.nanmin(over) < lv < np.nanmax(over)]
     result = dict(figure="fig5", quick=q, gdot=gdot.tolist(), ltilde=ltilde.tolist(), seeds=args.seeds,
                   streamlines=args.streamlines, elements=elements, strain_max=strain_max,
                   **{k: ds[k].mean("seed").values.tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress")},
                   overshoot_hom=ds.overshoot_hom.values.tolist(),
-                  contour=dict(gdot=cg.tolist(), ltilde=cl.tolist(), overshoot=contour.overshoot_hom.values.tolist(),
-                               levels=list(jy.get_model("epm").overshoot_levels)),
+                  contour=dict(gdot=cg.tolist(), ltilde=cl.tolist(), overshoot=over.tolist(), levels=levels,
+                               levels_on_plane=on_plane,
+                               overshoot_range=[float(np.nanmin(over)), float(np.nanmax(over))]),
                   n_failed=int(ds.n_failed.sum()), n_computed=ds.attrs["n_computed"],
                   n_reused=ds.attrs["n_reused"], devices=ds.attrs["devices"], wall_s=wall)
     # the paper's claim: S_max and B_max grow as gdot -> 0 at every ltilde
@@ -95,7 +100,8 @@ def main(argv=None):
           f"({ds.attrs['n_computed']} computed, {ds.attrs['n_reused']} reused, {result['n_failed']} failed, "
           f"{ds.attrs['devices']} device(s)); S_max, B_max larger at the slowest than at the fastest rate for "
           f"{sum(result['grow_as_gdot_to_0']['S_max'])}/{nl}, {sum(result['grow_as_gdot_to_0']['B_max'])}/{nl} "
-          f"ltilde; wrote {png}")
+          f"ltilde; homogeneous overshoot {np.nanmin(over):.3g} ... {np.nanmax(over):.3g}: {len(on_plane)} of "
+          f"{len(levels)} contour levels on the plane; wrote {png}")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import pytest
 
 import jaxyield as jy
 from jaxyield import _ensemble, epm, sgr
+from jaxyield import observables as obs
 from jaxyield._runtime import save_grid, x64
 from jaxyield.cli import main
 from jaxyield.results import Curves
@@ -401,7 +402,7 @@ def test_homogeneous_overshoot_uses_the_exact_steady_stress_whatever_the_window(
     assert tail - exact > 0.2 * (stress.max() - exact)  # the tail mean would be wrong here
     np.testing.assert_allclose(short.steady_stress_hom.values, exact, rtol=1e-12)
     np.testing.assert_allclose(short.overshoot_hom.values, long.overshoot_hom.values, rtol=1e-9)
-    assert abs(float(short.overshoot_hom[0, 0]) - (stress.max() - exact)) < 1e-9
+    assert abs(float(short.overshoot_hom[0, 0]) - (float(obs.peak_stress(stress)) - exact)) < 1e-9
     r = jy.run("sgr", 1e-2, 1.1, protocol="quench", homogeneous=True, dstrain=0.01)
     assert abs(r.summary()["overshoot"] - float(short.overshoot_hom[0, 0])) < 1e-9
 

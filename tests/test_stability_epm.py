@@ -3,6 +3,7 @@ autodiff slope against the SI's closed form, the slow-shear curve against the ma
 equation, the noise variance against sampling, and the realisation-wise linear response
 against banded runs of the ensemble (paper scheme) with the same keys."""
 
+import dataclasses
 import json
 import math
 
@@ -79,8 +80,13 @@ def test_linear_response_follows_the_banded_runs(banded):
     assert np.all(np.abs(meas[early] / si[early] - 1.0) < 0.15)
     out = r.summary()
     assert out["holds_until_linear"] is not None and out["distance_to_peak_linear"] < 0.15
-    # athermal: the growth rate past the peak is -d_t Sigma / (eta gdot), not -d_t Sigma
-    assert abs(out["omega_over_minus_dSigma_dt"] - 1.0 / (0.05 * 1e-2)) < 1e-9
+    # the summary's checks are these comparisons (window: strain 0.2 to 0.15 before the peak)
+    assert out["rel_err_measured_vs_linear"] < 0.1 and out["rel_err_measured_vs_si"] < 0.15, out
+    assert out["rel_err_linear_vs_si"] < 0.25, out  # 16 realisations' rms: ~18% sampling error
+    # and each can fail: a prediction 1.5x too large reads as a 1/3 error
+    wrong = dataclasses.replace(r, dgamma_si=1.5 * r.dgamma_si).summary()
+    assert wrong["rel_err_measured_vs_si"] > 0.3 and wrong["rel_err_linear_vs_si"] > 0.25
+    assert not any(k.startswith("omega_over") for k in out)  # athermal: omega = -d_t Sigma/(eta gdot) by definition
     assert out["measured_B_max"] > 10 and out["predicted_B_capped"]
 
 
@@ -88,8 +94,8 @@ def test_cli_stability_epm_json_and_refusals(capsys, tmp_path):
     assert cli.main(["stability", "epm", "--gdot", "1e-2", "--ltilde", "0.1", "--streamlines", "4",
                      "--elements", "200", "--seeds", "1", "--json", "--plot", str(tmp_path / "e.png")]) == 0
     out = json.loads(capsys.readouterr().out)
-    for k in ("model", "gdot", "ltilde", "omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
-              "predicted_B_max", "measured_B_max", "wall_s"):
+    for k in ("model", "gdot", "ltilde", "omega_max", "strain_omega_positive", "rel_err_linear_vs_si",
+              "rel_err_measured_vs_si", "predicted_B_max", "measured_B_max", "wall_s"):
         assert k in out
     assert out["model"] == "epm" and out["measured_B_max"] is None and out["ok"] is True
     assert (tmp_path / "e.png").stat().st_size > 10_000

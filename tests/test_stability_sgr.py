@@ -116,7 +116,9 @@ def test_quasistatic_prediction_follows_the_banded_runs(banded):
         assert np.corrcoef(a, b)[0, 1] > 0.8
     out = r.summary()
     assert out["measured_B_max"] > 3 and out["predicted_B_capped"]
-    assert abs(out["omega_over_minus_dSigma_dt"] - 2000.0) < 1e-9
+    assert out["rel_err_measured_vs_quasistatic"] < 1.0 and out["rel_err_linear_vs_quasistatic"] < 1.0, out
+    wrong = dataclasses.replace(r, dgamma_noise=3.0 * r.dgamma_noise, dgamma_seed=3.0 * r.dgamma_seed).summary()
+    assert wrong["rel_err_measured_vs_quasistatic"] > 0.5
 
 
 def test_cli_stability_sgr_json_and_refusals(capsys, tmp_path):
@@ -124,7 +126,7 @@ def test_cli_stability_sgr_json_and_refusals(capsys, tmp_path):
                      "--elements", "100", "--streamlines", "4", "--json", "--plot", str(tmp_path / "s.png")]) == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("model", "protocol", "gdot", "alpha", "omega_max", "strain_omega_positive",
-              "rel_err_omega_vs_minus_dSigma_dt", "predicted_B_max", "measured_B_max", "wall_s"):
+              "rel_err_linear_vs_quasistatic", "predicted_B_max", "measured_B_max", "wall_s"):
         assert k in out
     assert out["model"] == "sgr" and out["protocol"] == "cool" and out["measured_B_max"] is None
     assert out["ok"] is True and out["failure"] is None
