@@ -58,23 +58,32 @@ def peak_index(stress, rtol=PEAK_RTOL):
 
 
 def _refine(xp, stress, i):
-    """(value, shift in grid steps) of the parabola through the points i-1, i, i+1 (no
-    refinement at the window's ends or where the three points are not concave)."""
+    """(value, shift in grid steps) of the parabola through the points i-1, i, i+1, where
+    the curve is smooth there: the second differences at i-1, i and i+1 all negative and
+    within a factor 2 of each other.  A peak that ends in a drop within one save (a brittle
+    failure) or a kink is not a parabola, and takes its sampled value (as at the window's
+    ends)."""
     n = stress.shape[-1]
-    k = xp.clip(i, 1, n - 2)
-    s0, s1, s2 = _take(xp, stress, k - 1), _take(xp, stress, k), _take(xp, stress, k + 1)
-    den = s0 - 2.0 * s1 + s2
-    ok = (den < 0.0) & (k == i)
+    if n < 5:
+        return _take(xp, stress, i), xp.zeros(i.shape)
+    k = xp.clip(i, 2, n - 3)
+    s = [_take(xp, stress, k + d) for d in (-2, -1, 0, 1, 2)]
+    den = s[1] - 2.0 * s[2] + s[3]
+    left, right = s[0] - 2.0 * s[1] + s[2], s[2] - 2.0 * s[3] + s[4]
+    hi = xp.maximum(xp.maximum(den, left), right)
+    lo = xp.minimum(xp.minimum(den, left), right)
+    ok = (hi < 0.0) & (lo >= 2.0 * hi) & (k == i)
     safe = xp.where(ok, den, -1.0)
-    shift = xp.where(ok, xp.clip(0.5 * (s0 - s2) / safe, -1.0, 1.0), 0.0)
-    return xp.where(ok, s1 - 0.25 * (s0 - s2) * shift, _take(xp, stress, i)), shift
+    shift = xp.where(ok, xp.clip(0.5 * (s[1] - s[3]) / safe, -1.0, 1.0), 0.0)
+    return xp.where(ok, s[2] - 0.25 * (s[1] - s[3]) * shift, _take(xp, stress, i)), shift
 
 
 def peak(strain, stress, rtol=PEAK_RTOL):
     """(peak stress [G], strain at the peak, found) of curves sampled on a uniform strain
     grid: the first maximum (see PEAK_RTOL), refined by the parabola through it and its two
-    neighbours (exact for a locally quadratic peak; smooth in the curve's values while the
-    peak's point stays the same one, so gradients through it are the peak's).  found: the
+    neighbours where the curve is smooth there (exact for a locally quadratic peak; smooth
+    in the curve's values while the peak's point stays the same one, so gradients through
+    it are the peak's).  found: the
     curve falls past the peak inside the window.  Broadcasts over leading axes."""
     xp = _xp(strain, stress)
     i, found = peak_index(stress, rtol)

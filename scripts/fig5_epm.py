@@ -75,7 +75,8 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     png = os.path.join(args.out, "fig5.png")
     note = (f"{ng} x {nl} banded runs (N={args.streamlines}, M={elements}, fast method, {args.seeds} seed(s), "
-            f"window {strain_max:g}); contours: {nc} x {nc} master-equation points, default windows")
+            f"window {strain_max:g}); contours: {nc} x {nc} master-equation points, first peak minus the exact "
+            "steady stress")
     phase_diagram_figure(ds, png, contour=contour, title=note)
     over = contour.overshoot_hom.values
     levels = list(jy.get_model("epm").overshoot_levels)

@@ -78,12 +78,12 @@ def test_observables_on_known_curves():
     strain = np.linspace(0, 10, 1001)
     # a triangle: rises with slope 2 to strain 4, falls with slope -3 to 1, then flat
     stress = np.where(strain < 4, 2 * strain, np.maximum(8 - 3 * (strain - 4), 1.0))
-    # the parabola through the kink's three points overshoots its corner by h^2 slope terms
-    assert float(ob.peak_stress(stress)) == pytest.approx(8.0, abs=1e-3)
+    # a kink is no parabola: its sampled value is the peak
+    assert float(ob.peak_stress(stress)) == pytest.approx(8.0, abs=1e-12)
     assert float(ob.max_stress(stress)) == 8.0
     assert float(ob.s_max(strain, stress)) == pytest.approx(3.0)
     assert float(ob.steady_stress(stress)) == pytest.approx(1.0)
-    assert float(ob.overshoot(stress)) == pytest.approx(7.0, abs=1e-3)
+    assert float(ob.overshoot(stress)) == pytest.approx(7.0)
     assert float(ob.s_max(strain, strain)) == 0.0  # never falls
     # parabola peak between grid points is found exactly
     para = 5 - (strain - 3.337) ** 2

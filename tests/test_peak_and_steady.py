@@ -87,3 +87,14 @@ def test_sweep_homogeneous_overshoot_uses_the_exact_steady_state():
         np.testing.assert_allclose(ds.steady_stress_hom.values[i], exact, rtol=1e-12)
         np.testing.assert_allclose(ds.overshoot_hom.values[i], ds.peak_stress_hom.values[i] - exact, rtol=1e-12)
     assert np.all(ds.steady_settled_hom.values == 1) and np.all(ds.peak_found_hom.values == 1)
+
+
+def test_a_drop_within_one_save_is_not_refined_as_a_parabola():
+    """A brittle failure: the stress rises smoothly and falls by a third within one save.
+    The peak is the sampled maximum, not the vertex of a parabola through the drop (which
+    would stand 4% above every saved point)."""
+    u = np.linspace(0.0, 2.0, 201)
+    s = np.where(u <= 1.0, 1.3 - 0.05 * (u - 1.05) ** 2 / 0.05, 0.85)
+    assert float(ob.peak_stress(s)) == float(s.max())
+    smooth = 1.3 - (u - 1.0234) ** 2
+    assert float(ob.peak_stress(smooth)) == pytest.approx(1.3, abs=1e-12)
