@@ -678,6 +678,8 @@ def _report(a, res, summary, label):
             extra = f" +- {std:.4g}" if std is not None else ""
             print(f"  {k:15s} {_fmt(summary[k])}{extra}")
         print(f"  steps {summary['n_steps']}, wall {summary['wall_s']:.2f} s (compile {summary['compile_s']:.2f} s)")
+    for w in summary.get("warnings") or ():
+        print(f"jaxyield: warning: {w}", file=sys.stderr)
     msg = res.failure_message()
     if msg:
         print(f"jaxyield: error: {msg}", file=sys.stderr)

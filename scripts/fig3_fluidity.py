@@ -18,8 +18,8 @@ streamlines (the resolution the fluidity bench found converged); --tw-max 1e12 g
 11-column plane of the paper's axis.  The caption's contours 2, 4, ..., 40 need the wider
 axis: the homogeneous overshoot grows by about 2.2 per decade of gdot t_w and reaches 40
 only at gdot t_w ~ 1e19 (on the paper's axis it stops at 22).  The contours come from a
-fine grid of homogeneous curves (--n-contour per decade, default 4: 17 x 73 points,
-DIR/fig3_contours), not from the banded grid.  --quick: 4 x 5 x 3 on 100 cells.
+fine grid of homogeneous curves (--n-contour per decade, default 4: 17 x 73 points, the
+closed-form curve on each point's default window), not from the banded grid.  --quick: 4 x 5 x 3 on 100 cells.
 Writes DIR/fig3.png, DIR/fig3.json (seed means, crossover fit, contour levels on the
 plane, cutoff rows).  Usage:
     python scripts/fig3_fluidity.py [--out DIR] [--seeds K] [--streamlines N] [--tw-max T]
@@ -72,6 +72,33 @@ def contour_grid(gdot, tw, per_decade):
     return axis(gdot), axis(tw)
 
 
+def contour_dataset(gdot, tw):
+    """The homogeneous overshoot (the package's peak minus the exact steady stress) on the
+    grid gdot x tw, from the closed-form curve on each point's default save grid (the
+    adaptive homogeneous solve agrees with it to 1e-6 and costs ~0.25 s a point in a sweep);
+    a Dataset in the form phase_diagram_figure takes contours from."""
+    import jax
+    import xarray as xr
+
+    from jaxyield import fluidity
+
+    jax.config.update("jax_enable_x64", True)
+    model = jy.get_model("fluidity")
+    windows = [[fluidity.default_strain_max(jy.fluidity_params(float(g), float(t))) for t in tw] for g in gdot]
+    full = model.strain(jy.fluidity_params(1.0, 1.0), strain_max=float(np.max(windows)))
+    curve = jax.jit(lambda p: jy.homogeneous_exact(p, full))  # one shape: compiled once
+    over = np.empty((gdot.size, tw.size))
+    for i, g in enumerate(gdot):
+        for j, t in enumerate(tw):
+            p = jy.fluidity_params(float(g), float(t))
+            n = model.strain(p, strain_max=windows[i][j]).size
+            pk, _, found = jy.observables.peak(full[:n], np.asarray(curve(p))[:n])
+            # no peak in the window: the curve rises monotonically to its steady state
+            over[i, j] = float(pk) - fluidity.steady_value(p) if found else 0.0
+    return xr.Dataset(dict(overshoot_hom=(("gdot", "tw"), over)), coords=dict(gdot=gdot, tw=tw),
+                      attrs=dict(model="fluidity", annealing="tw"))
+
+
 def seed_means(ds):
     return {k: ds[k].mean("seed").values.tolist() for k in ("S_max", "B_max", "overshoot", "peak_stress")}
 
@@ -114,8 +141,7 @@ def main(argv=None):
     ds = jy.phase_diagram("fluidity", gdot, tw=tw, store=os.path.join(args.out, "fig3_pd"), **run)
     wall = time.perf_counter() - t0
     cg, ct = contour_grid(gdot, tw, args.n_contour or (1 if args.quick else 4))
-    contour = jy.phase_diagram("fluidity", cg, tw=ct, banded=False, progress=False,
-                               store=os.path.join(args.out, "fig3_contours"))
+    contour = contour_dataset(cg, ct)
     wall_contour = time.perf_counter() - t0 - wall
     png = os.path.join(args.out, "fig3.png")
     levels = jy.get_model("fluidity").overshoot_levels

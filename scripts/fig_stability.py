@@ -1,6 +1,6 @@
 """The fluidity model's linear stability against its nonlinear banded runs.
 
-(a) log B_max of Fig. 3's banded runs (docs/fig3.json: 9 gdot x 11 tw, 10 seeds, 300 cells)
+(a) log B_max of Fig. 3's banded runs (docs/fig3.json: 9 gdot x 19 tw, 10 seeds, 300 cells)
     against the homogeneous stress drop Delta Sigma (its overshoot), with the linear
     prediction at each point (open): the SI's B ~ exp(Delta Sigma).
 (b) measured against predicted B_max over the plane (the linear theory at the run's noise,

@@ -98,3 +98,16 @@ def test_a_drop_within_one_save_is_not_refined_as_a_parabola():
     assert float(ob.peak_stress(s)) == float(s.max())
     smooth = 1.3 - (u - 1.0234) ** 2
     assert float(ob.peak_stress(smooth)) == pytest.approx(1.3, abs=1e-12)
+
+
+def test_cli_run_reports_the_flags_and_warns_on_stderr(capsys):
+    import json
+
+    from jaxyield.cli import main
+
+    assert main(["run", "fluidity", "--gdot", "1e-3", "--tw", "1e9", "--homogeneous", "--strain-max", "5",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
+    assert d["peak_found"] is False and d["steady_source"] == "exact" and d["warnings"]
+    assert "jaxyield: warning: the window ends before" in cap.err
