@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
+.PHONY: venv demo test test-slow bench bench-brittle bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
 
 venv: $(STAMP)
 
@@ -31,6 +31,11 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3
+
+# fluidity fast scheme against the paper's at two brittle, slow points, 30 seeds each (about
+# 95 min on one core; resumes an interrupted run): docs/bench_fluidity_brittle.md
+bench-brittle: $(STAMP)
+	$(BIN)/python scripts/bench_fluidity_brittle.py --seeds 30 --batch 15 --out out
 
 bench-epm: $(STAMP)
 	$(BIN)/python scripts/bench_epm.py --estimate-slow
