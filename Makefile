@@ -32,10 +32,10 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3
 
-# fluidity fast scheme against the paper's at two brittle, slow points, 30 seeds each (about
-# 95 min on one core; resumes an interrupted run): docs/bench_fluidity_brittle.md
+# fluidity fast scheme against the paper's at two brittle, slow points: 30 paper and 120 fast
+# seeds each (about 100 min on one core; resumes an interrupted run): docs/bench_fluidity_brittle.md
 bench-brittle: $(STAMP)
-	$(BIN)/python scripts/bench_fluidity_brittle.py --seeds 30 --batch 15 --out out
+	$(BIN)/python scripts/bench_fluidity_brittle.py --seeds 30 --fast-seeds 120 --batch 15 --out out
 
 bench-epm: $(STAMP)
 	$(BIN)/python scripts/bench_epm.py --estimate-slow

@@ -2,38 +2,45 @@
 
 At slow shear (gdot <= 1e-4) and old samples the banded fluidity model fails in a brittle
 way (B_max >> 1; the ductile-brittle crossover is near gdot tw ~ 10^4.5) and S_max
-scatters widely from seed to seed (std about a quarter of the mean), so a few seeds
-cannot tell a 10-15% bias of one scheme from noise.  This script runs K independent seeds
-of each scheme per point:
+scatters widely from seed to seed (std about a quarter of the mean or more), so a few
+seeds cannot tell a 10-15% bias of one scheme from noise.  This script runs many
+independent seeds of each scheme at each point (default (gdot, tw) = (1e-4, 1e12) and
+(1e-4, 1e10)):
 
 * ``method="fast"``: the two-scale adaptive implicit SDE scheme (rtol default 1e-5);
 * ``method="paper"``: the published explicit Euler scheme (Dt = 0.01);
 
 both on N = 300 streamlines (the fair grid: there S_max and B_max agree with the
-published N = 3000 to < 1%) and the default parameters (eta 0.05, l0 1e-3, delta 0.01)
-and strain window (1.5x the homogeneous peak strain + 10).  The two schemes draw their
-noise from different seed bases.  For S_max, log10 B_max, peak_stress and strain_at_peak
-(and drop_in_one_save, the share of the stress drop inside the save interval where S_max
-is read: near 1, S_max and B_max are bounded by the save grid) it reports each scheme's mean and standard error over the seeds that finished, the
-difference of the means Delta = fast - paper and z = Delta / sqrt(se_f^2 + se_p^2), plus
-the wall time per seed of each scheme.
+published N = 3000 to < 1%), the default parameters (eta 0.05, l0 1e-3, delta 0.01) and
+the default strain window (1.5x the homogeneous peak strain + 10).  The schemes draw their
+noise from different seed bases.  For each point and each per-seed observable (S_max,
+log10 B_max, peak_stress, strain_at_peak; drop_in_one_save, the share of the stress drop
+inside the save interval where S_max is read, a check of the save grid; the share of
+brittle seeds, S_max >= 3x the homogeneous curve's) it reports each scheme's mean and
+standard error over the seeds that finished, the difference Delta = fast - paper and
+z = Delta / sqrt(se_f^2 + se_p^2), and the wall time per seed of each scheme.  The paper
+scheme costs about 100x the fast one per seed, so ``--fast-seeds`` can give the fast
+scheme more seeds than ``--seeds`` gives the paper scheme.
 
-Seeds run in batches (``--batch`` seeds per call, one ``seed=`` base per batch); after
-each batch a progress line goes to stderr and the batch's per-seed results are appended to
-``DIR/bench_fluidity_brittle.batches.jsonl``.  A rerun skips the batches already there
-(same point, scheme, seed, batch size and settings), so an interrupted run loses nothing.
+Seeds run in batches (``--batch`` seeds per run_fluidity call, batch i of a scheme with
+``seed=`` base + i); after each batch a progress line goes to stderr and the batch's
+per-seed results are appended to ``DIR/bench_fluidity_brittle.batches.jsonl``.  A rerun
+skips the batches already there (same point, scheme, seed, batch size and settings), so an
+interrupted run loses nothing, and a run with more seeds only adds batches.
 
-Run from the repository root (on one core, as the reported timings were):
+Run from the repository root, on one core (as the reported timings were):
 
     OPENBLAS_NUM_THREADS=1 taskset -c 1 .venv/bin/python scripts/bench_fluidity_brittle.py \\
-        [--seeds 32] [--batch 8] [--points 1e-4:1e12 1e-4:1e10] [--out out]
+        [--seeds 32] [--fast-seeds K] [--batch 8] [--points 1e-4:1e12 1e-4:1e10] [--out out]
     .venv/bin/python scripts/bench_fluidity_brittle.py --quick      # smoke test, < 1 min
 
-Writes ``DIR/bench_fluidity_brittle.md`` and ``.json`` (``--out DIR``, default ``out``).
-Follow-up options, to look for the cause of a bias: ``--rtol`` (fast scheme's step
-tolerance), ``--dt`` (paper scheme's Euler step), ``--dstrain`` (save-grid spacing),
-``--methods fast`` or ``paper`` (run one scheme only), ``--tag`` (a name for the report's
-files, so a variant does not overwrite the main report).
+One paper seed at gdot = 1e-4 is 2.7e7-3.4e7 explicit steps: about 90-100 s on one core
+in batches of 15 (200 s alone); a fast seed is about 1 s.  Writes
+``DIR/bench_fluidity_brittle.md`` and ``.json`` (``--out DIR``, default ``out``).
+Options for follow-ups: ``--rtol`` (fast scheme's step tolerance), ``--dt`` (paper
+scheme's Euler step), ``--dstrain`` (save-grid spacing), ``--methods fast`` or ``paper``
+(one scheme only), ``--tag`` (a suffix of the files' names, so a variant does not
+overwrite the main report).
 """
 
 from __future__ import annotations
@@ -60,16 +67,18 @@ METHODS = ("fast", "paper")
 SEED_BASE = {"fast": 100_000, "paper": 200_000}   # batch i of a scheme uses seed=base + i
 FAST_RTOL = 1e-5        # run_fluidity's default for method="fast"
 PAPER_DT = 0.01         # the paper's explicit Euler step (run_fluidity's default)
-QUANTITIES = [          # (key, label, per-seed value from the observables)
-    ("S_max", "S_max", lambda o: o["S_max"]),
-    ("log10_B_max", "log10 B_max", lambda o: np.log10(np.maximum(o["B_max"], 1e-300))),
-    ("peak_stress", "peak stress", lambda o: o["peak_stress"]),
-    ("strain_at_peak", "strain at peak", lambda o: o["strain_at_peak"]),
-    ("drop_in_one_save", "drop share in one save", lambda o: o["drop_in_one_save"]),
-    ("brittle", f"brittle share (B_max ≥ {10:g})", lambda o: (o["B_max"] >= 10).astype(float)),
+BRITTLE = 3.0           # a seed counts as brittle if its S_max >= BRITTLE x the homogeneous S_max
+QUANTITIES = [          # (key, label, per-seed value from the observables o and homogeneous h)
+    ("S_max", "S_max", lambda o, h: o["S_max"]),
+    ("log10_B_max", "log10 B_max", lambda o, h: np.log10(np.maximum(o["B_max"], 1e-300))),
+    ("peak_stress", "peak stress", lambda o, h: o["peak_stress"]),
+    ("strain_at_peak", "strain at peak", lambda o, h: o["strain_at_peak"]),
+    ("drop_in_one_save", "drop share in one save", lambda o, h: o["drop_in_one_save"]),
+    ("brittle", f"brittle share (S_max ≥ {BRITTLE:g}× hom.)",
+     lambda o, h: (o["S_max"] >= BRITTLE * h["S_max"]).astype(float)),
 ]
-DETERMINISTIC = ("peak_stress", "strain_at_peak")   # set before the banding instability
 STORED = ("S_max", "B_max", "peak_stress", "strain_at_peak", "drop_in_one_save")
+DETERMINISTIC = ("peak_stress", "strain_at_peak")   # set before the banding instability
 NAME = "bench_fluidity_brittle"
 
 log = make_log("brittle")
@@ -82,6 +91,11 @@ def config(args, method):
     return dict(method=method, streamlines=args.streamlines, dstrain=args.dstrain,
                 rtol=args.rtol if method == "fast" else None,
                 dt=args.dt if method == "paper" else None)
+
+
+def seeds_of(args, method):
+    """Seeds per point of a scheme: --fast-seeds for the fast one if given, else --seeds."""
+    return args.fast_seeds if method == "fast" and args.fast_seeds else args.seeds
 
 
 def batch_key(gdot, tw, cfg, seed, size):
@@ -121,7 +135,8 @@ def run_point(gdot, tw, args, done, path):
     out = {}
     for method in args.methods:
         cfg = config(args, method)
-        sizes = [min(args.batch, args.seeds - i) for i in range(0, args.seeds, args.batch)]
+        k = seeds_of(args, method)
+        sizes = [min(args.batch, k - i) for i in range(0, k, args.batch)]
         recs = []
         for i, size in enumerate(sizes):
             seed = SEED_BASE[method] + i
@@ -135,7 +150,7 @@ def run_point(gdot, tw, args, done, path):
                 f.write(json.dumps(jsonable(rec), allow_nan=False) + "\n")
             done[key] = rec
             recs.append(rec)
-            s = np.asarray([v for v, k in zip(rec["S_max"], rec["ok"]) if k])
+            s = np.asarray([v for v, good in zip(rec["S_max"], rec["ok"]) if good])
             log(f"gdot={gdot:g} tw={tw:g} {method}: batch {i + 1}/{len(sizes)} (seed {seed}, "
                 f"{size} seeds, {sum(rec['ok'])} ok) {rec['wall_s']:.1f} s "
                 f"(compile {rec['compile_s']:.1f}); S_max mean {fmt(float(np.mean(s)) if len(s) else None, '.4g')}")
@@ -145,14 +160,14 @@ def run_point(gdot, tw, args, done, path):
 
 # --------------------------------------------------------------------------- statistics
 
-def pooled(recs):
+def pooled(recs, hom):
     """Per-seed arrays (ok seeds only) of every quantity, and the timing of a scheme."""
     ok = np.concatenate([np.asarray(r["ok"], bool) for r in recs])
     col = lambda k: np.concatenate([np.asarray([np.nan if v is None else v
                                                 for v in r.get(k, [None] * r["size"])], float)
                                     for r in recs])
     o = {k: col(k) for k in STORED}
-    vals = {key: f(o)[ok] for key, _, f in QUANTITIES}
+    vals = {key: f(o, hom)[ok] for key, _, f in QUANTITIES}
     run_s = sum(r["wall_s"] - r["compile_s"] for r in recs)
     n = len(ok)
     return vals, dict(n_seeds=n, n_ok=int(ok.sum()), run_s=run_s,
@@ -187,7 +202,7 @@ def summarize_point(gdot, tw, runs, args):
         strain_max = float(jy.default_strain_max(jy.fluidity_params(gdot, tw)))
     row = dict(gdot=gdot, tw=tw, strain_max=strain_max, homogeneous=homogeneous(gdot, tw, args.dstrain))
     for method, recs in runs.items():
-        vals, timing = pooled(recs)
+        vals, timing = pooled(recs, row["homogeneous"])
         row[method] = dict(timing=timing, stats={k: msd(v) for k, v in vals.items()},
                            per_seed={k: v.tolist() for k, v in vals.items()},
                            config=config(args, method))
@@ -257,7 +272,8 @@ def report(rows, args, runtime):
     md = [f"# {title}", "",
           f"{datetime.datetime.now().isoformat(timespec='seconds')}; jaxyield {jy.__version__}, "
           f"jax {jax.__version__}, {jax.devices()[0]}; {args.streamlines} streamlines; "
-          f"{args.seeds} seeds per scheme and point in batches of {args.batch}; fast rtol "
+          + "; ".join(f"{m} {seeds_of(args, m)} seeds" for m in args.methods)
+          + f" per point, in batches of {args.batch}; fast rtol "
           f"{args.rtol:g}, paper Dt {args.dt:g}; save grid dstrain {args.dstrain:g}; default "
           f"eta 0.05, l0 1e-3, delta 0.01 and strain window; wall time of all batches "
           f"{batch_wall:.0f} s (this invocation {runtime:.0f} s; batches already on file are "
@@ -296,7 +312,10 @@ def parse_point(s):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=32, help="seeds per scheme and point (default 32)")
+    ap.add_argument("--seeds", type=int, default=32, help="seeds per point of each scheme (default 32; see --fast-seeds)")
+    ap.add_argument("--fast-seeds", type=int, default=None,
+                    help="seeds per point of the fast scheme (default: --seeds); it costs about "
+                         "1%% of the paper scheme, so more of its seeds shrink se(Δ) cheaply")
     ap.add_argument("--batch", type=int, default=8, help="seeds per run_fluidity call (default 8)")
     ap.add_argument("--points", nargs="+", type=parse_point, metavar="GDOT:TW",
                     help="points to run (default 1e-4:1e12 1e-4:1e10)")
@@ -313,7 +332,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.quick:
         args.points = args.points or QUICK_POINTS
-        args.seeds, args.batch, args.streamlines = 4, 2, 50
+        args.seeds, args.fast_seeds, args.batch, args.streamlines = 4, None, 2, 50
     points = args.points or POINTS
     stem = NAME + (f"_{args.tag}" if args.tag else "") + ("_quick" if args.quick else "")
     path = os.path.join(args.out, stem + ".batches.jsonl")
