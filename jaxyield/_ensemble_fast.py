@@ -742,7 +742,7 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=Fal
         wc = wc.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, BIG, left), mode="drop")
         if thermal:
             # decided not to yield: wq becomes the kick's instant, not the cancelled yield's
-            # (kept until session 23, it made a later kick in the step skip the element)
+            # (keeping the cancelled instant would make a later kick in the step skip the element)
             wq = wq.at[jnp.where(ev, tp, wl.shape[0])].set(jnp.where(cy, t_new, tyt), mode="drop")
         if thermal:  # the second queue, its dead entries removed when they are the most
             cpos, cty = _append(clen, cy, (cpos, tp), (cty, t_new))

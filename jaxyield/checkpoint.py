@@ -71,6 +71,29 @@ def _atomic_write(path, write):
         raise
 
 
+def _create_exclusive(path, text):
+    """Write ``text`` to ``path`` if no file is there, in one step against other processes
+    (a complete temp file hard-linked into place); returns False where one already was."""
+    folder, name = os.path.split(path)
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.{secrets.token_hex(4)}.new")
+    _atomic_write(tmp, lambda fh: fh.write(text))
+    try:
+        os.link(tmp, path)
+        return True
+    except FileExistsError:
+        return False
+    except OSError:  # a file system without hard links: exclusive create, then fill
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text)
+        return True
+    finally:
+        os.remove(tmp)
+
+
 def _fmt(v):
     """Stable text for one parameter value: 12 significant digits for floats, so
     10**-4 and 1e-4 (or 0.1 from two computations) give the same name."""
@@ -96,18 +119,23 @@ class PointStore:
         self.meta = _normal(meta)
         os.makedirs(self.directory, exist_ok=True)
         path = os.path.join(self.directory, _META)
-        if os.path.exists(path):
-            with open(path) as fh:
-                stored = json.load(fh)
+        # created in one step: of two processes starting on one new folder, one writes the
+        # settings and the other compares against them
+        if not _create_exclusive(path, json.dumps(self.meta, indent=1, sort_keys=True).encode()):
+            try:
+                with open(path, "rb") as fh:
+                    stored = json.loads(fh.read().decode())
+            except (OSError, ValueError) as e:
+                raise ValueError(f"{path}: unreadable settings file ({type(e).__name__}); restore it or delete "
+                                 "the folder") from None
+            if not isinstance(stored, dict):
+                raise ValueError(f"{path}: not a jaxyield settings file")
             if stored != self.meta:
                 diff = sorted(set(stored) | set(self.meta))
                 diff = [f"{k}: stored {stored.get(k, '<missing>')!r}, now {self.meta.get(k, '<missing>')!r}"
                         for k in diff if stored.get(k, object()) != self.meta.get(k, object())]
                 raise ValueError(f"{self.directory} holds points made with other settings ("
                                  + "; ".join(diff) + "); use another folder or delete it")
-        else:
-            text = json.dumps(self.meta, indent=1, sort_keys=True).encode()
-            _atomic_write(path, lambda fh: fh.write(text))
 
     @staticmethod
     def key(**point) -> str:

@@ -690,8 +690,11 @@ def _report(a, res, summary, label):
 def _run(a):
     from ._runtime import enable_compilation_cache
 
+    from .models import check_applies
+
     model = _resolve(a)
     kw = _kwargs(a, model)
+    check_applies(model, kw)
     if not a.no_cache:
         enable_compilation_cache(a.cache_dir)
     res = model.run(a.gdot, a.annealing, **kw)
@@ -701,7 +704,23 @@ def _run(a):
     return _report(a, res, s, label)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    text = str(message).splitlines()
+    print(f"jaxyield: warning: {text[0] if text else category.__name__}", file=sys.stderr)
+
+
 def main(argv=None):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warning
+        from .sweep import StoreWarning
+
+        warnings.simplefilter("always", StoreWarning)
+        return _main(argv)
+
+
+def _main(argv):
     a = None
     try:
         a = _parser().parse_args(argv)

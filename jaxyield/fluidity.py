@@ -464,13 +464,14 @@ REPORTED = ("gdot", "tw", "eta", "l0", "delta")
 
 
 def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, streamlines=None,
-                 grid=None, seeds=1, seed=0, strain_max=None, method="fast", rtol=None,
+                 grid=None, seeds=1, seed=0, strain_max=None, method=None, rtol=None,
                  dstrain=DSTRAIN, max_steps=200_000, scheme="kvaerno5", dt=0.01):
     """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations and
     return a :class:`jaxyield.Run` (float64 inside, whatever the global JAX setting).
 
-    homogeneous=True solves the 0-D problem (one curve, no noise).  Otherwise the
-    banding variant on ``streamlines`` cells (alias ``grid``; default 300 for
+    homogeneous=True solves the 0-D problem (one curve, no noise; method
+    HOMOGENEOUS_METHOD, the only one).  Otherwise the banding variant, method "fast"
+    (default) or "paper", on ``streamlines`` cells (alias ``grid``; default 300 for
     method="fast", 3000 for "paper"), all seeds in one vmapped call.  strain_max defaults
     to 1.5x the homogeneous peak strain + 10; curves are saved every ``dstrain``.  rtol:
     the fast method's step tolerance (default 1e-5) or the homogeneous solve's (default
@@ -480,7 +481,11 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
     """
     with x64():
         p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
-        V.choice("method", method, ("fast", "paper"))
+        if homogeneous:
+            if method is not None:
+                V.choice("method", method, (HOMOGENEOUS_METHOD,))
+        else:
+            method = "fast" if method is None else V.choice("method", method, ("fast", "paper"))
         seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)

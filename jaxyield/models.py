@@ -22,12 +22,16 @@ from . import observables as obs
 @dataclasses.dataclass(frozen=True)
 class Option:
     """A model parameter or setting as the CLI and validation see it.  ``kind``: "float",
-    "int" or "flag"; ``default`` None means the model chooses."""
+    "int", "str" or "flag"; ``default``: the value used when it is not given (None: the
+    model chooses, e.g. per method); ``methods``: the methods (banded or homogeneous) whose
+    stepper reads it (empty: every method); giving it to another is refused
+    (:func:`check_applies`)."""
 
     name: str
     help: str
     kind: str = "float"
     default: object = None
+    methods: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +92,9 @@ class Model:
     variant_option: str = ""
     variants: tuple = ()
     settings: Callable = None
+    # the homogeneous methods that give one deterministic curve (no streamlines, elements
+    # or seeds)
+    deterministic: tuple = ()
 
     def variant(self, value):
         """The registered model this one stands for at ``variant_option`` = value (SGR:
@@ -112,14 +119,20 @@ class Model:
 _REGISTRY: dict = {}
 
 # the settings of the streamline-ensemble steppers (EPM and SGR)
+_PAPER = ("paper", "ensemble")
 _ENSEMBLE_STEPPER_OPTIONS = (
-    Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)"),
-    Option("h_max", "fast method's longest step [tau0] (default 10)"),
-    Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)"),
-    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025)"),
-    Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; default 0.3)"),
-    Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int"),
-    Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int"),
+    Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)", default=0.05, methods=_PAPER),
+    Option("h_max", "fast method's longest step [tau0] (default 10)", default=10.0, methods=("fast",)),
+    Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)", default=0.01,
+           methods=("fast",)),
+    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025)",
+           methods=("fast",)),
+    Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; "
+           "default 0.3)", default=0.3, methods=("fast",)),
+    Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int", default=512,
+           methods=_PAPER),
+    Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int", default=2_000_000,
+           methods=("fast",)),
 )
 
 
@@ -158,8 +171,44 @@ def _is_variant(name):
 def run(model, gdot, annealing, **kw):
     """Run any registered model at one (gdot, annealing value): ``run("fluidity", 1e-3,
     1e9, seeds=4)``, ``run("sgr", 1e-3, 1.5, protocol="quench")``.  Keyword options are
-    the model's ``run`` options."""
-    return get_model(model, kw).run(gdot, annealing, **kw)
+    the model's ``run`` options; one that the chosen method does not read is refused."""
+    m = get_model(model, kw)
+    check_applies(m, kw)
+    return m.run(gdot, annealing, **kw)
+
+
+def resolved_method(model, method, homogeneous):
+    """The method a run uses: ``method``, or the model's default for banded or homogeneous
+    runs (ValueError for a method the variant does not have)."""
+    allowed = model.homogeneous_methods if homogeneous else model.methods
+    if method is None:
+        return allowed[0]
+    if method not in allowed:
+        kind = "homogeneous" if homogeneous else "banded"
+        raise ValueError(f"method must be one of {', '.join(allowed)} for {kind} {model.name} runs (got {method!r})")
+    return method
+
+
+def check_applies(model, kw, *, method=None, homogeneous=None):
+    """ValueError where ``kw`` (the options given to a run or sweep) holds one that the
+    resolved method does not read: a step size of another scheme, ensemble sizes or seeds
+    for a deterministic curve.  ``method``/``homogeneous`` default to those in ``kw``."""
+    homogeneous = bool(kw.get("homogeneous", False)) if homogeneous is None else homogeneous
+    method = resolved_method(model, kw.get("method") if method is None else method, homogeneous)
+    flag = lambda name: "--" + name.replace("_", "-")
+    where = f"method {method}" + (" (homogeneous)" if homogeneous else "")
+    for opt in model.options:
+        if opt.methods and method not in opt.methods and kw.get(opt.name) not in (None, False):
+            raise ValueError(f"{opt.name} ({flag(opt.name)}) does not apply to {where}; it is read by method "
+                             f"{' or '.join(m for m in opt.methods if m in model.methods + model.homogeneous_methods)}")
+    if method in model.deterministic:
+        for name in ("streamlines", "elements", "grid"):
+            if kw.get(name) is not None:
+                raise ValueError(f"{name} ({flag(name)}) does not apply to {where}: a deterministic curve "
+                                 "has no streamlines or elements")
+        if kw.get("seeds") is not None and int(float(kw["seeds"])) > 1:
+            raise ValueError(f"seeds ({flag('seeds')}) > 1 does not apply to {where}: the curve is deterministic")
+    return method
 
 
 def _register_builtin():
@@ -177,16 +226,20 @@ def _register_builtin():
         annealing_units="tau0", capacity=fluidity.CAPACITY, lockstep=lambda method: True,
         member_bytes=fluidity.member_bytes, cost=fluidity.run_cost,
         overshoot_levels=tuple(range(2, 41, 2)), steady=fluidity.steady_value, check=fluidity.check_sweep,
+        deterministic=(fluidity.HOMOGENEOUS_METHOD,),
         annealing_axis=(r"sample age $t_w$ [$\tau_0$]", False),
         options=(
             Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("l0", "mesoscopic length [Ly] (>= 0), default 1e-3"),
             Option("delta", "noise amplitude / gdot (>= 0), default 0.01"),
-            Option("rtol", "step tolerance of the fast / homogeneous solver (default 1e-5 / 1e-10)"),
-            Option("scheme", "fast method's integrator: kvaerno5 (default) or euler", kind="str"),
-            Option("max_steps", "cap on adaptive solver steps (default 200000)", kind="int"),
-            Option("dt", "paper scheme's time step [tau0] (default 0.01)"),
+            Option("rtol", "step tolerance of the fast / homogeneous solver (default 1e-5 / 1e-10)",
+                   methods=("fast", fluidity.HOMOGENEOUS_METHOD)),
+            Option("scheme", "fast method's integrator: kvaerno5 (default) or euler", kind="str",
+                   default="kvaerno5", methods=("fast",)),
+            Option("max_steps", "cap on adaptive solver steps (default 200000)", kind="int", default=200_000,
+                   methods=("fast", fluidity.HOMOGENEOUS_METHOD)),
+            Option("dt", "paper scheme's time step [tau0] (default 0.01)", default=0.01, methods=("paper",)),
             Option("dstrain", "save spacing in strain (default 0.01)"),
         )))
     register(Model(
@@ -207,9 +260,9 @@ def _register_builtin():
         options=(
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("w", "coupling strength (0 .. 0.5), default 0.05"),
-            Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
+            Option("elements", "elements per streamline M (>= 1), default 80000", kind="int", default=80_000),
             Option("dstrain", "save spacing in strain (default 0.005; master equation: its own grid)"),
-        ) + _ENSEMBLE_STEPPER_OPTIONS))
+        ) + _ENSEMBLE_STEPPER_OPTIONS, deterministic=("master", "meanfield")))
 
     _register_sgr(sgr)
 
@@ -235,12 +288,13 @@ def _register_sgr(sgr):
         Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
         Option("w", "coupling strength (0 .. 0.5), default 0.05"),
         Option("delta", "seed amplitude of the trap depths (0 .. 0.5), default 1e-3"),
-        Option("elements", "elements per streamline M (>= 1), default 80000", kind="int"),
+        Option("elements", "elements per streamline M (>= 1), default 80000", kind="int", default=80_000),
         Option("dstrain", "save spacing in strain (default 0.005)"),
     ) + _ENSEMBLE_STEPPER_OPTIONS
     own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
                     Option("queue", "fast method's thermal yield queue: auto (default: native where it builds, "
-                           "else xla), native (C++, 1.7-1.8x faster a run) or xla", kind="str")),
+                           "else xla), native (C++, 1.7-1.8x faster a run) or xla", kind="str",
+                           methods=("fast",))),
                cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
                quench=())
     helps = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",
@@ -265,6 +319,7 @@ def _register_sgr(sgr):
             compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
             overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
             steady=sgr.steady_value, check=sgr.check_sweep, resolve=sgr.resolve_sweep_options,
+            deterministic=("renewal",),
             annealing_axis=axes[ann], options=own[protocol] + common,
             settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
     register(Model(

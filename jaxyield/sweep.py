@@ -47,11 +47,13 @@ from . import _validate as V
 from . import observables as obs
 from .models import get_model
 
-__all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "crossover", "fit_crossover"]
+__all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "StoreWarning", "crossover",
+           "fit_crossover"]
 
-# format 2: the peak is the first maximum (refined), the homogeneous steady states of every
-# model are exact, and the flags peak_found / steady_settled are stored
-FORMAT = "jaxyield-phase-diagram/2"
+# format 3: chunks are named and tagged by the settings; the peak is the first maximum
+# (refined), the homogeneous steady states of every model are exact, and the flags
+# peak_found / steady_settled are stored
+FORMAT = "jaxyield-phase-diagram/3"
 OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max",
                "drop_in_one_save", "max_stress", "peak_found", "steady_settled")
 UNITS = dict(peak_stress="G", strain_at_peak="1", steady_stress="G", overshoot="G", S_max="G",
@@ -100,16 +102,36 @@ def parse_values(name, text):
     return _values(name, items)
 
 
+def _widen(v):
+    """A float32 (or float16) value as the float64 of its shortest decimal (float32 0.01 is
+    0.01, not 0.009999999776): a grid given in single precision names the same points."""
+    if isinstance(v, np.floating) and v.dtype.itemsize < 8 and np.isfinite(v):
+        return float(str(v))
+    return v
+
+
 def _values(name, values):
     if isinstance(values, str):  # "a:b:n" or "v1,v2"
         return parse_values(name, values)
+    if hasattr(values, "dtype"):  # numpy or JAX arrays: keep their element type for _widen
+        values = list(np.atleast_1d(np.asarray(values))) if np.ndim(values) <= 1 else values
     arr = np.atleast_1d(np.asarray(values, dtype=object))
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(f"{name} must be a non-empty 1-D list of numbers (got {values!r})")
-    out = np.array([V.number(name, v, lo=0, lo_open=True) for v in arr], dtype=np.float64)
+    out = np.array([V.number(name, _widen(v), lo=0, lo_open=True) for v in arr], dtype=np.float64)
     if len({_fmt(v) for v in out}) != out.size:
         raise ValueError(f"{name} must not repeat a value (got {list(out)})")
     return out
+
+
+def _same(a, b):
+    """Whether two option values are the same setting (numbers compared as floats)."""
+    if isinstance(a, bool) or isinstance(b, bool) or isinstance(a, str) or isinstance(b, str):
+        return a == b
+    try:
+        return _fmt(a) == _fmt(b)
+    except (TypeError, ValueError):
+        return a == b
 
 
 def _option_value(opt, value):
@@ -148,7 +170,11 @@ class Plan:
         self.physical = (model.settings(p0) if model.settings is not None else
                          {f: float(getattr(p0, f)) for f in _fields(p0) if f not in ("gdot", model.annealing)})
         model.check(p0, method, streamlines, options)
-        self.options = options = model.resolve(p0, method, options)
+        # an option given at its default is the option not given: one store for both
+        defaults = {o.name: o.default for o in model.options if o.default is not None}
+        options = {k: v for k, v in model.resolve(p0, method, options).items()
+                   if not (k in defaults and _same(v, defaults[k]))}
+        self.options = options
         if strain_max is None:
             self.strain_max = np.array([[round(model.default_strain_max(p), 9) for p in row] for row in self.params])
         else:
@@ -185,6 +211,9 @@ def make_plan(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, st
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     method = m.methods[0] if method is None else V.choice("method", method, m.methods)
+    from .models import check_applies
+
+    check_applies(m, {k: v for k, v in kw.items() if k != m.annealing}, method=method, homogeneous=False)
     if "grid" in kw:  # the fluidity model's alias
         g = kw.pop("grid")
         if streamlines is not None and g is not None and int(g) != int(streamlines):
@@ -218,64 +247,142 @@ def _digest(keys):
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()[:20]
 
 
+class StoreWarning(UserWarning):
+    """A phase-diagram store holds a file that cannot be read (it is skipped)."""
+
+
+def _read_json(path, what):
+    """The JSON object in ``path`` (ValueError naming the file where it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            stored = json.loads(fh.read().decode())
+    except (OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ValueError(f"{path}: unreadable {what} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                         "restore it or delete the folder") from None
+    if not isinstance(stored, dict) or not isinstance(stored.get("settings"), dict):
+        raise ValueError(f"{path}: not a jaxyield {what} (no settings)")
+    return stored
+
+
 class SweepStore:
-    """A phase-diagram results folder: ``manifest.json`` and ``chunks/<kind>-<digest>.npz``.
-    Opening it with other settings raises ValueError (one line naming the differences)."""
+    """A phase-diagram results folder: ``manifest.json`` and
+    ``chunks/<kind>-<settings tag>-<members digest>.npz``.
+
+    The manifest is created in one step (two processes starting at once on one folder:
+    one creates it, the other compares against it), and opening a store with other
+    settings raises ValueError naming the differences.  Chunk names and contents carry a
+    tag of the settings, so a chunk is only ever read under the settings it was made
+    with.  Processes with the same settings may share a store."""
 
     def __init__(self, directory, settings, *, create=True):
-        from .checkpoint import _atomic_write, _normal
+        from .checkpoint import _create_exclusive, _normal
 
         self.directory = str(directory)
         self.chunks = os.path.join(self.directory, "chunks")
         path = os.path.join(self.directory, "manifest.json")
         settings = _normal(settings)
-        if os.path.exists(path):
-            with open(path) as fh:
-                stored = json.load(fh)
-            old = stored.get("settings", {})
-            if old != settings:
-                diff = _diff(old, settings)
-                raise ValueError(f"store {self.directory} holds results made with other settings ({diff}); "
-                                 "use another folder or delete it")
-            self.manifest = stored
-        elif not create:
-            raise ValueError(f"{self.directory} is not a phase-diagram store (no manifest.json)")
-        else:
+        if not os.path.exists(path):
+            if not create:
+                raise ValueError(f"{self.directory} is not a phase-diagram store (no manifest.json)")
             from . import __version__
             from ._runtime import _source_hash
 
-            os.makedirs(self.chunks, exist_ok=True)
-            self.manifest = dict(settings=settings, jaxyield_version=__version__, code=_source_hash()[:12],
-                                 created=time.strftime("%Y-%m-%dT%H:%M:%S"))
-            text = json.dumps(self.manifest, indent=1, sort_keys=True).encode()
-            _atomic_write(path, lambda fh: fh.write(text))
-        os.makedirs(self.chunks, exist_ok=True)
+            _make_dirs(self.chunks)
+            manifest = dict(settings=settings, jaxyield_version=__version__, code=_source_hash()[:12],
+                            created=time.strftime("%Y-%m-%dT%H:%M:%S"))
+            _create_exclusive(path, json.dumps(manifest, indent=1, sort_keys=True).encode())
+        stored = _read_json(path, "phase-diagram manifest")
+        old = stored["settings"]
+        if old != settings:
+            raise ValueError(f"store {self.directory} holds results made with other settings ({_diff(old, settings)}); "
+                             "use another folder or delete it")
+        self.manifest = stored
+        self.tag = _digest([json.dumps(settings, sort_keys=True)])[:12]
+        _make_dirs(self.chunks)
 
     @classmethod
     def open(cls, directory):
         path = os.path.join(str(directory), "manifest.json")
         if not os.path.isfile(path):
             raise ValueError(f"{directory} is not a phase-diagram store (no manifest.json)")
-        with open(path) as fh:
-            stored = json.load(fh)
-        return cls(directory, stored.get("settings", {}), create=False)
+        return cls(directory, _read_json(path, "phase-diagram manifest")["settings"], create=False)
 
     def save(self, kind, arrays):
-        """Write one chunk's records atomically; the name is a digest of its member keys."""
+        """Write one chunk's records atomically; the name is the settings tag and a digest
+        of its member keys."""
         from .checkpoint import _atomic_write
 
-        name = f"{kind}-{_digest(list(arrays['key']))}.npz"
+        name = f"{kind}-{self.tag}-{_digest(list(arrays['key']))}.npz"
         payload = {k: np.asarray(v) for k, v in arrays.items()}
+        payload["settings_tag"] = np.asarray(self.tag)
         _atomic_write(os.path.join(self.chunks, name), lambda fh: np.savez(fh, **payload))
 
-    def records(self, kind):
-        """All saved records of ``kind`` ("banded" or "homogeneous") merged: dict of arrays."""
-        files = sorted(f for f in os.listdir(self.chunks) if f.startswith(kind + "-") and f.endswith(".npz"))
+    def records(self, kind, set_aside=False):
+        """All saved records of ``kind`` ("banded" or "homogeneous") merged: dict of arrays.
+        A chunk that cannot be read is skipped with a :class:`StoreWarning` naming it (its
+        members count as not run); set_aside=True also moves it to ``chunks/unreadable/``
+        (a resume, which computes those members again)."""
+        prefix = f"{kind}-{self.tag}-"
+        files = sorted(f for f in os.listdir(self.chunks) if f.startswith(prefix) and f.endswith(".npz"))
         parts = []
         for f in files:
-            with np.load(os.path.join(self.chunks, f), allow_pickle=False) as z:
-                parts.append({k: z[k] for k in z.files})
+            path = os.path.join(self.chunks, f)
+            try:
+                part = _read_chunk(path, self.tag)
+            except _Unreadable as e:
+                again = "; its runs are computed again" if set_aside else "; a rerun of the sweep computes its runs again"
+                warnings.warn(f"skipping unreadable chunk {path} ({e}){again}", StoreWarning, stacklevel=2)
+                if set_aside:
+                    bad = os.path.join(self.chunks, "unreadable")
+                    os.makedirs(bad, exist_ok=True)
+                    with contextlib.suppress(OSError):
+                        os.replace(path, os.path.join(bad, f))
+                continue
+            parts.append(part)
         return _merge(parts)
+
+
+class _Unreadable(Exception):
+    pass
+
+
+_RECORD_KEYS = ("key", "gdot", "annealing", "seed", "status")
+
+
+def _read_chunk(path, tag):
+    """The records of one chunk file (_Unreadable: truncated, not an npz, other settings or
+    members of unequal length)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            part = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        raise _Unreadable(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'cannot be read'}") from None
+    got = str(part.pop("settings_tag", ""))
+    if got != tag:
+        raise _Unreadable(f"made with other settings (tag {got or 'none'}, the store's {tag})")
+    missing = [k for k in _RECORD_KEYS if k not in part]
+    if missing:
+        raise _Unreadable(f"no {', '.join(missing)} records")
+    n = len(part["key"])
+    if any(np.ndim(v) == 0 or len(v) != n for v in part.values()):
+        raise _Unreadable("records of unequal length")
+    return part
+
+
+def _make_dirs(path):
+    """os.makedirs, with a one-line ValueError where the path cannot be a folder."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f"cannot create the results folder {path}: a file is in the way") from None
+    except PermissionError:
+        raise ValueError(f"cannot create the results folder {path}: permission denied") from None
+    except OSError as e:
+        raise ValueError(f"cannot create the results folder {path}: {e.strerror or e}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"results folder {path} is not writable")
 
 
 def _diff(old, new):
@@ -295,7 +402,7 @@ def _merge(parts):
     if not parts:
         return {}
     out = {}
-    # an observable added since a chunk was written (drop_in_one_save, session 22) is NaN there
+    # an observable added since a chunk was written (drop_in_one_save) is NaN there
     keys = list(parts[0]) + sorted(set().union(*parts) - set(parts[0]))
     for k in keys:
         if not all(k in p for p in parts):
@@ -674,7 +781,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
     n_dev = devices or len(_devices())
     size = chunk_size_for(plan, budget, n_dev, chunk_size)  # refuses a budget too small, first
     # homogeneous curves first: deterministic, cheap, one call
-    have_h = st.records("homogeneous") if st is not None else {}
+    have_h = st.records("homogeneous", set_aside=True) if st is not None else {}
     done_h = set(have_h.get("key", []))
     todo_h = [(gl[i], al[j], 0, plan.strain_max[i, j]) for i, j in points
               if _key(gl[i], al[j], 0) not in done_h]
@@ -686,7 +793,7 @@ def _execute(plan, st, budget, chunk_size, client, devices, progress, order, ban
             st.save("homogeneous", rec)
         have_h = _merge([have_h, rec]) if have_h else rec
 
-    have = st.records("banded") if st is not None else {}
+    have = st.records("banded", set_aside=True) if st is not None else {}
     done = set(have.get("key", []))
     todo = []
     for i, j in points:

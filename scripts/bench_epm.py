@@ -2,7 +2,7 @@
 
 Cases (gdot, ltilde) = (1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421); the
 paper scheme (Dt = 0.05, the reference) and ours at three accuracy settings (dl_max, h_max)
-= (1e-2, 10) coarse, (2.5e-3, 10) unpredicted (the default before session 8), (1e-2, 10)
+= (1e-2, 10) coarse, (2.5e-3, 10) unpredicted (the earlier default), (1e-2, 10)
 with the stress jumps predicted (the default), (5e-4, 1) fine.  Strain windows (saved every
 0.005): 3.0 at gdot = 1e-2 (the brittle drop is at strain ~1.3, the steady state after),
 2.0 at gdot = 1e-4 (drop at ~1.27 / peak at ~1.0, then part of the steady state).

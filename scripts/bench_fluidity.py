@@ -14,7 +14,7 @@ out/bench_fluidity.md; a .json is written next to it).
 It prints one markdown table (also written to --out) with three sections:
 
 1. homogeneous: the adaptive Tsit5 solve at rtol 1e-4 ... 1e-10 (through run_fluidity, and
-   the jitted kernel with Tsit5 and with Kvaerno5, the solver before session 14), timed and
+   the jitted kernel with Tsit5 and with Kvaerno5, the earlier default solver), timed and
    compared with the closed form ``homogeneous_exact`` (max relative error of Sigma(gamma)).
 2. banded: for each (gdot, tw) the paper's scheme (explicit Euler, Dt = 0.01) on its
    published grid of 3000 cells, on the fair grid (the reference for every comparison)
@@ -148,7 +148,7 @@ def bench_homogeneous(args):
             if not bool(res.ok[0]):
                 row["note"] = f"solver failed ({row['n_steps']} steps)"
             rows.append(row)
-            # the kernel itself, jitted, with each solver (Kvaerno5: the default before session 14)
+            # the kernel itself, jitted, with each solver (Kvaerno5: the earlier default)
             for solver in ("tsit5", "kvaerno5"):
                 with jax.enable_x64(True):
                     grid = jnp.asarray(res.strain)

@@ -8,8 +8,8 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   age, t_w = 1e4 at x = 0.3 (thermal; the peak is at ~1.8): each with the paper scheme
   (Dt = 0.05, the reference), a second paper ensemble on independent seeds (the noise
   floor), and ours at four accuracy settings (dl_max, h_max, predict, lag_max):
-  (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the default before
-  session 9), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
+  (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the earlier
+  default), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
   stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
   Ageing runs these four settings on the XLA thermal yield queue (queue="xla"), and adds
   the row "ours, default, native queue": the run with no fast option given, i.e. the

@@ -76,7 +76,7 @@ def test_paper_scheme_first_order_in_time():
     assert np.all(np.abs(orders - 1.0) < 0.15), orders
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_euler_scheme_first_order_in_steps():
     """Drift-implicit Euler: error ~ 1 / (number of steps) as the tolerance tightens."""
     p = jy.fluidity_params(1e-2, 1e8, delta=0.0)
@@ -92,7 +92,7 @@ def test_euler_scheme_first_order_in_steps():
     assert 0.75 < order < 1.5, (order, errs, steps)
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_kvaerno5_scheme_error_follows_tolerance():
     """The default fast scheme (5th-order ESDIRK): error against the closed form falls
     with the tolerance and stays below ~10 rtol x peak."""

@@ -125,7 +125,7 @@ def test_status_codes_and_honest_summaries(capsys):
     assert h.status[0] == jy.Status.MAX_STEPS and h.summary()["overshoot"] is None
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_nonfinite_state_sets_status_in_every_method():
     """A kernel fed a state that turns non-finite reports NONFINITE (never OK)."""
     with jax.enable_x64(True):
@@ -182,7 +182,7 @@ def test_master_is_the_default_homogeneous_method_and_accepted_by_name():
     assert a.config["method"] == "master"
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_padded_save_grid_gives_the_same_curves_as_an_exact_grid():
     """A run on a padded save grid equals the unpadded run at every real point."""
     with jax.enable_x64(True):

@@ -91,7 +91,7 @@ def test_native_and_xla_queues_agree_step_by_step(young):
     each streamline (yields and their kicks) agrees within 4 standard errors, and so does
     the total yielded strain (standard error about 0.2% of it).  The two queues differ only
     in the random streams and in the chunked queue's cut.  This caught a bias of the XLA
-    queue (until session 23): a member whose queued yield a kick cancelled, and which was
+    queue once: a member whose queued yield a kick cancelled, and which was
     then decided not to yield, kept the stale instant, so a later kick in the same step
     left its clock alone; the XLA queue yielded 1.1% less strain here (z = -4.8 at 96
     keys)."""

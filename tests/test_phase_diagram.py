@@ -58,7 +58,7 @@ def test_epm_diagram_equals_points_run_one_by_one_bitwise(epm_diagram):
     assert (ds.status == 0).all() and int(ds.n_failed.sum()) == 0
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_fluidity_diagram_equals_points_to_rounding():
     """Lockstep vmap over members of other parameters: XLA vectorises differently than over
     one point's seeds, so results agree to rounding (1e-13 at the start), amplified by the
@@ -221,7 +221,7 @@ def test_store_written_before_drop_in_one_save_still_loads(epm_diagram, tmp_path
     store = tmp_path / "old"
     ds = jy.phase_diagram("epm", [1e-2], ltilde=LTILDE, seeds=1, progress=False, store=store, **EPM)
     files = sorted(f for f in os.listdir(store / "chunks") if f.startswith("banded-"))
-    with np.load(store / "chunks" / files[0], allow_pickle=False) as z:  # as session 21's code wrote it
+    with np.load(store / "chunks" / files[0], allow_pickle=False) as z:  # as a store written before the observable existed
         old = {k: z[k] for k in z.files if k != "drop_in_one_save"}
         stripped = set(np.ravel(z["annealing"]).tolist())
     np.savez(store / "chunks" / files[0], **old)

@@ -40,7 +40,7 @@ def test_quick_plane_script_and_cli_plot(tmp_path):
     assert (tmp_path / "cli.png").stat().st_size > 10_000
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_si_figure_script_ageing_panel_d(tmp_path):
     """scripts/fig_sgr.py for ageing, panel d only, tiny: it writes its figure with our
     stepper, and runs only the caption's (gdot, t_w) pairs (gdot t_w fixed), in one call

@@ -146,7 +146,7 @@ def test_cli_stability_json_and_plot(tmp_path, capsys):
     assert "k must be" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # moved out of the 10-minute suite (session 9); make test-slow runs it
+@pytest.mark.slow  # outside the 10-minute suite; make test-slow runs it
 def test_diffusive_cutoff_prediction():
     """The linear theory's cutoff for old samples (tw = 1e16, l0 = 1e-3): predicted B_max
     reaches 10 only above gdot ~ 6.4e-6, below the measured 6.7e-6 of Fig. 3's cutoff rows

@@ -6,10 +6,10 @@
 // the integrated hazard, strains in units of the yield strain, float32 per element.
 //
 // Why native code: the chunked loop costs about 1.5 us a yield in some 380 small XLA
-// operations; here a yield costs about 0.5 us (session 23's machine; 0.16 us on session
-// 25's), most of it waiting for the kicked elements' data (random reads of the
+// operations; here a yield costs about 0.5 us (0.16 us on a faster machine of the same
+// kind), most of it waiting for the kicked elements' data (random reads of the
 // 1.6M-element arrays).  So a yield draws its three kicked elements first and prefetches
-// their data while its rebirth is computed (session 25: 13-19% less).  Tried and not
+// their data while its rebirth is computed (13-19% less).  Tried and not
 // kept, no gain measured: prefetching the kicked elements a few yields ahead, the next
 // event's list entry, the kicked members' list entries, 2 MB pages for the element arrays
 // (madvise), and phase 1 (the pass over W) in here; README, SGR, "The native thermal
