@@ -270,12 +270,21 @@ def padded_length(t, capacity):
     return cap
 
 
+MAX_SAVES = 2_000_000  # saved points of one curve
+
+
 def save_grid(strain_max, dstrain, capacity):
     """Saved strains 0, dstrain, ..., n*dstrain >= strain_max, padded to a fixed length by
     repeating the last value, so runs with other windows reuse one compiled kernel.
     The length is ``capacity`` (or capacity*2^j, the least that holds the window).
     Returns (strain (L,) numpy float64, number of real points T)."""
+    if not strain_max >= 2.0 * dstrain * (1.0 - 1e-9):
+        raise ValueError(f"strain_max must be at least two save spacings, 2 dstrain = {2.0 * dstrain:g} "
+                         f"(got {strain_max:g})")
     n = max(2, int(math.ceil(strain_max / dstrain - 1e-9)))
+    if n > MAX_SAVES:
+        raise ValueError(f"strain_max/dstrain must be <= {MAX_SAVES:.0e} saved points (got {n:.3g}): shorten the "
+                         "window or save less often")
     t = n + 1
     cap = padded_length(t, capacity)
     strain = np.full(cap, n * dstrain)

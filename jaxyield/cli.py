@@ -134,8 +134,8 @@ def _sweep_parsers(sub):
     fp.add_argument("--cells", default=None, help="grid of the model's vector field (default 300)")
     fp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
     fp.add_argument("--banded", action="store_true", help="also run the banded model for the measured B_max")
-    fp.add_argument("--seeds", default="4", help="banded realisations (default 4)")
-    fp.add_argument("--seed", default="0", help="base random seed of the banded runs")
+    fp.add_argument("--seeds", default=None, help="banded realisations (default 4)")
+    fp.add_argument("--seed", default=None, help="base random seed of the banded runs (default 0)")
     fp.add_argument("--streamlines", default=None, help="cells of the banded runs (default 300)")
     _report_args(fp)
     ep = sm.add_parser("epm", help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes")
@@ -203,9 +203,10 @@ def _sweep_parsers(sub):
 def _ensemble_args(p, own):
     """A stability subcommand's model flags ``own`` ((name, default, what), ...) and the
     ensemble's sizes and seeds."""
-    for name, default, what in own + (("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M"),
-                                      ("seeds", "4", "realisations"), ("seed", "0", "base random seed")):
+    for name, default, what in own + (("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M")):
         p.add_argument("--" + name, default=default, help=f"{what} (default {default})")
+    p.add_argument("--seeds", default=None, help="realisations of the banded runs (default 4)")
+    p.add_argument("--seed", default=None, help="base random seed of the banded runs (default 0)")
 
 
 def _report_args(p):
@@ -362,8 +363,9 @@ def _plot(a):
     from .plotting import phase_diagram_figure
     from .sweep import load
 
-    ds = load(a.dir)
     path = a.out or os.path.join(a.dir, "phase_diagram.png")
+    ds = load(a.dir)
+    _check_out_file("--out", path, _IMAGES)
     phase_diagram_figure(ds, path)
     print(f"wrote {path}")
     return 0
@@ -375,8 +377,8 @@ def _stability_epm(a):
     num = lambda name, v: _number_arg(name, v)
     res = epm_stability(num("gdot", a.gdot), num("ltilde", a.ltilde), eta=num("eta", a.eta), w=num("w", a.w),
                         streamlines=_int_arg("streamlines", a.streamlines, lo=2),
-                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
-                        seed=_int_arg("seed", a.seed), banded=a.banded,
+                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds or 4, lo=1),
+                        seed=_int_arg("seed", a.seed or 0), banded=a.banded,
                         dt=None if a.dt is None else num("dt", a.dt))
     s = res.summary()
     if not _figure_and_json(a, "epm_stability_figure", res, s):
@@ -428,8 +430,8 @@ def _stability_sgr(a):
     res = sgr_stability(num("gdot", a.gdot), annealing, protocol=protocol, x0=x0, x=num("x", a.x), eta=num("eta", a.eta),
                         w=num("w", a.w), delta=num("delta", a.delta),
                         streamlines=_int_arg("streamlines", a.streamlines, lo=3),
-                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds, lo=1),
-                        seed=_int_arg("seed", a.seed), strain_max=num("strain-max", a.strain_max),
+                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds or 4, lo=1),
+                        seed=_int_arg("seed", a.seed or 0), strain_max=num("strain-max", a.strain_max),
                         banded=a.banded, dt=num("dt", a.dt),
                         **({} if a.noise_samples is None else
                            dict(noise_samples=_int_arg("noise-samples", a.noise_samples, lo=2))))
@@ -451,6 +453,14 @@ def _stability(a):
     from ._runtime import enable_compilation_cache
     from .stability import DEFAULT_CELLS, fluidity_stability
 
+    if not a.banded:
+        # what only the banded runs read (the EPM's and athermal SGR's linear response is
+        # per realisation: their seeds apply either way)
+        only = {"fluidity": ("seeds", "seed", "streamlines"), "epm": ("dt",),
+                "sgr": ("dt", "seeds") if getattr(a, "protocol", None) == "age" else ("dt",)}[a.model]
+        given = [n for n in only if getattr(a, n, None) is not None]
+        if given:
+            raise ValueError(f"--{given[0]} sets the banded runs: give --banded as well (or leave it out)")
     if not a.no_cache:
         enable_compilation_cache(a.cache_dir)
     if a.model == "epm":
@@ -461,7 +471,7 @@ def _stability(a):
     kw = dict(eta=num("eta", a.eta), l0=num("l0", a.l0), delta=num("delta", a.delta), k=num("k", a.k),
               cells=DEFAULT_CELLS if a.cells is None else _int_arg("cells", a.cells, lo=2),
               strain_max=None if a.strain_max is None else num("strain-max", a.strain_max), banded=a.banded,
-              seeds=_int_arg("seeds", a.seeds, lo=1), seed=_int_arg("seed", a.seed),
+              seeds=_int_arg("seeds", a.seeds or 4, lo=1), seed=_int_arg("seed", a.seed or 0),
               streamlines=None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=2))
     res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
     s = res.summary()
@@ -579,14 +589,23 @@ def _number_arg(name, v):
 
 
 def write_curves(path, result, meta):
-    """Write strain, Sigma and B per seed.  .csv: '#'-commented JSON header, then columns
-    strain, stress_seed0.., banding_seed0..; otherwise .npz with arrays strain (T,),
+    """Write strain, Sigma and B per seed (NaN for a seed that failed; ``seed_status`` in
+    the header names each seed's status).  .csv: '#'-commented JSON header, then columns
+    strain, stress_seed0.., banding_seed0..; .npz: arrays strain (T,),
     stress (K,T), banding (K,T), status (K,) and 'meta' (a JSON string naming units and
     parameters).  Read back with ``jaxyield.cli.read_curves``."""
     from .results import dumps
 
+    from .results import Status
+
     strain = np.asarray(result.strain)
-    stress, banding = np.asarray(result.stress), np.asarray(result.banding)
+    stress, banding = np.array(result.stress, float), np.array(result.banding, float)
+    status = np.asarray(result.status)
+    # a seed that failed (its stepper stopped, or its state went non-finite) has no curve:
+    # NaN, never a plausible number or an infinity
+    bad = (status != Status.OK) & (status != Status.WINDOW)
+    stress[bad], banding[bad] = np.nan, np.nan
+    meta = dict(meta, seed_status=[Status(int(c)).name for c in status])
     bdef = {"banding_variance": "B = var_n(gdot_n)/gdot^2", "banding_range": "B = (gdot_max - gdot_min)/gdot",
             "banding_std": "B = std_n(gdot_n)/gdot"}[result.banding_measure]
     meta = dict(meta, columns="strain: mean strain gdot*t; stress: total shear stress Sigma [G]; "
@@ -600,7 +619,7 @@ def write_curves(path, result, meta):
         np.savetxt(path, data, delimiter=",", header=header, comments="# ")
     else:
         with open(path, "wb") as fh:
-            np.savez(fh, strain=strain, stress=stress, banding=banding, status=np.asarray(result.status),
+            np.savez(fh, strain=strain, stress=stress, banding=banding, status=status,
                      meta=dumps(meta))
 
 
@@ -664,11 +683,39 @@ def _fmt(v):
     return "n/a" if v is None else f"{v:.6g}"
 
 
+def _check_out_file(flag, path, suffixes):
+    """ValueError (one line) unless ``path`` can be written as a new or replaced file with
+    one of ``suffixes``: checked before any computing, so a long run never ends on a bad
+    path."""
+    import os
+
+    if path is None:
+        return
+    path = str(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a folder; name a file in it")
+    if not path.lower().endswith(tuple(suffixes)):
+        raise ValueError(f"{flag} must name a {' or '.join(suffixes)} file (got {path!r})")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise ValueError(f"{flag}: {path} is not writable")
+
+
+# the image formats --plot / plot --out accept
+_IMAGES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
 def _report(a, res, summary, label):
     from .results import dumps
 
+    failed_write = None
     if a.out:
-        write_curves(a.out, res, summary)
+        try:
+            write_curves(a.out, res, summary)
+        except OSError as e:  # checked before the run; a disk can still fill or vanish
+            failed_write = f"could not write {a.out} ({e.strerror or e}); the result is printed above"
     if a.json:
         print(dumps(summary))
     else:
@@ -680,6 +727,9 @@ def _report(a, res, summary, label):
         print(f"  steps {summary['n_steps']}, wall {summary['wall_s']:.2f} s (compile {summary['compile_s']:.2f} s)")
     for w in summary.get("warnings") or ():
         print(f"jaxyield: warning: {w}", file=sys.stderr)
+    if failed_write:
+        print(f"jaxyield: error: {failed_write}", file=sys.stderr)
+        return 1
     msg = res.failure_message()
     if msg:
         print(f"jaxyield: error: {msg}", file=sys.stderr)
@@ -695,6 +745,7 @@ def _run(a):
     model = _resolve(a)
     kw = _kwargs(a, model)
     check_applies(model, kw)
+    _check_out_file("--out", a.out, (".npz", ".csv"))
     if not a.no_cache:
         enable_compilation_cache(a.cache_dir)
     res = model.run(a.gdot, a.annealing, **kw)
@@ -724,6 +775,7 @@ def _main(argv):
     a = None
     try:
         a = _parser().parse_args(argv)
+        _check_out_file("--plot", getattr(a, "plot", None), _IMAGES)
         if a.command == "run":
             return _run(a)
         if a.command == "phase-diagram":

@@ -25,6 +25,8 @@ Dt = 0.05) it is unstable, and such runs are refused with a ValueError naming th
 
 from __future__ import annotations
 
+import math
+
 import time
 
 import equinox as eqx
@@ -49,6 +51,7 @@ DSTRAIN = 0.005     # default save spacing in strain
 CAPACITY = 2049     # default save-grid length: holds every default window (ltilde <= 1)
 PAPER_DT = 0.05     # the paper's time step [tau0]
 MASTER_CAP = 12.0   # master equation: solved to a multiple of this strain (one compile)
+MASTER_MAX_POINTS = 2_000_000  # its strain grid (l_c/1000 a point): about 3000 strains at most
 
 
 class EPMParams(eqx.Module):
@@ -165,7 +168,20 @@ def run_cost(p, strain_max):
 
 def master_options(strain_max):
     """master_curves' options for windows up to ``strain_max``: the solve's static cap."""
-    return dict(strain_cap=MASTER_CAP * max(1, int(-(-float(strain_max) // MASTER_CAP))))
+    return dict(strain_cap=_master_cap(strain_max))
+
+
+def _master_cap(strain_max, n_per_lc=1000, lc=math.sqrt(2.0)):
+    """The master equation's static strain: a multiple of MASTER_CAP past ``strain_max``
+    (ValueError where its grid would exceed MASTER_MAX_POINTS, before anything is allocated)."""
+    cap = MASTER_CAP * max(1, int(-(-float(strain_max) // MASTER_CAP)))
+    points = cap * n_per_lc / lc
+    if points > MASTER_MAX_POINTS:
+        limit = MASTER_MAX_POINTS * lc / n_per_lc
+        raise ValueError(f"strain_max must be <= {limit:.4g} for the master equation (got {float(strain_max):.4g}: "
+                         f"{points:.3g} grid points); the default window is 3 l_c + 4 ltilde + 2 (slow shear), so ltilde must be "
+                         f"<= {(limit - 3 * lc - 2) / 4:.4g} without a shorter strain_max")
+    return cap
 
 
 # --------------------------------------------------------------------------- high level
@@ -179,8 +195,10 @@ def batch_size(seeds, per_run_bytes, budget_bytes):
 
 
 def default_epm_strain_max(p: EPMParams):
-    """Window: past the first yield wave (l_c + 4 ltilde) and several oscillation periods."""
-    return float(3.0 * float(p.lc) + 4.0 * float(p.ltilde) + 2.0)
+    """Window: past the first yield wave (l_c + 4 ltilde) and several oscillation periods,
+    3 l_c + 4 ltilde + max(2, 8 gdot tau0): at fast shear an element strains gdot tau0 past
+    its threshold before it yields, and the stress takes several of those to settle."""
+    return float(3.0 * float(p.lc) + 4.0 * float(p.ltilde) + max(2.0, 8.0 * float(p.gdot) * float(p.tau0)))
 
 
 def master_curves(p: EPMParams, strain, *, strain_cap=MASTER_CAP, n_per_lc=1000):
@@ -275,7 +293,7 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
             source = "Hann mean over the second half of the window"
         elif method == "master":
             n_per_lc = 1000
-            cap = MASTER_CAP * max(1, int(-(-strain_max // MASTER_CAP)))
+            cap = _master_cap(strain_max, n_per_lc, float(p.lc))
             fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)
             exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p, out=tuple)
             strain, stress = (np.asarray(a) for a in exe(p))

@@ -73,11 +73,13 @@ class FluidityParams(eqx.Module):
 def fluidity_params(gdot, tw, eta=0.05, l0=1e-3, delta=0.01, G=1.0, tau0=1.0):
     """Validated :class:`FluidityParams` (ValueError naming any bad argument)."""
     return FluidityParams(
-        gdot=V.number("gdot", gdot, lo=0, lo_open=True),
+        # beyond these rates the closed form's 1/a = (1 + gdot tau0)/gdot over- or
+        # underflows in its square (and no window of 2e6 saves holds a peak near 1e6)
+        gdot=V.number("gdot", gdot, lo=GDOT_MIN, hi=GDOT_MAX),
         tw=V.number("tw", tw, lo=TAU_FLOOR * V.number("tau0", tau0, lo=0, lo_open=True)),
         eta=V.number("eta", eta, lo=0, lo_open=True),
         l0=V.number("l0", l0, lo=0),
-        delta=V.number("delta", delta, lo=0),
+        delta=V.number("delta", delta, lo=0, hi=1.0),  # a seed perturbation, relative to gdot
         G=V.number("G", G, lo=0, lo_open=True),
         tau0=V.number("tau0", tau0, lo=0, lo_open=True),
     )
@@ -93,11 +95,23 @@ def strain_grid(strain_max, dstrain=0.01):
     return np.linspace(0.0, n * dstrain, n + 1)
 
 
+GDOT_MIN, GDOT_MAX = 1e-12, 1e6  # the shear rates the model accepts [1/tau0]
+
+
 def default_strain_max(p: FluidityParams):
-    """A strain window past the homogeneous peak and its decay: 1.5 gamma_peak + 10."""
-    g = np.linspace(0.0, 200.0, 20001)
-    s = np.asarray(homogeneous_exact(p, jnp.asarray(g)))
-    return float(1.5 * g[int(np.argmax(s))] + 10.0)
+    """A strain window past the homogeneous peak and its decay: 1.5 gamma_peak + 10, the
+    peak found on the closed form over a range widened until it holds the peak (an old
+    sample sheared fast peaks at strains of hundreds and more)."""
+    top = 200.0
+    for _ in range(40):
+        g = np.linspace(0.0, top, 20001)
+        s = np.asarray(homogeneous_exact(p, jnp.asarray(g)))
+        i = int(np.argmax(s))
+        if i < g.size - 1:
+            return float(1.5 * g[i] + 10.0)
+        top *= 4.0
+    raise ValueError(f"tw={float(p.tw):g} with gdot={float(p.gdot):g}: the homogeneous peak lies beyond strain "
+                     f"{top / 4:.3g}; no window holds it")
 
 
 # --------------------------------------------------------------------------- homogeneous
@@ -490,9 +504,13 @@ def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, 
         seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
         max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
         dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
+        given_window = strain_max is not None
         strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
         if strain_max / dstrain > 2_000_000:
-            raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {strain_max / dstrain:.3g})")
+            raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {strain_max / dstrain:.3g}"
+                             + ("" if given_window else f": the default window, 1.5 x the homogeneous peak strain "
+                                f"+ 10 = {strain_max:.4g} at gdot={float(p.gdot):g}, tw={float(p.tw):g}; give a "
+                                "larger dstrain or a shorter strain_max") + ")")
         strain, t_real = save_grid(strain_max, dstrain, CAPACITY)
         t0 = time.perf_counter()
         if homogeneous:

@@ -227,6 +227,26 @@ def banding_std(gdot_profile, gdot_mean):
     return _xp(gdot_profile, gdot_mean).std(gdot_profile, axis=-1) / gdot_mean
 
 
+# the rise to the peak must span at least this many save intervals for the peak to count
+# as resolved (a coarser save grid can step over the whole overshoot)
+MIN_RISE_SAVES = 10
+# the observables that are read at or after the peak: undefined where the window does not
+# resolve it (see :func:`peak_resolved`)
+PEAK_OBSERVABLES = ("peak_stress", "strain_at_peak", "overshoot", "S_max", "B_max", "drop_in_one_save",
+                    "peak_found")
+
+
+def peak_resolved(stress, tail=0.1, rtol=PEAK_RTOL):
+    """True where the saved curve resolves its peak: the rise to it spans at least
+    MIN_RISE_SAVES saves, and either the curve falls past it inside the window or, where it
+    never falls (a curve without an overshoot), its tail has settled
+    (:func:`steady_settled`).  False: the window ends on a rising curve, or the saves are
+    too coarse to see the peak; peak, overshoot, S_max and B_max are then not the curve's."""
+    xp = _xp(stress)
+    i, found = peak_index(stress, rtol)
+    return (i >= MIN_RISE_SAVES) & (found | steady_settled(stress, tail, rtol))
+
+
 def summarize(strain, stress, banding, tail=0.1, steady=None):
     """All scalar observables of one curve (or a batch of curves) as a dict.  ``steady``:
     the exact long-time stress where it is known (a deterministic homogeneous curve, whose

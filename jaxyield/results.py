@@ -33,6 +33,7 @@ class Status(enum.IntEnum):
     NONFINITE = 2
     QUEUE_OVERFLOW = 3
     SOLVER_FAILED = 4
+    WINDOW = 5  # the run finished, but its window or save grid does not resolve the peak
 
 
 STATUS_HINTS = {
@@ -40,7 +41,19 @@ STATUS_HINTS = {
     Status.NONFINITE: "the state became non-finite (NaN/inf): check the parameters against the method's stability limits",
     Status.QUEUE_OVERFLOW: "yields overflowed the per-step budget (raise chunk, or use smaller steps)",
     Status.SOLVER_FAILED: "the implicit solver failed to converge (try a smaller rtol)",
+    Status.WINDOW: "the window ends before the curve falls past its peak, or the saves are too coarse to resolve "
+                   "it: peak, overshoot, S_max and B_max are not the curve's (lengthen strain_max, or refine dstrain)",
 }
+
+
+def window_status(status, strain, stress, tail):
+    """``status`` (numpy, per curve) with WINDOW where a run that finished OK does not
+    resolve its peak (:func:`jaxyield.observables.peak_resolved`)."""
+    status = np.array(status, np.int32, copy=True)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ok = np.asarray(obs.peak_resolved(np.asarray(stress), tail))
+    status[(status == Status.OK) & ~ok] = Status.WINDOW
+    return status
 
 
 class Curves(eqx.Module):
@@ -112,9 +125,9 @@ def dumps(obj, **kw):
 
 # the observables that are flags (a run's summary: True where every finished seed has it)
 FLAGS = ("peak_found", "steady_settled")
+# a sentence for a flag that is False and is not already a failure: peak_found False is
+# either a curve with no overshoot that settles (nothing to warn of) or Status.WINDOW
 WARNINGS = dict(
-    peak_found="the window ends before the curve falls past its peak: the peak and overshoot are those of "
-               "a rising curve (lengthen strain_max)",
     steady_settled="the stress has not settled where the steady state is read (the tail still drifts): "
                    "steady_stress and overshoot are uncertain (lengthen strain_max)")
 
@@ -135,7 +148,12 @@ class Run:
                  reported, banding_measure, steady=None, steady_settled=None, steady_source="exact"):
         self.model = model
         self.params = params
-        self.curves = jax.tree_util.tree_map(np.asarray, curves)
+        curves = jax.tree_util.tree_map(np.asarray, curves)
+        # a finished run whose window does not resolve its peak is not OK (Status.WINDOW)
+        stress = curves.stress if curves.stress.ndim > 1 else curves.stress[None]
+        status = window_status(np.reshape(curves.status, stress.shape[:-1]), curves.strain, stress, tail)
+        self.curves = Curves(curves.strain, curves.stress, curves.banding, curves.n_steps,
+                             np.reshape(status, np.shape(curves.status)))
         self.config = dict(config)
         self.wall_s = float(wall_s)
         self.compile_s = float(compile_s)
@@ -158,6 +176,12 @@ class Run:
     def ok(self):
         """(K,) bool: True where the seed finished with status OK."""
         return self.curves.status == Status.OK
+
+    @property
+    def finished(self):
+        """(K,) bool: True where the stepper finished (OK, or WINDOW: the run is whole but its
+        window or saves do not resolve the peak)."""
+        return (self.curves.status == Status.OK) | (self.curves.status == Status.WINDOW)
 
     @property
     def n_seeds(self):
@@ -195,19 +219,23 @@ class Run:
         ("exact", "measured" on each seed's tail, or the deterministic curve's own
         "long-time limit"), ``warnings`` (a sentence per flag that is False), ``n_seeds``,
         ``n_failed``, ``failures`` ({status name: count}), ``status`` (the first failing
-        status name, or "OK"), ``ok`` (no seed failed), ``n_steps`` (max over seeds),
+        status name, or "OK"; WINDOW where the window does not resolve the peak: the
+        observables read at the peak are then None), ``ok`` (no seed failed), ``n_steps`` (max over seeds),
         ``wall_s``, ``compile_s``.  Non-finite values come out as None."""
         good = self.ok
+        # where the window does not resolve the peak, what does not depend on it is kept
+        ran = good | (self.curves.status == Status.WINDOW)
         o = self.observables()
         out = dict(model=self.model, **{n: float(getattr(self.params, n)) for n in self.reported},
                    **self.config)
         for name, v in o.items():
+            use = good if name in obs.PEAK_OBSERVABLES else ran
             if name in FLAGS:
-                out[name] = bool(np.all(v[good])) if good.any() else None
+                out[name] = bool(np.all(v[use])) if use.any() else None
             else:
-                out[name] = _num(np.mean(v[good])) if good.any() else None
+                out[name] = _num(np.mean(v[use])) if use.any() else None
         out["steady_source"] = self.steady_source
-        out["warnings"] = [WARNINGS[k] for k in FLAGS if out.get(k) is False]
+        out["warnings"] = [WARNINGS[k] for k in WARNINGS if out.get(k) is False]
         if good.sum() > 1:
             out["S_max_std"] = _num(np.std(o["S_max"][good], ddof=1))
             out["B_max_std"] = _num(np.std(o["B_max"][good], ddof=1))

@@ -37,6 +37,8 @@ both sit within about 0.1% (README, SGR).
 
 from __future__ import annotations
 
+import math
+
 import functools
 import time
 
@@ -61,6 +63,7 @@ PAPER_DT = 0.05     # the paper's time step [tau0]
 N_CELLS = 2048      # cells of the trap-depth law
 N_TIMES = 2048      # time steps of ageing / cooling
 TAIL = 40.0         # the E grid reaches TAIL mean depths: the mass beyond is e^-40
+AGE_MARGIN = 12.0   # ageing: the grid reaches this far past the emptied depths (mass beyond ~6e-6)
 
 
 class SGRParams(eqx.Module):
@@ -115,6 +118,18 @@ def sgr_params(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alph
     if protocol == "age":
         kw["x"] = V.number("x", 0.3 if x is None else x, lo=0, hi=1e3)
         kw["tw"] = V.number("tw", given["tw"], lo=0, hi=1e300)
+        # ageing empties the traps shallower than E* = x ln(tw/tau0) and leaves e^-(E - E*)
+        # beyond: the grid's last cell, at TAIL, must sit AGE_MARGIN past E* (mass beyond it
+        # below e^-AGE_MARGIN), else deeper ageing would read the same law
+        t0 = V.number("tau0", tau0, lo=0, lo_open=True)
+        # (for x > 1 the law tends to equilibrium, whose own tail e^-E(1 - 1/x) fits when
+        # 40 (1 - 1/x) >= AGE_MARGIN: no limit then)
+        x = kw["x"]
+        deep = 0.0 < x < TAIL / (TAIL - AGE_MARGIN)
+        tw_max = t0 * math.exp(min((TAIL - AGE_MARGIN) / min(x, 1.0), 700.0)) if deep else math.inf
+        if kw["tw"] > tw_max:
+            raise ValueError(f"tw must be <= {tw_max:.3g} tau0 at x={kw['x']:g} (got {kw['tw']:g}): older samples "
+                             f"hold traps deeper than the trap-depth grid (E <= {TAIL:g}) resolves")
     else:
         x0 = 5.0 if given["x0"] is None else given["x0"]
         kw["x0"] = V.number("x0", x0, lo=1.0, lo_open=True, hi=1e6)
@@ -602,7 +617,7 @@ PAST_PEAK_AGE = 2.0  # ageing windows end PAST_PEAK_AGE past it (README: where S
 
 
 def default_strain_max(p: SGRParams):
-    """Window past the peak and the drop: 3 + 2 sqrt(2 <E>/k), <E> the mean trap depth at
+    """Window past the peak and the drop: max(3, 8 gdot tau0) + 2 sqrt(2 <E>/k), <E> the mean trap depth at
     the start of shear (thresholds sqrt(2E) set where the first yield wave comes), and at
     most peak + max(3, peak) (athermal protocols) or peak + 2 (ageing), peak the strain of
     the renewal curve's first peak at this gdot.  In banded runs S_max and B_max come
@@ -613,7 +628,8 @@ def default_strain_max(p: SGRParams):
     sample's B_max is the largest fluctuation of its steady flow, so any window sets it."""
     with x64():
         mean = float(_law_mean(p))
-        wide = float(3.0 + 2.0 * np.sqrt(2.0 * mean / p.G))
+        # at fast shear an element strains gdot tau0 past its threshold before it yields
+        wide = float(max(3.0, 8.0 * float(p.gdot) * float(p.tau0)) + 2.0 * np.sqrt(2.0 * mean / p.G))
         pk, found = (float(v) for v in _renewal_peak(p, jnp.float64(wide / (_PEAK_POINTS - 1))))
     past = PAST_PEAK_AGE if p.protocol == "age" else max(PAST_PEAK, pk)
     return min(wide, pk + past) if found else wide

@@ -54,6 +54,7 @@ __all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "
 # (refined), the homogeneous steady states of every model are exact, and the flags
 # peak_found / steady_settled are stored
 FORMAT = "jaxyield-phase-diagram/3"
+MAX_POINTS = 100_000  # grid points of one sweep (each is planned in Python before any run)
 OBSERVABLES = ("peak_stress", "strain_at_peak", "steady_stress", "overshoot", "S_max", "B_max",
                "drop_in_one_save", "max_stress", "peak_found", "steady_settled")
 UNITS = dict(peak_stress="G", strain_at_peak="1", steady_stress="G", overshoot="G", S_max="G",
@@ -208,6 +209,9 @@ def make_plan(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, st
         raise ValueError(f"phase_diagram({m.name!r}, ...) needs the annealing values {m.annealing}=[...]")
     values = _values(m.annealing, kw.pop(m.annealing))
     gdot = _values("gdot", gdot)
+    if gdot.size * values.size > MAX_POINTS:
+        raise ValueError(f"a phase diagram holds at most {MAX_POINTS} points (gdot x {m.annealing}; got "
+                         f"{gdot.size} x {values.size}); split it into several stores")
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     method = m.methods[0] if method is None else V.choice("method", method, m.methods)
@@ -511,7 +515,7 @@ def _run_chunk(spec, model, members, n_real, homogeneous, n_dev, device):
 def _records(model, spec, members, curves, t_real, wall, comp, steady=None):
     """Per-member observables (numpy, on the member's own window) and status; ``steady``
     (one float a member): the exact long-time stresses of deterministic curves."""
-    from .results import Status
+    from .results import Status, window_status
 
     n = len(members)
     rec = {k: np.empty(n) for k in OBSERVABLES}
@@ -530,6 +534,7 @@ def _records(model, spec, members, curves, t_real, wall, comp, steady=None):
                 rec[k][i] = float(o[k])
             if status[i] == Status.OK and not all(np.isfinite(rec[k][i]) for k in OBSERVABLES):
                 status[i] = Status.NONFINITE
+            status[i] = window_status(status[i:i + 1], strain, stress[None], model.tail)[0]
             if spec.get("curves"):
                 rec["strain"][i, :t], rec["stress"][i, :t], rec["banding"][i, :t] = strain, stress, band
     g, a, s, sm = (np.array(c) for c in zip(*members))
@@ -876,9 +881,11 @@ def _dataset(plan, rec, hom, st):
         status[i, j, s] = rec["status"][r]
         steps[i, j, s] = rec["n_steps"][r]
         wall[i, j, s] = rec["wall_s"][r]
-        if rec["status"][r] == Status.OK:  # failed members stay NaN: never averaged in
+        if rec["status"][r] in (Status.OK, Status.WINDOW):  # failed members stay NaN: never averaged in
             for k in OBSERVABLES:
-                if k in rec:  # a store written before the observable existed: NaN
+                # a store written before the observable existed: NaN; an unresolved peak:
+                # NaN for what is read at it
+                if k in rec and (rec["status"][r] == Status.OK or k not in obs.PEAK_OBSERVABLES):
                     data[k][i, j, s] = rec[k][r]
         if with_curves:
             curves["stress"][i, j, s] = rec["stress"][r]
@@ -900,9 +907,9 @@ def _dataset(plan, rec, hom, st):
     hstat = np.full((G, A), -1, np.int32)
     for r, (i, j, _) in _index(hom, gi, ai, 1):
         hstat[i, j] = hom["status"][r]
-        if hom["status"][r] == Status.OK:
+        if hom["status"][r] in (Status.OK, Status.WINDOW):
             for k in hdata:
-                if k in hom:
+                if k in hom and (hom["status"][r] == Status.OK or k not in obs.PEAK_OBSERVABLES):
                     hdata[k][i, j] = hom[k][r]
     for k, v in hdata.items():
         vars_[k + "_hom"] = (("gdot", ann), v, dict(units=UNITS[k], long_name=LONG_NAMES[k] + ", homogeneous flow"))

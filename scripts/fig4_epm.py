@@ -12,7 +12,7 @@ Two ``jaxyield.phase_diagram`` calls with curves kept (panels a-b: 1 x 9 points;
 9 x 2), both into the store DIR/fig4_pd (one settings record; a rerun resumes, points
 shared between panels run once).  Defaults are the paper's: N = 20, M = 80000,
 eta = w = 0.05, method fast, 1 seed, each point in the model's default window
-(3 l_c + 4 ltilde + 2), curves saved every 0.005 in strain (S_max on that grid, the
+(3 l_c + 4 ltilde + 2 at these rates), curves saved every 0.005 in strain (S_max on that grid, the
 homogeneous curve too).  Every local device is used; --workers K / --scheduler ADDRESS
 spread the chunks over Dask workers instead.
 

@@ -25,7 +25,7 @@ def test_the_kernel_builds_and_is_agings_default():
     assert _native.available(), _native.why_unavailable()
     assert F.resolve_queue("auto") and F.resolve_queue("native") and not F.resolve_queue("xla")
     r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
-    assert r.ok.all() and r.config["queue"] == "native"
+    assert r.finished.all() and r.config["queue"] == "native"  # a window on the rise: WINDOW
     # each queue with its own default lag_max; a given one is kept
     age = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
     assert sgr.fast_config(age, {})["lag_max"] == sgr.NATIVE_LAG_MAX < sgr.FAST_DEFAULTS["lag_max"]
@@ -120,7 +120,7 @@ def test_a_sweep_stores_the_queue_it_ran(tmp_path):
     it is never resumed with the other queue's physics: that is refused in one line."""
     kw = dict(protocol="age", tw=[1e3], seeds=1, streamlines=4, elements=500, strain_max=0.2, progress=False)
     ds = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **kw)
-    assert ds.attrs["option_queue"] == "native" and bool(np.isfinite(ds.S_max).all())
+    assert ds.attrs["option_queue"] == "native" and bool(np.isfinite(ds.max_stress).all())
     again = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", queue="native", **kw)
     assert again.attrs["n_reused"] == 1
     with pytest.raises(ValueError, match="other settings"):

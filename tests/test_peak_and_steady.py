@@ -74,10 +74,30 @@ def test_measured_steady_state_is_flagged_where_the_tail_still_moves():
     assert drift < 0 and abs(drift) > ob.SETTLE_RTOL * float(o["overshoot"])
 
 
-def test_a_run_whose_window_ends_before_the_peak_says_so():
-    s = jy.run_fluidity(1e-3, 1e9, homogeneous=True, strain_max=5.0).summary()
-    assert s["peak_found"] is False and any("before" in w for w in s["warnings"])
-    assert s["strain_at_peak"] == pytest.approx(5.0, abs=0.011)
+def test_a_run_whose_window_ends_before_the_peak_is_not_ok():
+    """Fluidity at gdot = 1e-3, t_w = 1e9 peaks at strain ~13: a window of 5 ends on the
+    rise.  The run is WINDOW, the values read at the peak are None, the others stay."""
+    r = jy.run_fluidity(1e-3, 1e9, homogeneous=True, strain_max=5.0)
+    s = r.summary()
+    assert s["status"] == "WINDOW" and s["ok"] is False and s["failures"] == {"WINDOW": 1}
+    for k in ("peak_stress", "strain_at_peak", "overshoot", "S_max", "B_max", "peak_found"):
+        assert s[k] is None, k
+    assert s["max_stress"] == pytest.approx(float(r.stress[0, -1]), rel=1e-12)
+    assert s["steady_stress"] is not None and "WINDOW" in r.failure_message()
+    # the same point with the model's window resolves it
+    full = jy.run_fluidity(1e-3, 1e9, homogeneous=True).summary()
+    assert full["status"] == "OK" and full["strain_at_peak"] > 5.0
+
+
+def test_a_curve_without_overshoot_is_resolved_and_saves_too_coarse_are_not():
+    u = np.linspace(0.0, 40.0, 4001)
+    plateau = 1.0 - np.exp(-u)  # rises to its steady state, never falls
+    assert bool(ob.peak_resolved(plateau)) and not bool(ob.peak_index(plateau)[1])
+    assert not bool(ob.peak_resolved(plateau[:150]))  # cut on the rise
+    over = 1.0 + 0.5 * u * np.exp(-u / 2.0)
+    assert bool(ob.peak_resolved(over))
+    coarse = over[::1000]  # saves every strain 10: the overshoot at 2 is stepped over
+    assert not bool(ob.peak_resolved(coarse))
 
 
 def test_sweep_homogeneous_overshoot_uses_the_exact_steady_state():
@@ -100,14 +120,15 @@ def test_a_drop_within_one_save_is_not_refined_as_a_parabola():
     assert float(ob.peak_stress(smooth)) == pytest.approx(1.3, abs=1e-12)
 
 
-def test_cli_run_reports_the_flags_and_warns_on_stderr(capsys):
+def test_cli_run_reports_a_window_before_the_peak_as_a_failure(capsys):
     import json
 
     from jaxyield.cli import main
 
     assert main(["run", "fluidity", "--gdot", "1e-3", "--tw", "1e9", "--homogeneous", "--strain-max", "5",
-                 "--json"]) == 0
+                 "--json"]) == 1
     cap = capsys.readouterr()
     d = json.loads(cap.out)
-    assert d["peak_found"] is False and d["steady_source"] == "exact" and d["warnings"]
-    assert "jaxyield: warning: the window ends before" in cap.err
+    assert d["status"] == "WINDOW" and d["peak_stress"] is None and d["steady_source"] == "exact"
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxyield: error: 1 of 1 seed(s) failed: the window ends before")

@@ -411,7 +411,7 @@ _FALLBACK = """
 import jaxyield as jy
 from jaxyield import sgr
 r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
-assert r.ok.all() and r.config["queue"] == "xla", r.config
+assert r.finished.all() and r.config["queue"] == "xla", r.config
 p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
 assert sgr.fast_config(p, {})["lag_max"] == sgr.FAST_DEFAULTS["lag_max"]
 try:
