@@ -42,12 +42,12 @@ from .fluidity import (  # noqa: E402
     steady_stress_exact,
     strain_grid,
 )
-from .models import Model, get_model, model_names, register, run  # noqa: E402
+from .models import Model, check_applies, get_model, model_names, register, run  # noqa: E402
 from .models import _register_builtin as _reg  # noqa: E402
 from .results import Curves, Run, Status  # noqa: E402
 from . import sgr  # noqa: E402
 from .sgr import SGRParams, run_sgr, sgr_params, solve_sgr  # noqa: E402
-from .sweep import crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
+from .sweep import StoreWarning, crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
 from . import fit, stability  # noqa: E402
 from .fit import fit_overshoot  # noqa: E402
 from .stability import epm_stability, fluidity_stability  # noqa: E402
@@ -55,7 +55,7 @@ from .stability import epm_stability, fluidity_stability  # noqa: E402
 _reg()
 
 __all__ = [
-    "Curves", "Model", "Run", "Status", "__version__", "count_compilations", "default_cache_dir",
+    "Curves", "Model", "Run", "Status", "StoreWarning", "__version__", "check_applies", "count_compilations", "default_cache_dir",
     "crossover", "enable_compilation_cache", "fit_crossover", "get_model", "load", "parse_values", "phase_diagram", "model_names", "register", "run",
     "EPMParams", "EPMResult", "EPMState", "epm_jit", "epm_params", "master_curves",
     "master_equation_curve", "meanfield_curve", "run_epm", "solve_epm", "steady_stress_renewal",

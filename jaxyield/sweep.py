@@ -18,13 +18,15 @@ no device waits for a slower member on another.  With a ``dask.distributed`` cli
 chunks become Dask tasks on its workers; without one everything runs in this process.
 
 The store (``store=DIR``): ``DIR/manifest.json`` (model, every parameter and setting,
-code version) and ``DIR/chunks/*.npz``, one file per finished chunk (observables per
-member, optionally curves), each written atomically (a temp file, then a rename), in
-the calling process as chunks finish.  Plain numpy and JSON (no pickle: opening a store
-runs no code); :func:`load` assembles it into an ``xarray.Dataset``.  A rerun with the
-same settings skips the members already in the store (members are named by their gdot,
-annealing value and seed index, so a rerun may also add points); other settings are
-refused.  A kill loses at most the chunks in flight.
+code version), created in one step, and ``DIR/chunks/*.npz``, one file per finished chunk
+(observables per member, optionally curves), each written atomically (a temp file, then
+a rename), in the calling process as chunks finish, and named and tagged by a digest of
+the settings.  Plain numpy and JSON (no pickle: opening a store runs no code);
+:func:`load` assembles it into an ``xarray.Dataset``.  A rerun with the same settings
+skips the members already in the store (members are named by their gdot, annealing value
+and seed index, so a rerun may also add points); other settings are refused, also when
+two runs start on one new folder at once.  A kill loses at most the chunks in flight; an
+unreadable chunk is skipped with a :class:`StoreWarning` and recomputed by a resume.
 
 We keep chunk files rather than zarr: zarr would be one more dependency, a region write
 into one shared array is not atomic against a kill, and member-keyed files let a rerun

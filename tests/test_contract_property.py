@@ -131,3 +131,46 @@ def test_parameter_constructors_raise_or_give_finite_parameters(values, model):
         return
     for f in ("gdot", m.annealing, "eta"):
         assert np.isfinite(float(getattr(p, f)))
+
+
+ranges = st.one_of(
+    st.tuples(number, number, st.one_of(st.integers(-3, 20_000).map(str), number)).map(":".join),
+    st.lists(number, min_size=0, max_size=4).map(",".join), number)
+
+
+@SETTINGS
+@given(text=ranges)
+def test_ranges_parse_or_are_refused_in_one_line(text):
+    from jaxyield.sweep import parse_values
+
+    try:
+        v = parse_values("gdot", text)
+    except ValueError as e:
+        assert str(e) and "\n" not in str(e)
+        return
+    assert v.ndim == 1 and 1 <= v.size <= 10_000 and np.all(np.isfinite(v)) and np.all(v > 0)
+    assert len({f"{x:.12g}" for x in v}) == v.size or ":" in text  # a list repeats no value
+
+
+@SETTINGS
+@given(gdot=ranges, tw=ranges, seeds=number)
+def test_cli_phase_diagram_refuses_in_one_line_or_plans(capsys, monkeypatch, tmp_path, gdot, tw, seeds):
+    """Arbitrary ranges on the phase-diagram command, stopped where it would start running:
+    each refusal is one line with exit status 2."""
+    from jaxyield import sweep
+
+    planned = []
+
+    def stop(plan, *a, **kw):
+        planned.append(plan)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "_execute", stop)
+    rc = cli.main(["phase-diagram", "fluidity", "--gdot", gdot, "--tw", tw, "--seeds", seeds, "--quiet",
+                   "--out", str(tmp_path / "pd")])
+    cap = capsys.readouterr()
+    if planned:
+        assert rc == 130
+        return
+    _check_answer(rc, cap)
+    assert rc == 2

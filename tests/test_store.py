@@ -49,20 +49,22 @@ _RACE = textwrap.dedent("""
 """)
 
 
-def test_two_processes_starting_at_once_never_mix_settings(tmp_path):
-    """Two processes with different settings open the same new folders at the same
-    instants: in every folder exactly one creates the store and the other is refused, and
-    the chunks there are the creator's only."""
-    dirs = [str(tmp_path / f"d{i}") for i in range(40)]
+@pytest.mark.parametrize("etas, n, expect", [((0.05, 0.08), 40, ["created", "refused"]),
+                                             ((0.05, 0.05), 8, ["created", "created"])])
+def test_two_processes_starting_at_once_never_mix_settings(tmp_path, etas, n, expect):
+    """Two processes open the same new folders at the same instants.  With different
+    settings, in every folder exactly one creates the store and the other is refused, and
+    the chunks there are the creator's only; with the same settings both use it."""
+    dirs = [str(tmp_path / f"d{i}") for i in range(n)]
     start = time.time() + 4.0  # both processes imported and spinning by then
     procs = [subprocess.Popen([sys.executable, "-c", _RACE, str(eta), str(start), *dirs], text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for eta in (0.05, 0.08)]
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for eta in etas]
     outs = [p.communicate(timeout=120) for p in procs]
     lines = [o[0].split() for o in outs]
     assert all(len(l) == len(dirs) for l in lines), outs
     for i, d in enumerate(dirs):
         got = sorted(l[i] for l in lines)
-        assert got == ["created", "refused"], (d, got)
+        assert got == expect, (d, got)
         st = SweepStore.open(d)
         eta = st.manifest["settings"]["eta"]
         rec = st.records("banded")
