@@ -152,10 +152,7 @@ def check_sweep(p, method, streamlines, options):
     _check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
     if method == "paper":
         check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
-    else:
-        bad = sorted(set(options) & {"dt", "chunk"})
-        if bad:
-            raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
+    else:  # options of the other scheme are refused by models.check_applies
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
 
 

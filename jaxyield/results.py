@@ -150,10 +150,8 @@ class Run:
         self.params = params
         curves = jax.tree_util.tree_map(np.asarray, curves)
         # a finished run whose window does not resolve its peak is not OK (Status.WINDOW)
-        stress = curves.stress if curves.stress.ndim > 1 else curves.stress[None]
-        status = window_status(np.reshape(curves.status, stress.shape[:-1]), curves.strain, stress, tail)
-        self.curves = Curves(curves.strain, curves.stress, curves.banding, curves.n_steps,
-                             np.reshape(status, np.shape(curves.status)))
+        status = window_status(curves.status, curves.strain, curves.stress, tail)
+        self.curves = Curves(curves.strain, curves.stress, curves.banding, curves.n_steps, status)
         self.config = dict(config)
         self.wall_s = float(wall_s)
         self.compile_s = float(compile_s)

@@ -685,10 +685,7 @@ def check_sweep(p, method, streamlines, options):
     _ensemble.check_sizes(streamlines, options.get("elements", 80_000), options.get("chunk"))
     if method == "paper":
         _ensemble.check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
-    else:
-        bad = sorted(set(options) & {"dt", "chunk"})
-        if bad:
-            raise ValueError(f"options {', '.join(bad)} apply to method='paper' only")
+    else:  # options of the other scheme are refused by models.check_applies
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
     _check_queue(p, method, options.get("queue"))
     if options.get("queue") is not None:

@@ -47,7 +47,7 @@ import numpy as np
 
 from . import _validate as V
 from . import observables as obs
-from .models import get_model
+from .models import check_applies, get_model
 
 __all__ = ["phase_diagram", "load", "parse_values", "run_chunk", "SweepStore", "StoreWarning", "crossover",
            "fit_crossover"]
@@ -217,9 +217,7 @@ def make_plan(model, gdot, *, seeds=1, seed=0, method=None, streamlines=None, st
     seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
     seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
     method = m.methods[0] if method is None else V.choice("method", method, m.methods)
-    from .models import check_applies
-
-    check_applies(m, {k: v for k, v in kw.items() if k != m.annealing}, method=method, homogeneous=False)
+    check_applies(m, kw, method=method, homogeneous=False)
     if "grid" in kw:  # the fluidity model's alias
         g = kw.pop("grid")
         if streamlines is not None and g is not None and int(g) != int(streamlines):

@@ -155,3 +155,25 @@ def test_sgr_ageing_up_to_its_limit_still_ages():
     assert peaks[0] < peaks[1] < peaks[2], peaks
     with pytest.raises(ValueError, match="tw must be <="):
         jy.sgr_params(1e-2, top * 1.01, protocol="age")
+
+
+def test_declared_option_defaults_are_the_ones_the_runs_use():
+    """Option.default (what a sweep drops as "not given") equals the run function's own
+    default, or the fast stepper's FAST_DEFAULTS where the signature says None."""
+    import inspect
+
+    from jaxyield import epm, fluidity, sgr
+
+    modules = {"fluidity": fluidity, "epm": epm, "sgr-quench": sgr, "sgr-age": sgr, "sgr-cool": sgr}
+    checked = 0
+    for name, module in modules.items():
+        m = jy.get_model(name)
+        sig = inspect.signature(m.run).parameters
+        for opt in m.options:
+            if opt.default is None:
+                continue
+            own = sig[opt.name].default if opt.name in sig else None
+            used = own if own is not None else getattr(module, "FAST_DEFAULTS", {})[opt.name]
+            assert used == opt.default, (name, opt.name, used, opt.default)
+            checked += 1
+    assert checked >= 20
