@@ -6,14 +6,14 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow bench bench-brittle bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
+.PHONY: venv demo test test-slow docs notebooks lab bench bench-brittle bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e '.[test,docs]'
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 >/dev/null
 	$(BIN)/python -m jaxyield._native
 	touch $(STAMP)
@@ -29,11 +29,25 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow -n 2 --dist loadfile
 
+# the documentation site in site/ (warnings are errors): the generated pages first
+docs: $(STAMP)
+	$(BIN)/python scripts/docs_pages.py
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict --quiet
+
+# execute every notebook at its small size and save it with its outputs (figures included)
+notebooks: $(STAMP)
+	$(BIN)/python scripts/run_notebooks.py
+
+# JupyterLab on the notebooks (installs the notebooks extra first)
+lab: $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[notebooks]'
+	$(BIN)/python -m jupyter lab notebooks/
+
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3
 
 # fluidity fast scheme against the paper's at two brittle, slow points: 30 paper and 120 fast
-# seeds each (about 100 min on one core; resumes an interrupted run): docs/bench_fluidity_brittle.md
+# seeds each (about 100 min on one core; resumes an interrupted run): docs/benchmarks.md
 bench-brittle: $(STAMP)
 	$(BIN)/python scripts/bench_fluidity_brittle.py --seeds 30 --fast-seeds 120 --batch 15 --out out
 
@@ -56,13 +70,12 @@ figures-epm: $(STAMP)
 	$(BIN)/python scripts/fig4_epm.py --out out --quiet
 	$(BIN)/python scripts/fig5_epm.py --out out --quiet
 
-# SGR: SI Figs. 3, 2 and 1 (quench, cooling, ageing at x = 0.3), our fast stepper, panel b at 4 seeds;
-# quench and cooling at the paper's M = 80000 (about 6 and 4 min on 2 cores), ageing at M = 8000 (at
-# 80000 the ageing figure takes about 20 min: docs/sgr_age.png)
+# SGR: SI Figs. 3, 2 and 1 (quench, cooling, ageing at x = 0.3), our fast stepper, panel b at 4 seeds,
+# at the paper's M = 80000: about 6, 4 and 3-7 min on 2 cores (docs/models/sgr.md)
 figures-sgr: $(STAMP)
 	$(BIN)/python scripts/fig_sgr.py --protocol quench --out out --quiet
 	$(BIN)/python scripts/fig_sgr.py --protocol cool --out out --quiet
-	$(BIN)/python scripts/fig_sgr.py --protocol age --elements 8000 --out out --quiet
+	$(BIN)/python scripts/fig_sgr.py --protocol age --out out --quiet
 
 # SGR phase planes of the athermal protocols (7 x 7 points x 4 seeds, N = 20, M = 80000) as
 # colour maps like Fig. 5: docs/sgr_{quench,cool}_plane.png; stores under out/ (a rerun resumes)
@@ -89,4 +102,4 @@ bench-fit: $(STAMP)
 	$(BIN)/python scripts/bench_fit.py --out out
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out site .pytest_cache

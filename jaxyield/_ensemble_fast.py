@@ -20,7 +20,7 @@ go to a second, unsorted queue; each chunk takes from it the entries no later th
 main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a chunk, the
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
-an earlier entry of the same chunk.  Measured bias and cost: README, SGR.  With
+an earlier entry of the same chunk.  Measured bias and cost: docs/models/sgr.md.  With
 ``queue="native"`` (SGR ageing's default where it builds, see jaxyield.sgr.fast_config) a
 thermal step's queue runs instead in :mod:`jaxyield._native`: one yield at a time in exact
 time order from a binary heap, the same physics, its own random streams, about 3x cheaper
@@ -346,7 +346,7 @@ def _prefix_sum(x):
     """Inclusive prefix sum of a float32 vector of small integers (exact while the total
     is below 2^24), by 32-wide triangular products, recursively over the block totals.
     On the CPU this is 2-4x faster than jnp.cumsum at the sizes of a block or a queue
-    chunk, and several times faster over the 50k words of a rebuild (measured; README,
+    chunk, and several times faster over the 50k words of a rebuild (measured; docs/models/sgr.md,
     SGR per-step cost)."""
     b = x.shape[0]
     blocks = jnp.pad(x, (0, -b % 32)).reshape(-1, 32)

@@ -3,7 +3,7 @@ its 20 rounds written out, so that XLA fuses a whole draw into one kernel.
 
 Why not JAX's own keys: XLA:CPU lowers JAX's threefry to a rolled loop of five trips
 (about 22 small operations each), so each draw of a few hundred numbers costs ~110 tiny
-kernels, as much as the rest of a yield-queue chunk (measured; README, SGR).  JAX's
+kernels, as much as the rest of a yield-queue chunk (measured; docs/models/sgr.md).  JAX's
 Philox keys are unrolled but fail to lower under ``shard_map`` on the CPU (the phase
 diagrams' multi-device path).  Here the same hash is plain uint32 arithmetic, registered
 with :func:`jax.extend.random.define_prng_impl`, so ``jax.random.exponential``,

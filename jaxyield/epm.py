@@ -105,7 +105,7 @@ def epm_init(p: EPMParams, key, n, m, dt) -> EPMState:
 # step's stress jumps predicted in its force balance (a running average, weight 0.3) and
 # the prediction's miss bounded by 0.0025 strain.  Against a fine run (dl_max 5e-4,
 # h_max 1) they are as close as the earlier default (dl_max 0.0025 without prediction),
-# in 2.6-3.5x fewer steps (README, EPM speed against error).
+# in 2.6-3.5x fewer steps (docs/models/epm.md, speed against error).
 FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
 
 

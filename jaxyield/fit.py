@@ -57,7 +57,7 @@ def _fl_y0(p):
 
 # The homogeneous system is not stiff (see jaxyield.fluidity.solve_homogeneous): Tsit5
 # against Kvaerno5 (Chord root finder) gave peaks 1e-11 instead of 1e-9 from the closed
-# form, 10x faster solves, half the compile time of a curve fit (README, fits), with the
+# form, 10x faster solves, half the compile time of a curve fit (docs/fitting.md), with the
 # same step cap as the model's solve (fl.DSTRAIN_MAX strain).
 _SOLVER = dfx.Tsit5()
 DSTRAIN_MAX = fl.DSTRAIN_MAX

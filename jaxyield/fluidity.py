@@ -16,8 +16,8 @@ grid (uniform from 0, possibly padded by repeats of its last value):
 * :func:`solve_banded` with ``method="fast"`` -- method of lines on N cells, the noise as
   the additive SDE term (delta/sqrt 12) cos(pi y) dW on sigma.  Its force-balance
   fluctuation mode (rate G/eta) is eliminated adiabatically; the slow (sigma, log tau)
-  SDE is integrated by drift-implicit Euler-Maruyama in diffrax, adaptive steps, with an
-  O(N) structured linear solver.
+  SDE is integrated in diffrax with adaptive steps by Kvaerno5 (the default) or
+  drift-implicit Euler-Maruyama (``scheme="euler"``), with an O(N) structured linear solver.
 * :func:`solve_banded` with ``method="paper"`` -- the published scheme: explicit Euler,
   Dt = 0.01, after every step sigma += r delta sqrt(Dt) cos(pi y), r ~ U(-1/2, 1/2).
 

@@ -125,7 +125,7 @@ _ENSEMBLE_STEPPER_OPTIONS = (
     Option("h_max", "fast method's longest step [tau0] (default 10)", default=10.0, methods=("fast",)),
     Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)", default=0.01,
            methods=("fast",)),
-    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025)",
+    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025; SGR ageing on the native queue 1e-3)",
            methods=("fast",)),
     Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; "
            "default 0.3)", default=0.3, methods=("fast",)),
@@ -232,7 +232,7 @@ def _register_builtin():
             Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
             Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
             Option("l0", "mesoscopic length [Ly] (>= 0), default 1e-3"),
-            Option("delta", "noise amplitude / gdot (>= 0), default 0.01"),
+            Option("delta", "noise amplitude / gdot (0 .. 1), default 0.01"),
             Option("rtol", "step tolerance of the fast / homogeneous solver (default 1e-5 / 1e-10)",
                    methods=("fast", fluidity.HOMOGENEOUS_METHOD)),
             Option("scheme", "fast method's integrator: kvaerno5 (default) or euler", kind="str",

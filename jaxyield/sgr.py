@@ -32,7 +32,7 @@ any x >= 0, :class:`ThermalTrapLaw`) runs with our fast stepper (the default): h
 integrated along each step's linear paths, an active set bounded by the hazard over a time
 horizon, yields processed in time order (see jaxyield._ensemble_fast); or with the paper's
 scheme, every element yielding with probability r Dt a step.  Against the renewal curve
-both sit within about 0.1% (README, SGR).
+both sit within about 0.1% (docs/models/sgr.md).
 """
 
 from __future__ import annotations
@@ -322,13 +322,13 @@ def sgr_law(p: SGRParams):
 # The fast method's SGR defaults, as the EPM's (jaxyield.epm.FAST_DEFAULTS): steps of up to
 # 0.01 strain on any streamline with the step's stress jumps predicted in its force balance.
 # Against a fine run (dl_max 1e-3, h_max 1) as close as the earlier default (dl_max 0.0025
-# without prediction) in 3-4x fewer steps (README, SGR speed against error).
+# without prediction) in 3-4x fewer steps (docs/models/sgr.md, speed against error).
 FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
 
 # Ageing (thermal) runs the native yield queue where it builds (queue "auto"), else the XLA
 # one.  Its default lag_max is smaller: with exact in-step cascades, steps of 0.0025
 # stress-drop strain gave S_max 10% high at M = 2000 (z = 2.4 against the paper's scheme);
-# at 1e-3 it is within noise of the paper's and of the XLA queue's (README, "The native
+# at 1e-3 it is within noise of the paper's and of the XLA queue's (docs/models/sgr.md, "The native
 # thermal queue"), at 15-20% more steps at M = 80000 and none more at slow shear.
 AGE_QUEUE = "auto"
 NATIVE_LAG_MAX = 1e-3
@@ -613,7 +613,7 @@ def steady_value(p: SGRParams):
 
 
 PAST_PEAK = 3.0  # athermal windows end max(PAST_PEAK, peak) past the renewal curve's first peak
-PAST_PEAK_AGE = 2.0  # ageing windows end PAST_PEAK_AGE past it (README: where S_max and B_max fall)
+PAST_PEAK_AGE = 2.0  # ageing windows end PAST_PEAK_AGE past it (docs/models/sgr.md: where S_max and B_max fall)
 
 
 def default_strain_max(p: SGRParams):
@@ -624,7 +624,7 @@ def default_strain_max(p: SGRParams):
     within 1.4 of the banded peak for the athermal protocols (x0 = 1.1 ... 1.5, gdot =
     1e-3 ... 0.1), whose deep quenches and slow cooling peak late.  In ageing (x = 0.3,
     t_w = 1e1 ... 1e10, gdot = 1e-4 ... 0.1, M = 8000) every S_max comes within 0.8 of the
-    renewal peak and, where S_max > 2, B_max within 0.5 (README).  A young (ductile)
+    renewal peak and, where S_max > 2, B_max within 0.5 (docs/models/sgr.md).  A young (ductile)
     sample's B_max is the largest fluctuation of its steady flow, so any window sets it."""
     with x64():
         mean = float(_law_mean(p))

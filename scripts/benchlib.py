@@ -101,7 +101,14 @@ def write_json(path, obj):
 def write_report(path, text, obj):
     """Write ``text`` to ``path`` and ``obj`` as JSON next to it (same name, .json).
 
-    Returns the JSON file's path."""
+    ``obj`` gets the run's ``date`` and ``machine`` (CPU count and architecture) unless it
+    has them: the benchmarks page (scripts/docs_pages.py) prints both.  Returns the JSON
+    file's path."""
+    import platform
+    import time
+
+    obj = {"date": time.strftime("%Y-%m-%d"),
+           "machine": f"{os.cpu_count()} CPU cores ({platform.machine() or 'unknown'})", **obj}
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         f.write(text)

@@ -6,7 +6,7 @@
 (b) measured against predicted B_max over the plane (the linear theory at the run's noise,
     jaxyield.stability.fluidity_stability, tau diffusion kept).
 (c) the diffusive cutoff: the largest predicted B_max over ages tw <= TW_MAX against gdot,
-    with the measured rows of Fig. 3's cutoff runs (README: brittle yielding, B_max >= 10,
+    with the measured rows of Fig. 3's cutoff runs (docs/phase-diagrams.md: brittle yielding, B_max >= 10,
     stops below gdot ~ 6.7e-6 at l0 = 1e-3).
 (d) the stability figure's panels at gdot = 1e-3, tw = 1e6 are drawn separately
     (docs/stability_fluidity_lsa.png, with 16 banded seeds).
@@ -31,7 +31,7 @@ from jaxyield.results import dumps
 CUTOFF_GDOT = [1e-6, 2e-6, 3e-6, 5e-6, 1e-5, 2e-5, 3e-5]
 TW_MAX = 1e16
 LEVEL = 10.0
-MEASURED_CUTOFF = {1e-6: 0.067, 3e-6: 0.069, 1e-5: 149.0, 3e-5: 9.3e4}  # README, Fig. 3 cutoff rows (l0 = 1e-3)
+MEASURED_CUTOFF = {1e-6: 0.067, 3e-6: 0.069, 1e-5: 149.0, 3e-5: 9.3e4}  # docs/phase-diagrams.md, Fig. 3 cutoff rows (l0 = 1e-3)
 
 
 def main(argv=None):

@@ -1,14 +1,19 @@
-"""The code speaks of itself, not of how it came to be: no tracked source, test, script or
-notebook narrates development (work sessions, issue numbers, temporary paths, dated logs).
-History lives in git and CHANGELOG.md."""
+"""The project speaks of itself, not of how it came to be: no tracked text file (code, tests,
+scripts, notebooks, README, docs pages and data) narrates development (work sessions, issue
+numbers, temporary paths, dated logs). History lives in git and CHANGELOG.md, whose release
+dates are its own; benchmark files carry the date of their run."""
 
 import os
 import re
 import subprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-WHERE = ("jaxyield/", "tests/", "scripts/", "notebooks/", ".ci/", "Makefile", "pyproject.toml")
-TEXT = (".py", ".cc", ".ipynb", ".toml", ".cfg", ".txt", "Makefile", "run")
+WHERE = ("jaxyield/", "tests/", "scripts/", "notebooks/", "docs/", ".ci/", "Makefile", "pyproject.toml",
+         "README.md", "CHANGELOG.md", "mkdocs.yml", "LICENSE", ".gitignore")
+TEXT = (".py", ".cc", ".ipynb", ".toml", ".cfg", ".txt", ".md", ".json", ".jsonl", ".yml", ".yaml",
+        "Makefile", "run", "LICENSE", ".gitignore")
+# where a date is the point: release dates, and the date a benchmark ran
+DATES_BELONG = ("CHANGELOG.md", "docs/benchmarks.md")
 PATTERNS = {
     "a work session": re.compile(r"\b[Ss]essions? (?:\d+|one|two|three)\b|\b(?:this|last|next|earlier) session\b"),
     "an issue number": re.compile(r"\b[Ii]ssues? #?\d+\b"),
@@ -35,6 +40,9 @@ def test_no_tracked_file_narrates_development():
         with open(os.path.join(ROOT, name), encoding="utf-8", errors="replace") as fh:
             for i, line in enumerate(fh, 1):
                 for what, pat in PATTERNS.items():
+                    if what == "a dated log entry" and (name in DATES_BELONG or (
+                            name.startswith("docs/bench_") and name.endswith((".json", ".jsonl")))):
+                        continue
                     if pat.search(line):
                         hits.append(f"{name}:{i}: {what}: {line.strip()[:100]}")
     assert not hits, "\n".join(hits[:40])

@@ -1,5 +1,6 @@
 """Execute every notebook in notebooks/ at its small size and check that it runs and plots."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -29,13 +30,25 @@ def test_notebooks_exist():
 
 
 @each
-def test_notebook_is_committed_without_outputs(notebook):
+def test_notebook_is_committed_with_outputs(notebook):
+    # committed as scripts/run_notebooks.py (make notebooks) leaves it: run top to bottom
+    # at the committed size, SMALL = True, so the outputs are what the committed code gives
     nb = nbformat.read(notebook, as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert not cell.outputs and cell.execution_count is None
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), "not run top to bottom once"
+    outputs = [o for c in code for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "no figure in the outputs"
+    assert not [c for c in code if "execution" in c.metadata], "timing metadata left in"
     params = _parameter_cells(nb)
-    assert len(params) == 1 and "SMALL" in params[0].source
+    assert len(params) == 1
+    sets = re.findall(r"^SMALL\s*=\s*(\w+)", params[0].source, re.M)
+    assert sets and sets[-1] == "True", sets
+    # the first markdown cell gives both run times and how to run the full size
+    intro = next(c.source for c in nb.cells if c.cell_type == "markdown")
+    assert re.search(r"about \d+ s on 2 cores", intro), "no small-size run time"
+    assert re.search(r"(?:about|more than) \d+ min on 2 cores", intro), "no full-size run time"
+    assert "`SMALL = False`" in intro and "make lab" in intro
 
 
 @each_run
