@@ -180,3 +180,34 @@ def test_site_builds_without_warnings(tmp_path):
                        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "site" / "api" / "index.html").exists()
+
+
+def test_cited_tests_and_scripts_exist():
+    """Every test the docs cite (tests/f.py::name, and ::name or `test_name` after it on the
+    same line) is a test function of that file, and every cited script exists."""
+    token = re.compile(r"tests/(test_\w+\.py)(?:::(\w+))?|::(test_\w+)|`(test_\w+)`|scripts/(\w+\.py)")
+    bad, n = [], 0
+    for page in PAGES:
+        for line in page.read_text(encoding="utf-8").splitlines():
+            current = None
+            for m in token.finditer(line):
+                f, name, cont, bare, script = m.groups()
+                if script:
+                    n += 1
+                    if not (ROOT / "scripts" / script).is_file():
+                        bad.append(f"{_rel(page)}: scripts/{script}")
+                    continue
+                if f:
+                    current = f
+                    if not (ROOT / "tests" / f).is_file():
+                        bad.append(f"{_rel(page)}: tests/{f}")
+                        current = None
+                        continue
+                name = name or cont or bare
+                if name and current:
+                    n += 1
+                    src = (ROOT / "tests" / current).read_text(encoding="utf-8")
+                    if not re.search(rf"^def {name}\(", src, re.M):
+                        bad.append(f"{_rel(page)}: tests/{current}::{name}")
+    assert n > 100, n
+    assert not bad, "\n".join(bad)
