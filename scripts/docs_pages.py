@@ -159,9 +159,10 @@ def _when(name, d):
 
 
 def _table(rows, columns):
+    """benchlib.table with "|" escaped in headers and cells (headers such as |ΔS|/std)."""
     import benchlib
 
-    return benchlib.table(rows, columns)
+    return benchlib.table(rows, [(_cell(h), lambda r, f=f: _cell(f(r))) for h, f in columns])
 
 
 def _simple(rows, keys, headers=None):
@@ -189,6 +190,20 @@ def _fluidity(name, d):
             "Kvaerno5, each at four tolerances; wall times are warm medians of a jitted kernel, and Σ err is "
             "the largest relative error against the closed form `homogeneous_exact`.", ""
             ] + _table(d["rows"], bench_fluidity.COLUMNS)
+
+
+def _fluidity_banded(name, d):
+    import bench_fluidity
+
+    cols = bench_fluidity.COLUMNS
+    a = d.get("args", {})
+    cmd = d.get("command") or f"python scripts/bench_fluidity.py --seeds {a.get('seeds')} --repeats {a.get('repeats')}"
+    return [f"`make bench` (`{cmd}`, {d.get('mode', '')}); {_when(name, d)}.", "",
+            "Banded runs at four points (γ̇̄, t_w): our fast scheme against the paper's explicit Euler (Δt = 0.01) "
+            "with the same number of seeds on the same 300-cell grid, and the paper's scheme on its published 3000 "
+            "cells for scale. Noise paths differ between the methods by construction, so the errors are in units "
+            "of the paper's seed-to-seed std.", ""] + [f"- {n}" for n in d.get("notes", [])] + [""
+            ] + _table(d["rows"], cols)
 
 
 def _brittle(name, d):
@@ -271,6 +286,7 @@ def _fit(name, d):
 
 
 BENCHES = [  # (file, section title, renderer)
+    ("bench_fluidity.json", "Fluidity: speed against error", _fluidity_banded),
     ("bench_fluidity_homogeneous.json", "Fluidity: the homogeneous solve", _fluidity),
     ("bench_fluidity_brittle.json", "Fluidity: fast against the paper's scheme at brittle points", _brittle),
     ("bench_epm.json", "Elastoplastic model: speed against error", _epm),

@@ -6,11 +6,14 @@ test suite runs), with a limit of 900 s a cell.  The executed notebook is writte
 its outputs, figures included, so that it reads in JupyterLab or on GitHub without running.
 
 What would change from run to run or name this machine is kept out: cells' timing
-metadata ("execution") are removed, and progress bars are switched off (TQDM_DISABLE=1
-in the kernel's environment).  A notebook is not written, and the script exits 1 with one
-line naming the notebook and the cell, if an output holds an error, a path under /tmp/, a
-date (YYYY-MM-DD; tests/test_history.py refuses both in tracked files) or the absolute
-path of the checkout or of the home folder.
+metadata ("execution") are removed, consecutive stream outputs of a cell are merged (how
+its printing was split into messages varies), and progress bars are switched off
+(TQDM_DISABLE=1 in the kernel's environment; MPLBACKEND is dropped from it, so that
+figures are drawn inline as in Jupyter).  Wall times that a notebook prints are its
+content and stay.  A notebook is not written, and the script exits 1 with one line naming
+the notebook and the cell, if an output holds an error, a path under /tmp, a date
+(YYYY-MM-DD; tests/test_history.py refuses both in tracked files) or the absolute path of
+the checkout or of the home folder.
 
     make notebooks                                     # all of them
     .venv/bin/python scripts/run_notebooks.py          # the same
@@ -31,8 +34,8 @@ import nbformat
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
 CELL_TIMEOUT = 900  # seconds a cell
-# the patterns of tests/test_history.py
-TEMP_PATH = re.compile(r"(?<![\w.])/tmp/")
+# the patterns of tests/test_history.py (the first spelt so that it does not match itself)
+TEMP_PATH = re.compile(r"(?<![\w.])/[t]mp/")
 DATE = re.compile(r"\b20\d\d-[01]\d-[0-3]\d\b")
 # and this machine's folders: the checkout's and the home folder's absolute paths
 HERE = re.compile("|".join(re.escape(str(p)) for p in {ROOT, Path.home()} if len(str(p)) > 1))
@@ -70,7 +73,7 @@ def problem(cell):
         if o.output_type == "error":
             return f"error: {o.get('ename', '')}: {o.get('evalue', '')}".strip()[:300]
         # the file is grepped whole (figures' base64 too) for the first two
-        for what, pat, images in (("a path under /tmp/", TEMP_PATH, True), ("a date", DATE, True),
+        for what, pat, images in (("a path under /tmp", TEMP_PATH, True), ("a date", DATE, True),
                                   ("a local folder", HERE, False)):
             text = _text(o, images)
             if pat.search(text):
@@ -80,35 +83,48 @@ def problem(cell):
 
 
 def strip(nb):
-    """Remove what changes from run to run: the cells' timing metadata."""
+    """Remove what changes from run to run: the cells' timing metadata, and how a cell's
+    printing happened to be split into stream outputs (consecutive ones are merged)."""
     for cell in nb.cells:
         cell.metadata.pop("execution", None)
-        for o in cell.get("outputs", []):
+        if cell.cell_type != "code":
+            continue
+        merged = []
+        for o in cell.outputs:
             o.get("metadata", {}).pop("execution", None)
+            if merged and o.output_type == "stream" and merged[-1].output_type == "stream" \
+                    and merged[-1].name == o.name:
+                merged[-1].text += o.text
+            else:
+                merged.append(o)
+        cell.outputs = merged
     return nb
 
 
 def run(path):
     """Execute one notebook; write it and return (seconds, None), or return (seconds, why not)."""
     nb = nbformat.read(path, as_version=4)
+    at = [None]  # the cell running
+
+    def started(cell, cell_index, **kw):
+        at[0] = cell_index
+
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3", record_timing=False,
-                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
+                                     resources={"metadata": {"path": str(NOTEBOOKS)}}, on_cell_start=started)
     t0 = time.perf_counter()
     try:
         client.execute()
     except nbclient.exceptions.CellExecutionError:
         pass  # the failing cell's error output is found below
-    except nbclient.exceptions.CellTimeoutError as e:
-        return time.perf_counter() - t0, f"a cell ran past {CELL_TIMEOUT} s ({str(e).splitlines()[0][:120]})"
+    except Exception as e:  # a cell past its time, a kernel that died or did not start
+        why = (str(e).strip().splitlines() or [""])[0][:160]
+        where = "before the first cell" if at[0] is None else f"cell {at[0]}"
+        return time.perf_counter() - t0, f"{where}: {type(e).__name__}: {why}"
     wall = time.perf_counter() - t0
-    code = 0
     for i, cell in enumerate(nb.cells):
-        if cell.cell_type != "code":
-            continue
-        code += 1
-        why = problem(cell)
+        why = problem(cell) if cell.cell_type == "code" else None
         if why:
-            return wall, f"cell {i} (code cell {code}): {why}"
+            return wall, f"cell {i} (In [{cell.execution_count}]): {why}"
     nbformat.write(strip(nb), path)
     return wall, None
 
@@ -117,8 +133,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("notebooks", nargs="*", help="notebooks to run (default: all in notebooks/)")
     args = ap.parse_args(argv)
-    # the kernel inherits this environment
+    # the kernel inherits this environment; without MPLBACKEND (make exports Agg) it draws
+    # figures inline, as in Jupyter
     os.environ["TQDM_DISABLE"] = "1"
+    os.environ.pop("MPLBACKEND", None)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     failed = 0
     for path in notebooks(args.notebooks):

@@ -1,7 +1,7 @@
 """The documentation is executed and checked against the code it describes.
 
 - every ```python block of the README and of the docs pages runs, a page's blocks in order
-  in one namespace, in a fresh working directory;
+  in one namespace, in a fresh working directory (the costlier pages in `make test-slow`);
 - every ``jaxyield ...`` line of a ```bash block parses with the CLI's own parser, every
   ``python scripts/X.py`` names a script and every ``make T`` a Makefile target;
 - the generated pages (CLI and API reference, benchmarks) equal what their sources give;
@@ -41,6 +41,10 @@ def _rel(p):
 
 
 WITH_PYTHON = [p for p in PAGES if blocks(p, "python")]
+# The README's and the guide pages' examples run in `make test` (about 80 s on one core, most
+# of it compiling); the model, stability and fitting pages' compile kernels of their own
+# (about 85 s more) and run in `make test-slow`.
+SLOW_PAGES = {"docs/models/epm.md", "docs/models/sgr.md", "docs/stability.md", "docs/fitting.md"}
 
 
 def test_fences_are_found(tmp_path):
@@ -51,7 +55,8 @@ def test_fences_are_found(tmp_path):
     assert blocks(sample, "python") == ["x = 1\n  y = 2\n"] and blocks(sample, "bash") == ["ls\n"]
 
 
-@pytest.mark.parametrize("page", WITH_PYTHON, ids=[_rel(p) for p in WITH_PYTHON])
+@pytest.mark.parametrize("page", [pytest.param(p, marks=pytest.mark.slow) if _rel(p) in SLOW_PAGES else p
+                                  for p in WITH_PYTHON], ids=[_rel(p) for p in WITH_PYTHON])
 def test_python_blocks_run(page, tmp_path, monkeypatch):
     import matplotlib
 

@@ -1,4 +1,5 @@
-"""Execute every notebook in notebooks/ at its small size and check that it runs and plots."""
+"""Every notebook in notebooks/ is committed with the outputs of its small size (SMALL = True),
+and executes at that size and plots."""
 
 import re
 from pathlib import Path
@@ -11,8 +12,8 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 ALL = sorted(NOTEBOOKS.glob("*.ipynb"))
 each = pytest.mark.parametrize("notebook", ALL, ids=[p.stem for p in ALL])
-# Executing a notebook costs a fresh kernel and its own compilations: 35-70 s for these three
-# on 2 cores, a third of the default suite's time.  `make test-slow` runs them; the default
+# Executing a notebook costs a fresh kernel and its own compilations: 70-110 s for these three
+# on 2 cores (60-80 s for the other two), too much for the default suite.  `make test-slow` runs them; the default
 # suite runs the other notebooks (and checks every notebook's form above and below).
 SLOW_TO_RUN = {"02_epm", "03_phase_diagrams", "05_stability_and_fitting"}
 each_run = pytest.mark.parametrize(
