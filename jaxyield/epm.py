@@ -158,8 +158,8 @@ def check_sweep(p, method, streamlines, options):
 
 def run_cost(p, strain_max):
     """Relative cost of one banded run (for ordering a sweep): the strain window.  Over
-    Fig. 5's plane (window 3, M = 80000) the fast method's cost is nearly uniform: 4.6 to
-    15 s a run, median 7.4 s, with no trend in gdot strong enough to order by."""
+    Fig. 5's plane (window 3, M = 80000) the fast method's cost is nearly uniform, with no
+    trend in gdot strong enough to order by."""
     return float(strain_max)
 
 

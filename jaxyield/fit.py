@@ -6,7 +6,7 @@ solution, not the max over save points).  Its derivative is forward mode through
 one solve (diffrax ForwardMode): at the peak d_t Sigma = 0, so the event time's own
 derivative drops out (envelope theorem).  :func:`forward_grad` hands that forward-mode
 gradient to reverse mode (jax.grad, optax) through a custom VJP: a gradient costs one solve
-with a tangent per parameter, about 2-2.5x the value alone (make bench-fit).
+with a tangent per parameter, about 1.6-1.9x the value alone (make bench-fit).
 
 (a) :func:`fit_overshoot`: the annealing parameter (fluidity: tw, fitted in log tw) giving
 a target ``peak`` or ``overshoot`` (peak - steady stress) at each of a row of gdot values:
@@ -582,7 +582,7 @@ def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_
     least squares (optax L-BFGS on log parameters within CURVE_PARAMS' bounds); returns a
     :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
     Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  Models:
-    fluidity (the diffrax solve; tw, eta, G, tau0, gdot), epm (the master equation;
+    fluidity (the homogeneous curve; tw, eta, G, tau0, gdot), epm (the master equation;
     ltilde, eta, tau0, gdot) and sgr (the renewal curve of ``protocol``: age (tw, x, ...),
     cool (alpha, x0, ...) or quench (x0, ...), each with eta, tau0, gdot).  method
     (fluidity only): "exact" (default; the closed form of the homogeneous curve) or "ode"
