@@ -53,7 +53,9 @@ def notebooks(names):
                 out.append(cand.resolve())
                 break
         else:
-            sys.exit(f"no notebook {name!r} (looked under {NOTEBOOKS.relative_to(ROOT)}/)")
+            print(f"run_notebooks.py: error: no notebook {name!r} (looked under "
+                  f"{NOTEBOOKS.relative_to(ROOT)}/)", file=sys.stderr)
+            sys.exit(2)
     return out
 
 
