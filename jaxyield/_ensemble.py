@@ -38,14 +38,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-import numpy as np
 
 from . import _ensemble_fast
 from . import _validate as V
 from . import observables as obs
 from ._flow import force_balance, kick_rows, kick_sizes, total_stress
-from ._runtime import compiled
-from .results import Curves, Status, make_curves
+from .results import Status, make_curves
 
 
 # --------------------------------------------------------------------------- yield laws
@@ -361,19 +359,3 @@ def member_bytes(method, streamlines, options, capacity, per_element_bytes=0):
     if method == "fast":
         return 8 * 4 * capacity, (36 + per_element_bytes) * state
     return (40 + 5 * per_element_bytes) * state + 8 * 4 * capacity, 0
-
-
-def run_seeds(kind, static, solve_one, p, keys, strain, batch, fast):
-    """Every seed of one state point through one compiled kernel: ``solve_one(p, key,
-    strain) -> Curves`` vmapped over keys in batches of ``batch`` (the last padded by
-    repeating its key), compiled once per (kind, static, shapes).  Returns (Curves of
-    numpy arrays over the len(keys) seeds, compile seconds)."""
-    seeds = keys.shape[0]
-    n_batches = -(-seeds // batch)
-    padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
-    fn = jax.vmap(solve_one, in_axes=(None, 0, None))
-    exe, comp = compiled(kind, static, fn, p, padded[:batch], strain, out=lambda leaves: Curves(*leaves),
-                         compiler_options=FAST_COMPILER_OPTIONS if fast else None)
-    runs = [jax.tree_util.tree_map(np.asarray, exe(p, padded[i * batch:(i + 1) * batch], strain))
-            for i in range(n_batches)]
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:seeds], *runs), comp

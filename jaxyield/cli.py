@@ -43,10 +43,11 @@ on stderr naming the cause, exit status 1.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
+
+from .io import read_curves, write_curves  # noqa: F401  (the CLI's file format, importable from here)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -63,9 +64,7 @@ def _flag(name):
 
 
 def _parser():
-    from . import __version__
-    from .models import _REGISTRY
-
+    from ._version import __version__
     p = _Parser(prog="jaxyield", description="Ductile and brittle yielding simulator.")
     p.add_argument("--version", action="version", version=f"jaxyield {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -94,8 +93,6 @@ def _parser():
 
 
 def _sweep_parsers(sub):
-    from .models import _REGISTRY
-
     pd = sub.add_parser("phase-diagram", help="S_max, B_max, overshoot over a (gdot x annealing) plane")
     models = pd.add_subparsers(dest="model", required=True, parser_class=_Parser)
     for model in _entry_models():
@@ -104,7 +101,8 @@ def _sweep_parsers(sub):
         _annealing_args(mp, model, "values: a:b:n (log-spaced) or v1,v2,...; ")
         mp.add_argument("--seeds", default="1", help="realisations per point (>= 1)")
         mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
-        mp.add_argument("--out", required=True, help="results folder (resumable store)")
+        mp.add_argument("--out", default=None, help="results folder: a resumable store, written as the sweep runs "
+                                                    "(without it the results are printed and nothing is kept)")
         mp.add_argument("--method", default=None, help="banded: " + ", ".join(model.methods))
         mp.add_argument("--streamlines", default=None, help="y-resolution (default: the method's)")
         mp.add_argument("--strain-max", default=None, help="one strain window for all points (default: per point)")
@@ -124,71 +122,50 @@ def _sweep_parsers(sub):
         mp.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     sp = sub.add_parser("stability", help="linear stability of the homogeneous base state (SI section 1)")
     sm = sp.add_subparsers(dest="model", required=True, parser_class=_Parser)
-    fp = sm.add_parser("fluidity", help="fluidity model: autodiff Jacobians along the homogeneous run")
-    fp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
-    fp.add_argument("--tw", required=True, help="sample age at the start of shear [tau0]")
-    fp.add_argument("--k", default=str(np.pi), help="the mode's wavenumber, m*pi (default pi)")
-    fp.add_argument("--eta", default="0.05", help="solvent viscosity (default 0.05)")
-    fp.add_argument("--l0", default="1e-3", help="diffusion length of tau (default 1e-3)")
-    fp.add_argument("--delta", default="0.01", help="noise amplitude relative to gdot (default 0.01)")
-    fp.add_argument("--cells", default=None, help="grid of the model's vector field (default 300)")
-    fp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
-    fp.add_argument("--banded", action="store_true", help="also run the banded model for the measured B_max")
-    fp.add_argument("--seeds", default=None, help="banded realisations (default 4)")
-    fp.add_argument("--seed", default=None, help="base random seed of the banded runs (default 0)")
-    fp.add_argument("--streamlines", default=None, help="cells of the banded runs (default 300)")
-    _report_args(fp)
-    ep = sm.add_parser("epm", help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes")
-    ep.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
-    ep.add_argument("--ltilde", required=True, help="width of the initial strain distribution (> 0)")
-    _ensemble_args(ep, (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength of the banded runs")))
-    ep.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
-    ep.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
-    _report_args(ep)
-    gp = sm.add_parser("sgr", help="SGR: athermal (cool, quench) quasi-static force balance on the renewal curve; "
-                                   "thermal ageing (age) by the tangent of the cohort form")
-    gp.add_argument("--protocol", default="quench", help="age, cool or quench (default quench)")
-    gp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
-    gp.add_argument("--tw", default=None, help="ageing time (age)")
-    gp.add_argument("--x", default=None, help="noise temperature of ageing and shear (age; default 0.3)")
-    gp.add_argument("--x0", default=None, help="equilibrium temperature of the start (quench: its annealing)")
-    gp.add_argument("--alpha", default=None, help="cooling rate (cool)")
-    _ensemble_args(gp, (("eta", "0.05", "solvent viscosity"), ("w", "0.05", "coupling strength"),
-                        ("delta", "1e-3", "seed amplitude of the trap depths")))
-    gp.add_argument("--strain-max", default=None, help="window (default: the renewal curve's peak + 0.3)")
-    gp.add_argument("--banded", action="store_true", help="also run the banded ensemble (paper scheme) to measure")
-    gp.add_argument("--dt", default=None, help="time step of the banded runs (default 0.05)")
-    gp.add_argument("--noise-samples", default=None,
-                    help="age: realisations of the linear noise approximation (default 16; its rms has a relative "
-                         "error of about 1/sqrt(2K))")
-    _report_args(gp)
+    for model in _entry_models():
+        analysed = [v for v in _variants(model) if v.stability is not None]
+        if not analysed:
+            continue
+        mp = sm.add_parser(model.name, help=" / ".join(dict.fromkeys(v.stability.help for v in analysed)))
+        if model.variant_option:
+            mp.add_argument(_flag(model.variant_option), default=None,
+                            help=f"{', '.join(model.variants)} (default {model.variant_default})")
+        mp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
+        _annealing_flags(mp, model, "", analysed)
+        seen = {a.dest for a in mp._actions}
+        for v in analysed:
+            _add_options(mp, v.stability.options, seen)
+        _report_args(mp)
+    from .fit import fit_models
+    from .models import get_model
+
     ft = sub.add_parser("fit", help="gradient-based fits (optax)")
     fs = ft.add_subparsers(dest="fit", required=True, parser_class=_Parser)
     fo = fs.add_parser("overshoot", help="the annealing giving a target homogeneous peak or overshoot")
-    fo.add_argument("--model", required=True, help="fluidity (fits tw), epm (ltilde) or sgr (see --protocol)")
-    fo.add_argument("--protocol", default=None, help="sgr: age (fits tw), cool (alpha) or quench (x0; default)")
+    fo.add_argument("--model", required=True, help="the model: " + ", ".join(
+        f"{n} (fits {get_model(n).variant(None).overshoot_fit.parameter})" for n in fit_models()))
+    fo.add_argument("--protocol", default=None, help="models with protocols: " + _protocol_help("overshoot_fit"))
     fo.add_argument("--gdot", required=True, help="shear rate(s): v or v1,v2,... or a:b:n (log-spaced)")
     fo.add_argument("--target", required=True, help="target value [G]")
     fo.add_argument("--quantity", default="peak", help="peak (stress) or overshoot (peak - steady stress)")
-    for name, what in (("eta", "solvent viscosity"), ("G", "modulus (fluidity)"), ("tau0", "microscopic time"),
-                       ("x", "noise temperature (sgr age; default 0.3)"),
-                       ("x0", "equilibrium temperature of the start (sgr cool; default 5)")):
-        fo.add_argument("--" + name, default=None, help=f"{what} (default: the model's)")
+    for name, users in _fit_fixed().items():
+        fo.add_argument(_flag(name), default=None, dest="fixed_" + name,
+                        help=f"{name}, held fixed ({', '.join(users)}; default: the model's)")
     fo.add_argument("--rtol", default="1e-6", help="|achieved - target| <= rtol target (default 1e-6)")
     fo.add_argument("--max-iter", default="30", help="L-BFGS iterations at most (default 30)")
     fo.add_argument("--json", action="store_true", help="print one JSON object")
     fc = fs.add_parser("curve", help="model parameters fitted to a measured stress-strain curve")
-    fc.add_argument("--model", required=True, help="fluidity, epm or sgr (its homogeneous curve)")
-    fc.add_argument("--protocol", default=None, help="sgr: age (tw, x), cool (alpha, x0) or quench (x0; default)")
+    fc.add_argument("--model", required=True, help=", ".join(fit_models("curve_fit")) + " (its homogeneous curve)")
+    fc.add_argument("--protocol", default=None, help="models with protocols: " + _protocol_help("curve_fit"))
     fc.add_argument("--data", required=True, help="CSV of strain,stress rows (or a file written by run --out .csv)")
-    fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (fluidity: tw, eta, G, tau0, "
-                                                   "gdot; epm: ltilde, eta, tau0, gdot; sgr: the protocol's "
-                                                   "tw, x, alpha, x0 and eta, tau0, gdot)")
+    fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (" + "; ".join(
+        f"{v.name}: {', '.join(v.curve_fit.bounds)}" for v in _fitted_variants("curve_fit")) + ")")
     fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
     fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
     fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")
-    fc.add_argument("--method", default=None, help="fluidity: exact (the closed form; default) or ode (the "
-                                                    "diffrax solve of the model's vector field)")
+    fc.add_argument("--method", default=None, help="the curve's method, the default first: " + "; ".join(
+        f"{v.name}: {', '.join(v.curve_fit.methods)}" for v in _fitted_variants("curve_fit") if v.curve_fit.methods)
+        + " (fluidity: exact is the closed form, ode the diffrax solve of the model's vector field)")
     fc.add_argument("--max-iter", default="200", help="L-BFGS iterations at most (default 200)")
     fc.add_argument("--json", action="store_true", help="print one JSON object")
     fc.add_argument("--plot", default=None, help="write data and fit to FILE (.png)")
@@ -200,21 +177,35 @@ def _sweep_parsers(sub):
     pl.add_argument("--out", default=None, help="image file (default DIR/phase_diagram.png)")
 
 
-def _ensemble_args(p, own):
-    """A stability subcommand's model flags ``own`` ((name, default, what), ...) and the
-    ensemble's sizes and seeds."""
-    for name, default, what in own + (("streamlines", "20", "streamlines N"), ("elements", "4000", "elements M")):
-        p.add_argument("--" + name, default=default, help=f"{what} (default {default})")
-    p.add_argument("--seeds", default=None, help="realisations of the banded runs (default 4)")
-    p.add_argument("--seed", default=None, help="base random seed of the banded runs (default 0)")
-
-
 def _report_args(p):
     """--json, --plot and the compilation-cache flags of a stability subcommand."""
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", default=None, help="write the figure to FILE (.png)")
     p.add_argument("--cache-dir", default=None, help="persistent compilation cache folder")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+
+
+def _fitted_variants(field):
+    """Every registered model (variants included, parents not) with a fit ``field``."""
+    from .models import _REGISTRY
+
+    return [m for _, m in sorted(_REGISTRY.items()) if getattr(m, field) is not None]
+
+
+def _fit_fixed():
+    """Each fixed parameter of an overshoot fit -> the models that take it."""
+    out = {}
+    for m in _fitted_variants("overshoot_fit"):
+        for name in m.overshoot_fit.fixed:
+            out.setdefault(name, [])
+            if m.family not in out[name]:
+                out[name].append(m.family)
+    return dict(sorted(out.items()))
+
+
+def _protocol_help(field):
+    return "; ".join(f"{v.parent} {v.variant_value} ({getattr(v, field).parameter if field == 'overshoot_fit' else ', '.join(getattr(v, field).bounds)})"
+                     for v in _fitted_variants(field) if v.parent)
 
 
 def _entry_models():
@@ -235,30 +226,43 @@ def _annealing_args(mp, model, what):
         mp.add_argument(_flag(model.annealing), required=True, dest="annealing",
                         help=f"{model.annealing} {what}{model.annealing_help}")
         return
-    mp.add_argument(_flag(model.variant_option), required=True,
-                    help=f"{model.variant_option}: {', '.join(model.variants)}")
-    for v in _variants(model):
+    mp.add_argument(_flag(model.variant_option), default=None,
+                    help=f"{model.variant_option}: {', '.join(model.variants)} (default {model.variant_default})")
+    _annealing_flags(mp, model, what, _variants(model))
+
+
+def _annealing_flags(mp, model, what, variants):
+    if not model.variant_option:
+        mp.add_argument(_flag(model.annealing), required=True, dest="annealing",
+                        help=f"{model.annealing} {what}{model.annealing_help}")
+        return
+    for v in variants:
         if not any(a.dest == v.annealing for a in mp._actions):
             mp.add_argument(_flag(v.annealing), default=None, dest=v.annealing,
-                            help=f"{v.annealing} {what}{v.annealing_help} ({model.variant_option} {v.name.split('-', 1)[1]})")
+                            help=f"{v.annealing} {what}{v.annealing_help} ({model.variant_option} {v.variant_value})")
 
 
 def _option_args(mp, model):
     seen = {a.dest for a in mp._actions}
     for v in _variants(model):
-        for opt in v.options:
-            if opt.name in seen:
-                continue
-            seen.add(opt.name)
-            if opt.kind == "flag":
-                mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
-            else:
-                mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+        _add_options(mp, v.options, seen)
 
 
-def _resolve(a):
+def _add_options(mp, options, seen):
+    for opt in options:
+        if opt.name in seen:
+            continue
+        seen.add(opt.name)
+        if opt.kind == "flag":
+            mp.add_argument(_flag(opt.name), action="store_true", help=opt.help)
+        else:
+            mp.add_argument(_flag(opt.name), default=None, help=opt.help)
+
+
+def _resolve(a, options=lambda v: v.options):
     """The model a parsed command line addresses, with a.annealing set; for a model with
-    variants, flags that belong to another variant are refused (one line)."""
+    variants (its default when the variant option is not given), flags that belong to
+    another variant are refused (one line).  ``options(variant)``: the variant's flags."""
     from .models import get_model
 
     model = get_model(a.model)
@@ -266,9 +270,10 @@ def _resolve(a):
         return model
     value = getattr(a, model.variant_option)
     v = model.variant(value)
-    mine = {v.annealing} | {o.name for o in v.options}
+    value = v.variant_value
+    mine = {v.annealing} | {o.name for o in options(v)}
     for other in _variants(model):
-        for name in [other.annealing] + [o.name for o in other.options]:
+        for name in [other.annealing] + [o.name for o in (options(other) or ())]:
             given = getattr(a, name, None)
             if name not in mine and given not in (None, False):
                 raise ValueError(f"{_flag(name)} does not apply to {model.variant_option} {value} "
@@ -344,10 +349,12 @@ def _phase_diagram(a):
     if a.json:
         print(dumps(out))
     else:
+        where = f" -> {a.out}" if a.out else ""
         print(f"{model.name} phase diagram: {gdot.size} gdot x {values.size} {model.annealing} x {seeds} seed(s) "
-              f"in {out['wall_s']:.1f} s ({out['n_computed']} runs computed, {out['n_reused']} reused) -> {a.out}")
+              f"in {out['wall_s']:.1f} s ({out['n_computed']} runs computed, {out['n_reused']} reused){where}")
         print(f"  S_max {np.nanmin(out['S_max']):.3g} .. {np.nanmax(out['S_max']):.3g}, "
-              f"B_max {np.nanmin(out['B_max']):.3g} .. {np.nanmax(out['B_max']):.3g}; plot: jaxyield plot {a.out}")
+              f"B_max {np.nanmin(out['B_max']):.3g} .. {np.nanmax(out['B_max']):.3g}"
+              + (f"; plot: jaxyield plot {a.out}" if a.out else ""))
     if n_failed:
         st = ds.status.values
         causes = {Status(int(c)).name: int((st == c).sum()) for c in np.unique(st[st != Status.OK]) if c >= 0}
@@ -371,127 +378,47 @@ def _plot(a):
     return 0
 
 
-def _stability_epm(a):
-    from .stability import epm_stability
+def _stability(a):
+    from ._runtime import enable_compilation_cache
 
-    num = lambda name, v: _number_arg(name, v)
-    res = epm_stability(num("gdot", a.gdot), num("ltilde", a.ltilde), eta=num("eta", a.eta), w=num("w", a.w),
-                        streamlines=_int_arg("streamlines", a.streamlines, lo=2),
-                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds or 4, lo=1),
-                        seed=_int_arg("seed", a.seed or 0), banded=a.banded,
-                        dt=None if a.dt is None else num("dt", a.dt))
+    model = _resolve(a, lambda v: v.stability.options if v.stability else ())
+    spec = model.stability
+    if spec is None:
+        raise ValueError(f"model {model.name} has no stability analysis")
+    kw = {}
+    for opt in spec.options:
+        v = getattr(a, opt.name, None)
+        if opt.kind == "flag":
+            if v:
+                kw[opt.name] = True
+        elif v is not None:
+            kw[opt.name] = (_int_arg(opt.name.replace("_", "-"), v) if opt.kind == "int" else
+                            v if opt.kind == "str" else _number_arg(opt.name.replace("_", "-"), v))
+    if not kw.get("banded"):
+        given = [n for n in spec.banded_only if n in kw]
+        if given:
+            raise ValueError(f"{_flag(given[0])} sets the banded runs: give --banded as well (or leave it out)")
+    if not a.no_cache:
+        enable_compilation_cache(a.cache_dir)
+    res = spec.fn(_number_arg("gdot", a.gdot), _number_arg(model.annealing, a.annealing), **kw)
     s = res.summary()
-    if not _figure_and_json(a, "epm_stability_figure", res, s):
-        print(f"epm stability gdot={s['gdot']:g} ltilde={s['ltilde']:g} (N={s['streamlines']}, M={s['elements']})")
-        for key in ("strain_at_peak", "strain_at_peak_master", "dgamma0", "omega_max", "strain_omega_positive",
-                    "predicted_B_max", "measured_B_max", "holds_until_si", "holds_until_linear", "wall_s"):
+    if not _figure_and_json(a, spec.figure, res, s):
+        print(spec.title(s))
+        for key in spec.report:
             print(f"  {key:38s} {_fmt(s.get(key))}")
-    return _stability_status(s)
-
-
-def _stability_status(s):
-    """Exit status of a stability command: 1, with one line on stderr, where the analysis
-    failed (its summary's ok is False)."""
     if s.get("ok", True):
         return 0
-    print(f"jaxyield: error: the linear analysis failed ({s.get('failure') or 'non-finite or step cap'})",
-          file=sys.stderr)
+    print(f"jaxyield: error: the linear analysis failed ({s.get('failure') or spec.failure})", file=sys.stderr)
     return 1
 
 
-def _stability_sgr(a):
-    from .stability import sgr_stability
-
-    num = lambda name, v: None if v is None else _number_arg(name, v)
-    protocol = a.protocol
-    if protocol not in ("age", "cool", "quench"):
-        raise ValueError(f"protocol must be age, cool or quench (got {protocol!r})")
-    if protocol != "age":
-        for name in ("tw", "x", "noise_samples"):
-            if getattr(a, name) is not None:
-                raise ValueError(f"{name.replace('_', '-')} does not apply to protocol {protocol}")
-    if protocol == "age":
-        for name in ("alpha", "x0"):
-            if getattr(a, name) is not None:
-                raise ValueError(f"{name} does not apply to protocol age (its parameters: x, tw)")
-        if a.tw is None:
-            raise ValueError("protocol age needs --tw")
-        annealing, x0 = num("tw", a.tw), None
-    elif protocol == "quench":
-        if a.alpha is not None:
-            raise ValueError("alpha does not apply to protocol quench")
-        if a.x0 is None:
-            raise ValueError("protocol quench needs --x0")
-        annealing, x0 = num("x0", a.x0), None
-    else:
-        if a.alpha is None:
-            raise ValueError("protocol cool needs --alpha")
-        annealing, x0 = num("alpha", a.alpha), num("x0", a.x0)
-    res = sgr_stability(num("gdot", a.gdot), annealing, protocol=protocol, x0=x0, x=num("x", a.x), eta=num("eta", a.eta),
-                        w=num("w", a.w), delta=num("delta", a.delta),
-                        streamlines=_int_arg("streamlines", a.streamlines, lo=3),
-                        elements=_int_arg("elements", a.elements, lo=10), seeds=_int_arg("seeds", a.seeds or 4, lo=1),
-                        seed=_int_arg("seed", a.seed or 0), strain_max=num("strain-max", a.strain_max),
-                        banded=a.banded, dt=num("dt", a.dt),
-                        **({} if a.noise_samples is None else
-                           dict(noise_samples=_int_arg("noise-samples", a.noise_samples, lo=2))))
-    s = res.summary()
-    if not _figure_and_json(a, "sgr_stability_figure", res, s):
-        print(f"sgr stability ({protocol}) gdot={s['gdot']:g} (N={s['streamlines']}, M={s['elements']})")
-        keys = (("strain_at_peak", "omega_over_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
-                 "predicted_B_at_peak", "predicted_B_max", "measured_B_max", "holds_until_linear", "wall_s")
-                if protocol == "age" else
-                ("strain_at_peak", "omega_max", "strain_omega_positive", "predicted_B_at_peak", "predicted_B_max",
-                 "measured_B_max", "holds_until_quasistatic", "holds_until_linear", "distance_to_peak_linear",
-                 "wall_s"))
-        for key in keys:
-            print(f"  {key:38s} {_fmt(s.get(key))}")
-    return _stability_status(s)
-
-
-def _stability(a):
-    from ._runtime import enable_compilation_cache
-    from .stability import DEFAULT_CELLS, fluidity_stability
-
-    if not a.banded:
-        # what only the banded runs read (the EPM's and athermal SGR's linear response is
-        # per realisation: their seeds apply either way)
-        only = {"fluidity": ("seeds", "seed", "streamlines"), "epm": ("dt",),
-                "sgr": ("dt", "seeds") if getattr(a, "protocol", None) == "age" else ("dt",)}[a.model]
-        given = [n for n in only if getattr(a, n, None) is not None]
-        if given:
-            raise ValueError(f"--{given[0]} sets the banded runs: give --banded as well (or leave it out)")
-    if not a.no_cache:
-        enable_compilation_cache(a.cache_dir)
-    if a.model == "epm":
-        return _stability_epm(a)
-    if a.model == "sgr":
-        return _stability_sgr(a)
-    num = lambda name, v: _number_arg(name, v)
-    kw = dict(eta=num("eta", a.eta), l0=num("l0", a.l0), delta=num("delta", a.delta), k=num("k", a.k),
-              cells=DEFAULT_CELLS if a.cells is None else _int_arg("cells", a.cells, lo=2),
-              strain_max=None if a.strain_max is None else num("strain-max", a.strain_max), banded=a.banded,
-              seeds=_int_arg("seeds", a.seeds or 4, lo=1), seed=_int_arg("seed", a.seed or 0),
-              streamlines=None if a.streamlines is None else _int_arg("streamlines", a.streamlines, lo=2))
-    res = fluidity_stability(num("gdot", a.gdot), num("tw", a.tw), **kw)
-    s = res.summary()
-    if not _figure_and_json(a, "stability_figure", res, s):
-        print(f"fluidity stability gdot={s['gdot']:g} tw={s['tw']:g} k={s['k']:.4g} ({s['cells']} cells)")
-        for key in ("omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
-                    "rel_err_omega_si_vs_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
-                    "log_growth_si_over_drop", "predicted_B_max", "measured_B_max", "wall_s"):
-            print(f"  {key:38s} {_fmt(s[key])}")
-    return _stability_status(dict(s, failure="the base-state solve: non-finite or step cap"))
-
-
 def _figure_and_json(a, figure, result, summary):
-    """Draw ``plotting.<figure>(result, a.plot)`` when --plot is given; print the summary
-    as JSON and return True when --json is (else the caller prints its table)."""
-    from . import plotting
+    """Draw ``figure(result, a.plot)`` when --plot is given; print the summary as JSON and
+    return True when --json is (else the caller prints its table)."""
     from .results import dumps
 
     if a.plot:
-        getattr(plotting, figure)(result, a.plot)
+        figure(result, a.plot)
     if a.json:
         print(dumps(summary))
     return bool(a.json)
@@ -509,19 +436,9 @@ def _pairs(name, text):
     return out
 
 
-def _header_gdot(path):
-    """gdot from the JSON header of a CSV written by ``jaxyield run --out``, else None."""
-    try:
-        with open(path) as fh:
-            if fh.readline().strip() != "# jaxyield curves":
-                return None
-            return float(json.loads(fh.readline()[2:]).get("gdot"))
-    except (OSError, ValueError, TypeError):
-        return None
-
-
 def _fit_curve(a):
-    from .fit import fit_curve, read_curve
+    from .fit import fit_curve
+    from .io import header_gdot, read_curve
 
     strain, stress = read_curve(a.data)
     free = tuple(x.strip() for x in a.free.split(",") if x.strip())
@@ -529,14 +446,16 @@ def _fit_curve(a):
     if a.gdot is not None:
         fixed["gdot"] = _number_arg("gdot", a.gdot)
     elif "gdot" not in free and "gdot" not in fixed:
-        g = _header_gdot(a.data)
+        g = header_gdot(a.data)
         if g is None:
             raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
         fixed["gdot"] = g
     r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
                   max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, method=a.method, **fixed)
     s = r.summary()
-    if not _figure_and_json(a, "curve_fit_figure", r, s):
+    from .plotting import curve_fit_figure
+
+    if not _figure_and_json(a, curve_fit_figure, r, s):
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "
               f"R^2 {r.r2:.6f}, {r.iterations} iterations{'' if r.converged else ', NOT converged'}")
         for k in r.free:
@@ -561,7 +480,7 @@ def _fit(a):
     from .sweep import parse_values
 
     gdot = parse_values("gdot", a.gdot)
-    fixed = {k: _number_arg(k, getattr(a, k)) for k in ("eta", "G", "tau0", "x", "x0") if getattr(a, k) is not None}
+    fixed = {k: _number_arg(k, getattr(a, "fixed_" + k)) for k in _fit_fixed() if getattr(a, "fixed_" + k) is not None}
     r = fit_overshoot(a.model, gdot, _number_arg("target", a.target), quantity=a.quantity,
                       rtol=_number_arg("rtol", a.rtol), max_iter=_int_arg("max-iter", a.max_iter, lo=1),
                       protocol=a.protocol, **fixed)
@@ -586,57 +505,6 @@ def _number_arg(name, v):
         return float(v)
     except (TypeError, ValueError):
         raise ValueError(f"--{name} must be a number (got {v!r})") from None
-
-
-def write_curves(path, result, meta):
-    """Write strain, Sigma and B per seed (NaN for a seed that failed; ``seed_status`` in
-    the header names each seed's status).  .csv: '#'-commented JSON header, then columns
-    strain, stress_seed0.., banding_seed0..; .npz: arrays strain (T,),
-    stress (K,T), banding (K,T), status (K,) and 'meta' (a JSON string naming units and
-    parameters).  Read back with ``jaxyield.cli.read_curves``."""
-    from .results import dumps
-
-    from .results import Status
-
-    strain = np.asarray(result.strain)
-    stress, banding = np.array(result.stress, float), np.array(result.banding, float)
-    status = np.asarray(result.status)
-    # a seed that failed (its stepper stopped, or its state went non-finite) has no curve:
-    # NaN, never a plausible number or an infinity
-    bad = (status != Status.OK) & (status != Status.WINDOW)
-    stress[bad], banding[bad] = np.nan, np.nan
-    meta = dict(meta, seed_status=[Status(int(c)).name for c in status])
-    bdef = {"banding_variance": "B = var_n(gdot_n)/gdot^2", "banding_range": "B = (gdot_max - gdot_min)/gdot",
-            "banding_std": "B = std_n(gdot_n)/gdot"}[result.banding_measure]
-    meta = dict(meta, columns="strain: mean strain gdot*t; stress: total shear stress Sigma [G]; "
-                              f"banding: {bdef} per seed",
-                shape="stress, banding: (seeds, strain points)")
-    if str(path).endswith(".csv"):
-        k = stress.shape[0]
-        cols = ["strain"] + [f"stress_seed{i}" for i in range(k)] + [f"banding_seed{i}" for i in range(k)]
-        data = np.column_stack([strain, stress.T, banding.T])
-        header = "jaxyield curves\n" + dumps(meta) + "\n" + ",".join(cols)
-        np.savetxt(path, data, delimiter=",", header=header, comments="# ")
-    else:
-        with open(path, "wb") as fh:
-            np.savez(fh, strain=strain, stress=stress, banding=banding, status=status,
-                     meta=dumps(meta))
-
-
-def read_curves(path):
-    """Read a file written by ``--out``: returns (dict of arrays strain (T,), stress (K,T),
-    banding (K,T), meta dict).  Plain numpy/JSON: no code is run."""
-    if str(path).endswith(".csv"):
-        with open(path) as fh:
-            fh.readline()
-            meta = json.loads(fh.readline()[2:])
-        data = np.loadtxt(path, delimiter=",", ndmin=2)
-        k = (data.shape[1] - 1) // 2
-        return dict(strain=data[:, 0], stress=data[:, 1:1 + k].T, banding=data[:, 1 + k:].T), meta
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {n: z[n] for n in z.files if n != "meta"}
-        meta = json.loads(str(z["meta"]))
-    return arrays, meta
 
 
 def _kwargs(a, model):
@@ -794,7 +662,7 @@ def _main(argv):
         return e.code if isinstance(e.code, int) else 0
     except KeyboardInterrupt:
         resume = (f"; finished chunks are kept in {a.out}: rerun the same command to resume"
-                  if a is not None and a.command == "phase-diagram" else "")
+                  if a is not None and a.command == "phase-diagram" and a.out else "")
         print(f"jaxyield: interrupted{resume}", file=sys.stderr)
         return 130
     return 2

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 
-import time
 
 import equinox as eqx
 import jax
@@ -37,13 +36,13 @@ import numpy as np
 from . import _ensemble
 from . import _validate as V
 from ._ensemble import (FAST_COMPILER_OPTIONS, EnsembleState, GaussianStart, check_paper_stability,
-                        epm_jit, paper_init, paper_step, readout, resync)
+                        epm_jit, paper_init, paper_step)  # noqa: F401  (epm_jit, paper_step: re-exported)
 from ._ensemble import check_sizes as _check_sizes
-from ._ensemble import geometric as _geometric
+from ._ensemble import geometric as _geometric  # noqa: F401  (the clock, tested through this module)
 from ._epm_master import master_equation_curve, steady_stress_renewal
 from ._runtime import as_f64 as _f64
-from ._runtime import check_strain, compiled, require_x64, save_grid, x64
-from .results import Curves, Run, Status, make_curves, trim
+from ._runtime import check_strain, compiled, require_x64, save_grid
+from .results import Curves, Status, make_curves, trim
 
 EPMState = EnsembleState  # the paper scheme's state (shared with SGR)
 
@@ -238,10 +237,7 @@ REPORTED = ("gdot", "ltilde", "eta", "w")
 HOMOGENEOUS_METHODS = ("master", "meanfield", "fast", "ensemble", "paper")
 
 
-def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000, w=0.05,
-            eta=0.05, seeds=1, seed=0, strain_max=None, method=None, dstrain=None,
-            chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, dt=PAPER_DT,
-            memory_budget=4e9):
+def run_epm(gdot, ltilde, **kw):
     """Run the EPM at one (gdot, ltilde); returns a :class:`jaxyield.Run` (float64 inside,
     whatever the global JAX setting).
 
@@ -264,71 +260,65 @@ def run_epm(gdot, ltilde, *, homogeneous=False, streamlines=20, elements=80_000,
     state: the measured temporaries of a vmapped step), one after another, so a batch
     larger than memory is split rather than crashing; fast-method seeds run one after
     another inside one call (their state is ~36 bytes an element, one run at a time)."""
-    with x64():
-        p = epm_params(gdot, ltilde, eta=eta, w=w)
-        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
-        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
-        n, m, chunk = _check_sizes(streamlines, elements, chunk)
-        allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
-        method = ("master" if homogeneous else "fast") if method is None else V.choice("method", method, allowed)
-        strain_max = default_epm_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
-        if dstrain is not None:
-            dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
-        t0 = time.perf_counter()
-        if method == "meanfield":
-            from ._epm_meanfield import meanfield_curve
+    from .models import run
 
-            comp = 0.0
-            strain, stress = (np.asarray(a) for a in meanfield_curve(
-                float(p.gdot), p.ltilde, strain_max, w=float(p.w), eta=p.eta, tau0=float(p.tau0),
-                dstrain=DSTRAIN if dstrain is None else dstrain))
-            status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
-            curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
-                            np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
-            cfg = dict(homogeneous=True, method="meanfield", streamlines=1, elements=0)
-            steady, settled = meanfield_steady(strain, stress)
-            source = "Hann mean over the second half of the window"
-        elif method == "master":
-            n_per_lc = 1000
-            cap = _master_cap(strain_max, n_per_lc, float(p.lc))
-            fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)
-            exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p, out=tuple)
-            strain, stress = (np.asarray(a) for a in exe(p))
-            t_real = int(np.searchsorted(strain, strain_max - 1e-12)) + 1  # first point >= strain_max
-            strain, stress = strain[:t_real], stress[:t_real]
-            if dstrain is not None:  # the banded runs' grid, for observables on equal terms
-                grid = np.arange(0.0, float(strain[-1]) + 1e-12, dstrain)
-                stress, strain = np.interp(grid, strain, stress), grid
-            status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
-            curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
-                            np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
-            cfg = dict(homogeneous=True, method="master", streamlines=1, elements=0)
-            steady, settled, source = steady_value(p), None, "exact"
-        else:
-            strain, t_real = save_grid(strain_max, DSTRAIN if dstrain is None else dstrain, CAPACITY)
-            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-            core = "fast" if method == "fast" else "paper"
-            if core == "fast":
-                opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
-                                                                    predict=predict),
-                            max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
-            else:
-                opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
-                check_paper_stability(p, opts["dt"])
-            one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
-                                            homogeneous=homogeneous, **opts)
-            state = (36 if core == "fast" else 40) * n * m
-            budget = V.number("memory_budget", memory_budget, lo=state)
-            batch = seeds if core == "fast" else batch_size(seeds, state, budget)
-            curves, comp = _ensemble.run_seeds("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())),
-                                               one, p, keys, strain, batch, core == "fast")
-            curves = trim(curves, t_real)
-            cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
-            steady, settled, source = None, None, None  # an ensemble's: measured on each seed's tail
-        wall = time.perf_counter() - t0
-        return Run("epm", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
-                   reported=REPORTED, banding_measure="banding_variance", steady=steady, steady_settled=settled,
-                   steady_source=source)
+    return run("epm", gdot, ltilde, **kw)
 
 
-EPMResult = Run  # the result class of earlier versions (one class for every model now)
+def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, streamlines, elements=80_000,
+           chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, dt=PAPER_DT,
+           memory_budget=4e9):
+    """The EPM's methods for :func:`jaxyield._runner.run_point`."""
+    from ._runner import Solved, keys_for, run_seeds
+
+    n, m, chunk = _check_sizes(20 if streamlines is None else streamlines, elements, chunk)
+    if method == "meanfield":
+        from ._epm_meanfield import meanfield_curve
+
+        strain, stress = (np.asarray(a) for a in meanfield_curve(
+            float(p.gdot), p.ltilde, strain_max, w=float(p.w), eta=p.eta, tau0=float(p.tau0),
+            dstrain=DSTRAIN if dstrain is None else dstrain))
+        status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
+        curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
+                        np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
+        steady, settled = meanfield_steady(strain, stress)
+        return Solved(curves, dict(homogeneous=True, method="meanfield", streamlines=1, elements=0), 0.0,
+                      steady=steady, steady_settled=settled,
+                      steady_source="Hann mean over the second half of the window")
+    if method == "master":
+        n_per_lc = 1000
+        cap = _master_cap(strain_max, n_per_lc, float(p.lc))
+        fn = lambda q: master_equation_curve(q.gdot, q.ltilde, cap, eta=q.eta, n_per_lc=n_per_lc)
+        exe, comp = compiled("epm-master", (cap, n_per_lc), fn, p, out=tuple)
+        strain, stress = (np.asarray(a) for a in exe(p))
+        t_real = int(np.searchsorted(strain, strain_max - 1e-12)) + 1  # first point >= strain_max
+        strain, stress = strain[:t_real], stress[:t_real]
+        if dstrain is not None:  # the banded runs' grid, for observables on equal terms
+            grid = np.arange(0.0, float(strain[-1]) + 1e-12, dstrain)
+            stress, strain = np.interp(grid, strain, stress), grid
+        status = Status.OK if np.all(np.isfinite(stress)) else Status.NONFINITE
+        curves = Curves(strain, stress[None], np.zeros((1, strain.shape[0])),
+                        np.array([strain.shape[0] - 1], np.int64), np.array([status], np.int32))
+        return Solved(curves, dict(homogeneous=True, method="master", streamlines=1, elements=0), comp,
+                      steady=steady_value(p))
+    strain, t_real = save_grid(strain_max, DSTRAIN if dstrain is None else dstrain, CAPACITY)
+    keys = keys_for(seed, seeds)
+    core = "fast" if method == "fast" else "paper"
+    if core == "fast":
+        opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
+                                                            predict=predict),
+                    max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+    else:
+        opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
+        check_paper_stability(p, opts["dt"])
+    one = lambda q, k, s: solve_epm(q, k, s, streamlines=n, elements=m, method=core,
+                                    homogeneous=homogeneous, **opts)
+    state = (36 if core == "fast" else 40) * n * m
+    budget = V.number("memory_budget", memory_budget, lo=state)
+    batch = seeds if core == "fast" else batch_size(seeds, state, budget)
+    curves, comp = run_seeds("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), one, p, keys,
+                             strain, batch, _ensemble.FAST_COMPILER_OPTIONS if core == "fast" else None)
+    return Solved(trim(curves, t_real), dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m),
+                  comp, steady=None)
+
+

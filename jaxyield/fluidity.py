@@ -28,7 +28,6 @@ The kernels need float64 (they refuse otherwise); :func:`run_fluidity` scopes it
 from __future__ import annotations
 
 import math
-import time
 import warnings
 
 import diffrax as dfx
@@ -42,9 +41,9 @@ from . import _validate as V
 from . import observables as obs
 from ._flow import force_balance, total_stress
 from ._runtime import as_f64 as _f64
-from ._runtime import check_strain, compiled, require_x64, save_grid, x64
+from ._runtime import check_strain, compiled, require_x64, save_grid
 from ._structured import StructuredSolver
-from .results import Curves, Run, make_curves, solver_status, trim
+from .results import Curves, make_curves, solver_status, trim
 
 TAU_FLOOR = 1e-3  # [tau0]: the least tw accepted (tau = 0 is singular: sigma/tau)
 STREAMLINES = {"fast": 300, "paper": 3000}  # default cells across the gap, per method
@@ -477,70 +476,62 @@ def run_cost(p, strain_max):
 REPORTED = ("gdot", "tw", "eta", "l0", "delta")
 
 
-def run_fluidity(gdot, tw, *, homogeneous=False, eta=0.05, l0=1e-3, delta=0.01, streamlines=None,
-                 grid=None, seeds=1, seed=0, strain_max=None, method=None, rtol=None,
-                 dstrain=DSTRAIN, max_steps=200_000, scheme="kvaerno5", dt=0.01):
+def run_fluidity(gdot, tw, **kw):
     """Run the fluidity model at one (gdot, tw) over ``seeds`` noise realisations and
-    return a :class:`jaxyield.Run` (float64 inside, whatever the global JAX setting).
+    return a :class:`jaxyield.Run` (float64 inside, whatever the global JAX setting):
+    ``jaxyield.run("fluidity", gdot, tw, **kw)``.
 
     homogeneous=True solves the 0-D problem (one curve, no noise; method
     HOMOGENEOUS_METHOD, the only one).  Otherwise the banding variant, method "fast"
     (default) or "paper", on ``streamlines`` cells (alias ``grid``; default 300 for
-    method="fast", 3000 for "paper"), all seeds in one vmapped call.  strain_max defaults
-    to 1.5x the homogeneous peak strain + 10; curves are saved every ``dstrain``.  rtol:
-    the fast method's step tolerance (default 1e-5) or the homogeneous solve's (default
-    1e-10); max_steps caps the adaptive solvers' steps (a seed that hits it comes back
-    with status MAX_STEPS); dt: the paper scheme's step.  New parameter values, seeds and
-    windows (up to the save-grid capacity) reuse the compiled kernel.
+    method="fast", 3000 for "paper"), all seeds (default 1, keys from ``seed``, default 0)
+    in one vmapped call.  eta, l0, delta: the physical parameters (default 0.05, 1e-3,
+    0.01).  strain_max defaults to 1.5x the homogeneous peak strain + 10; curves are saved
+    every ``dstrain`` (default 0.01).  rtol: the fast method's step tolerance (default
+    1e-5) or the homogeneous solve's (default 1e-10); max_steps caps the adaptive solvers'
+    steps (default 200000; a seed that hits it comes back with status MAX_STEPS); scheme:
+    the fast method's integrator (kvaerno5, default, or euler); dt: the paper scheme's step
+    (default 0.01).  An option the chosen method does not read is refused.  New parameter
+    values, seeds and windows (up to the save-grid capacity) reuse the compiled kernel.
     """
-    with x64():
-        p = fluidity_params(gdot, tw, eta=eta, l0=l0, delta=delta)
-        if homogeneous:
-            if method is not None:
-                V.choice("method", method, (HOMOGENEOUS_METHOD,))
-        else:
-            method = "fast" if method is None else V.choice("method", method, ("fast", "paper"))
-        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
-        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
-        max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
-        dstrain = V.number("dstrain", dstrain, lo=0, lo_open=True)
-        given_window = strain_max is not None
-        strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
-        if strain_max / dstrain > 2_000_000:
-            raise ValueError(f"strain_max/dstrain must be <= 2e6 saved points (got {strain_max / dstrain:.3g}"
-                             + ("" if given_window else f": the default window, 1.5 x the homogeneous peak strain "
-                                f"+ 10 = {strain_max:.4g} at gdot={float(p.gdot):g}, tw={float(p.tw):g}; give a "
-                                "larger dstrain or a shorter strain_max") + ")")
-        strain, t_real = save_grid(strain_max, dstrain, CAPACITY)
-        t0 = time.perf_counter()
-        if homogeneous:
-            rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
-            cfg = dict(homogeneous=True, method=HOMOGENEOUS_METHOD, streamlines=1, rtol=rtol)
-            fn = lambda q, s: homogeneous_curves(q, s, rtol=rtol, max_steps=max_steps)
-            exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain, out=lambda leaves: Curves(*leaves))
-            run = jax.tree_util.tree_map(lambda a: a[None], exe(p, strain))
-        else:
-            n = _streamlines(method, streamlines, grid)
-            rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
-            V.choice("scheme", scheme, tuple(_SCHEMES))
-            fast = method == "fast"
-            if not fast:
-                dt = V.number("dt", dt, lo=0, lo_open=True)
-                check_paper_stability(p, n, dt)
-            cfg = dict(homogeneous=False, method=method, streamlines=n, rtol=rtol if fast else None,
-                       scheme=scheme if fast else None, dt=None if fast else dt)
-            keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-            one = lambda q, k, s: solve_banded(q, k, s, streamlines=n, method=method, rtol=rtol,
-                                               max_steps=max_steps, scheme=scheme, dt=dt)
-            fn = jax.vmap(one, in_axes=(None, 0, None))
-            exe, comp = compiled("fl-band", (n, method, rtol, max_steps, scheme, dt), fn, p, keys, strain,
-                                 out=lambda leaves: Curves(*leaves))
-            run = exe(p, keys, strain)
-        run = jax.block_until_ready(run)
-        wall = time.perf_counter() - t0
-        return Run("fluidity", p, trim(jax.tree_util.tree_map(np.asarray, run), t_real), config=cfg,
-                   wall_s=wall, compile_s=comp, tail=0.1, reported=REPORTED, banding_measure="banding_range",
-                   steady=steady_value(p) if homogeneous else None)
+    from .models import run
+
+    return run("fluidity", gdot, tw, **kw)
 
 
-FluidityResult = Run  # the result class of earlier versions (one class for every model now)
+def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, streamlines, grid=None, rtol=None,
+           max_steps=200_000, scheme="kvaerno5", dt=0.01):
+    """The fluidity model's methods for :func:`jaxyield._runner.run_point`."""
+    from ._runner import Solved, keys_for
+
+    max_steps = V.integer("max_steps", max_steps, lo=1, hi=10**9)
+    dstrain = DSTRAIN if dstrain is None else dstrain
+    strain, t_real = save_grid(strain_max, dstrain, CAPACITY)
+    if homogeneous:
+        rtol = 1e-10 if rtol is None else V.number("rtol", rtol, lo=1e-14, hi=1e-1)
+        cfg = dict(homogeneous=True, method=HOMOGENEOUS_METHOD, streamlines=1, rtol=rtol)
+        fn = lambda q, s: homogeneous_curves(q, s, rtol=rtol, max_steps=max_steps)
+        exe, comp = compiled("fl-hom", (rtol, max_steps), fn, p, strain, out=lambda leaves: Curves(*leaves))
+        run = jax.tree_util.tree_map(lambda a: a[None], exe(p, strain))
+    else:
+        n = _streamlines(method, streamlines, grid)
+        rtol = 1e-5 if rtol is None else V.number("rtol", rtol, lo=1e-12, hi=1e-1)
+        V.choice("scheme", scheme, tuple(_SCHEMES))
+        fast = method == "fast"
+        if not fast:
+            dt = V.number("dt", dt, lo=0, lo_open=True)
+            check_paper_stability(p, n, dt)
+        cfg = dict(homogeneous=False, method=method, streamlines=n, rtol=rtol if fast else None,
+                   scheme=scheme if fast else None, dt=None if fast else dt)
+        keys = keys_for(seed, seeds)
+        one = lambda q, k, s: solve_banded(q, k, s, streamlines=n, method=method, rtol=rtol,
+                                           max_steps=max_steps, scheme=scheme, dt=dt)
+        fn = jax.vmap(one, in_axes=(None, 0, None))
+        exe, comp = compiled("fl-band", (n, method, rtol, max_steps, scheme, dt), fn, p, keys, strain,
+                             out=lambda leaves: Curves(*leaves))
+        run = exe(p, keys, strain)
+    run = jax.block_until_ready(run)
+    return Solved(trim(jax.tree_util.tree_map(np.asarray, run), t_real), cfg, comp,
+                  steady=steady_value(p) if homogeneous else None)
+
+

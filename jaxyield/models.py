@@ -8,7 +8,8 @@ address a model by name, without a branch per model.
     run = m.run(1e-3, 0.1, seeds=4)                  # high level -> Run
     jaxyield.run("epm", 1e-3, 0.1, seeds=4)          # the same
 
-A third model is one more :func:`register` call with its own :class:`Model`.
+A new model is one more :func:`register` call with its own :class:`Model` (the built-in
+ones: :mod:`jaxyield.entries`).
 """
 
 from __future__ import annotations
@@ -35,38 +36,119 @@ class Option:
 
 
 @dataclasses.dataclass(frozen=True)
+class OvershootFit:
+    """How :func:`jaxyield.fit_overshoot` fits a model's annealing parameter: its name, the
+    fitted variable theta = to(value) and back(theta) (theta grows with annealing, so the
+    peak grows with it), theta's search range [lo, hi], ``quantity(gdot, theta, over,
+    fixed) -> (peak - over * steady stress, found)`` (every argument may be traced: build
+    the parameter Module directly, not through the validating constructor), and ``fixed``:
+    the other parameters, name -> (default, lo, hi, lo_open)."""
+
+    parameter: str
+    to: Callable
+    back: Callable
+    lo: float
+    hi: float
+    quantity: Callable
+    fixed: dict
+
+    def value_range(self):
+        a, b = float(self.back(self.lo)), float(self.back(self.hi))
+        return min(a, b), max(a, b)
+
+    def check_fixed(self, given, model=""):
+        """The fixed parameters (defaults completed) as float64 scalars: ValueError naming
+        any unknown or out-of-range one."""
+        import jax.numpy as jnp
+
+        from . import _validate as V
+
+        bad = sorted(set(given) - set(self.fixed))
+        if bad:
+            raise ValueError(f"unknown parameter(s) {', '.join(bad)} for {model} (allowed: {', '.join(self.fixed)})")
+        out = {}
+        for k, (default, lo, hi, lo_open) in self.fixed.items():
+            v = given.get(k)
+            out[k] = jnp.float64(default if v is None else V.number(k, v, lo=lo, hi=hi, lo_open=lo_open))
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class CurveFitSpec:
+    """How :func:`jaxyield.fit_curve` fits a model's homogeneous curve: ``bounds`` name ->
+    (lo, hi) of every parameter that may be free (each fitted in log space within them),
+    ``defaults`` of those not given, ``start`` of free ones without a default, ``scan``
+    (name, values): the parameter a free start is scanned for, and ``curve(strain,
+    method) -> (fn(values, strain) -> (Sigma, ok), static key)``, forward-mode
+    differentiable in the values; ``methods``: the curve's methods, the default first
+    (empty: one)."""
+
+    bounds: dict
+    defaults: dict
+    scan: tuple
+    curve: Callable
+    start: dict = dataclasses.field(default_factory=dict)
+    methods: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Analysis:
+    """A model's linear stability analysis as generic code sees it: ``fn(gdot, annealing,
+    **options) -> result`` (with ``summary()``), ``options`` its command-line flags
+    (:class:`Option`; ``int`` ones parsed as integers, ``lo`` their least value),
+    ``banded_only`` the names that only its banded runs read, ``figure(result, path)``,
+    ``report`` the summary keys the CLI prints under ``title(summary)``, and the cause
+    named when the analysis fails."""
+
+    fn: Callable
+    help: str
+    options: tuple
+    figure: Callable
+    report: tuple
+    title: Callable
+    banded_only: tuple = ()
+    failure: str = "non-finite or step cap"
+
+
+@dataclasses.dataclass(frozen=True)
 class Model:
-    """One registered model.
+    """One registered model: everything generic code (runs, sweeps, fits, stability, the
+    CLI) needs, so that a new model is one :func:`register` call.
 
     name; annealing: the name of its annealing parameter ("tw", "ltilde", ...) and
     annealing_help; params(gdot, annealing, **physical): validated parameter Module;
     solve(params, key, strain, *, method, streamlines, **options) -> Curves, the kernel;
     solve_homogeneous(params, strain) -> Curves, the deterministic homogeneous curve
-    (differentiable in the parameters); run(gdot, annealing, **kw) -> Run;
-    methods: banded methods, the default first; homogeneous_methods: the default first
-    (the deterministic one); banding: the degree-of-banding measure of a shear-rate
-    profile, banding_name its name; default_strain_max(params) -> float and dstrain: the
-    default save window and spacing; streamlines: default y-resolution per method;
-    tail: the fraction of the window averaged for the steady state; physical: the
-    physical parameters' names (besides gdot and the annealing one); options: CLI options."""
+    (differentiable in the parameters); methods: banded methods, the default first;
+    homogeneous_methods: the default first; deterministic: those of them that give one
+    curve with no seeds; banding: the degree-of-banding measure of a shear-rate profile,
+    banding_name its name and banding_definition its formula; default_strain_max(params)
+    -> float and dstrain: the default save window and spacing; streamlines: default
+    y-resolution per method; tail: the fraction of the window averaged for the steady
+    state; physical: the physical parameters' names (default: params' keyword arguments);
+    options: CLI options.  ``runner``: the model's own dispatch of a run's methods (see
+    :func:`jaxyield._runner.run_point`; None: the generic one through solve and
+    solve_homogeneous).  ``overshoot_fit``, ``curve_fit``, ``stability``: what the fits
+    and the stability analysis need (None: the model has none)."""
 
     name: str
-    description: str
     annealing: str
-    annealing_help: str
     params: Callable
     solve: Callable
-    solve_homogeneous: Callable
-    run: Callable
     methods: tuple
-    homogeneous_methods: tuple
-    banding: Callable
-    banding_name: str
     default_strain_max: Callable
-    dstrain: float
-    streamlines: dict
-    tail: float
-    physical: tuple
+    description: str = ""
+    annealing_help: str = ""
+    solve_homogeneous: Callable = None
+    homogeneous_methods: tuple = ()
+    deterministic: tuple = ()
+    banding: Callable = obs.banding_std
+    banding_name: str = "banding_std"
+    banding_definition: str = "B = std_n(gdot_n)/gdot"
+    dstrain: float = 0.01
+    streamlines: dict = dataclasses.field(default_factory=dict)
+    tail: float = 0.1
+    physical: tuple = None
     options: tuple = ()
     annealing_units: str = ""
     capacity: int = 2049
@@ -89,18 +171,42 @@ class Model:
     annealing_axis: tuple = ("annealing", False)
     # settings(params) -> {name: float}: the physical parameters a sweep records and passes
     # back to params() (default: every field but gdot and the annealing one)
+    settings: Callable = None
+    # reported(params) -> names: the parameters a run's summary reports (default: gdot,
+    # the annealing parameter and the physical ones)
+    reported: Callable = None
+    runner: Callable = None
+    overshoot_fit: OvershootFit = None
+    curve_fit: CurveFitSpec = None
+    stability: Analysis = None
+    # a model with variants (SGR's protocols): the option that picks one, its values, the
+    # value meant when none is given; a variant names its parent and its value
     variant_option: str = ""
     variants: tuple = ()
-    settings: Callable = None
-    # the homogeneous methods that give one deterministic curve (no streamlines, elements
-    # or seeds)
-    deterministic: tuple = ()
+    variant_default: str = None
+    parent: str = ""
+    variant_value: str = ""
+
+    def __post_init__(self):
+        if self.physical is None:
+            import inspect
+
+            names = tuple(inspect.signature(self.params).parameters)[2:]
+            object.__setattr__(self, "physical", names)
+
+    @property
+    def family(self):
+        """The name a user addresses (a variant's parent)."""
+        return self.parent or self.name
 
     def variant(self, value):
         """The registered model this one stands for at ``variant_option`` = value (SGR:
-        protocol age -> "sgr-age"); a model without variants is itself."""
+        protocol age -> "sgr-age"; None: the default variant); a model without variants is
+        itself."""
         if not self.variant_option:
             return self
+        if value is None:
+            value = self.variant_default
         if value is None:
             raise ValueError(f"model {self.name} needs {self.variant_option} (one of {', '.join(self.variants)})")
         if value not in self.variants:
@@ -115,31 +221,33 @@ class Model:
         grid, t = save_grid(sm, self.dstrain if dstrain is None else dstrain, 2)
         return grid[:t]
 
+    def run(self, gdot, annealing, **kw):
+        """A run at one (gdot, annealing value) -> :class:`jaxyield.Run` (see
+        :func:`jaxyield.run`)."""
+        from ._runner import run_point
+
+        return run_point(self, gdot, annealing, **kw)
+
+    def report_names(self, params):
+        """The parameters a run's summary reports."""
+        if self.reported is not None:
+            return tuple(self.reported(params))
+        return ("gdot", self.annealing) + tuple(self.physical)
+
 
 _REGISTRY: dict = {}
-
-# the settings of the streamline-ensemble steppers (EPM and SGR)
-_PAPER = ("paper", "ensemble")
-_ENSEMBLE_STEPPER_OPTIONS = (
-    Option("dt", "paper scheme's time step [tau0] (default 0.05; must be < 2 eta/G)", default=0.05, methods=_PAPER),
-    Option("h_max", "fast method's longest step [tau0] (default 10)", default=10.0, methods=("fast",)),
-    Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)", default=0.01,
-           methods=("fast",)),
-    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025; SGR ageing on the native queue 1e-3)",
-           methods=("fast",)),
-    Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; "
-           "default 0.3)", default=0.3, methods=("fast",)),
-    Option("chunk", "paper scheme's yields per inner iteration (default 512)", kind="int", default=512,
-           methods=_PAPER),
-    Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int", default=2_000_000,
-           methods=("fast",)),
-)
-
 
 def register(model: Model):
     """Add (or replace) a model in the registry; returns it."""
     _REGISTRY[model.name] = model
     return model
+
+
+def unregister(name):
+    """Remove a model (and its variants) from the registry."""
+    m = _REGISTRY.pop(name)
+    for v in m.variants:
+        _REGISTRY.pop(f"{name}-{v}", None)
 
 
 def get_model(name, options=None) -> Model:
@@ -165,7 +273,7 @@ def model_names():
 
 
 def _is_variant(name):
-    return any(name == f"{p.name}-{v}" for p in _REGISTRY.values() for v in p.variants)
+    return bool(_REGISTRY[name].parent)
 
 
 def run(model, gdot, annealing, **kw):
@@ -209,124 +317,3 @@ def check_applies(model, kw, *, method=None, homogeneous=None):
         if kw.get("seeds") is not None and int(float(kw["seeds"])) > 1:
             raise ValueError(f"seeds ({flag('seeds')}) > 1 does not apply to {where}: the curve is deterministic")
     return method
-
-
-def _register_builtin():
-    from . import epm, fluidity, sgr
-
-    register(Model(
-        name="fluidity", description="thermal fluidity model (paper Eqs. 1-2)",
-        annealing="tw", annealing_help="sample age before shear [tau0] (>= 1e-3)",
-        params=fluidity.fluidity_params, solve=fluidity.solve_banded,
-        solve_homogeneous=fluidity.homogeneous_curves, run=fluidity.run_fluidity,
-        methods=("fast", "paper"), homogeneous_methods=(fluidity.HOMOGENEOUS_METHOD,),
-        banding=obs.banding_range, banding_name="banding_range",
-        default_strain_max=fluidity.default_strain_max, dstrain=fluidity.DSTRAIN,
-        streamlines=dict(fluidity.STREAMLINES), tail=0.1, physical=("eta", "l0", "delta"),
-        annealing_units="tau0", capacity=fluidity.CAPACITY, lockstep=lambda method: True,
-        member_bytes=fluidity.member_bytes, cost=fluidity.run_cost,
-        overshoot_levels=tuple(range(2, 41, 2)), steady=fluidity.steady_value, check=fluidity.check_sweep,
-        deterministic=(fluidity.HOMOGENEOUS_METHOD,),
-        annealing_axis=(r"sample age $t_w$ [$\tau_0$]", False),
-        options=(
-            Option("grid", "alias of --streamlines (cells across the gap)", kind="int"),
-            Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
-            Option("l0", "mesoscopic length [Ly] (>= 0), default 1e-3"),
-            Option("delta", "noise amplitude / gdot (0 .. 1), default 0.01"),
-            Option("rtol", "step tolerance of the fast / homogeneous solver (default 1e-5 / 1e-10)",
-                   methods=("fast", fluidity.HOMOGENEOUS_METHOD)),
-            Option("scheme", "fast method's integrator: kvaerno5 (default) or euler", kind="str",
-                   default="kvaerno5", methods=("fast",)),
-            Option("max_steps", "cap on adaptive solver steps (default 200000)", kind="int", default=200_000,
-                   methods=("fast", fluidity.HOMOGENEOUS_METHOD)),
-            Option("dt", "paper scheme's time step [tau0] (default 0.01)", default=0.01, methods=("paper",)),
-            Option("dstrain", "save spacing in strain (default 0.01)"),
-        )))
-    register(Model(
-        name="epm", description="athermal elastoplastic ensemble",
-        annealing="ltilde", annealing_help="width of the initial strain distribution (> 0; annealing is 1/ltilde)",
-        params=epm.epm_params, solve=epm.solve_epm, solve_homogeneous=epm.master_curves,
-        run=epm.run_epm, methods=("fast", "paper"), homogeneous_methods=epm.HOMOGENEOUS_METHODS,
-        banding=obs.banding_variance, banding_name="banding_variance",
-        default_strain_max=epm.default_epm_strain_max, dstrain=epm.DSTRAIN,
-        streamlines=dict(fast=20, paper=20), tail=0.3, physical=("eta", "w"),
-        annealing_units="1 (strain)", capacity=epm.CAPACITY, lockstep=lambda method: method != "fast",
-        member_bytes=epm.member_bytes, cost=epm.run_cost,
-        compiler_options=lambda method: epm.FAST_COMPILER_OPTIONS if method == "fast" else None,
-        homogeneous_options=epm.master_options,
-        overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), steady=epm.steady_value,
-        check=epm.check_sweep,
-        annealing_axis=(r"annealing $1/\tilde l$", True),
-        options=(
-            Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
-            Option("w", "coupling strength (0 .. 0.5), default 0.05"),
-            Option("elements", "elements per streamline M (>= 1), default 80000", kind="int", default=80_000),
-            Option("dstrain", "save spacing in strain (default 0.005; master equation: its own grid)"),
-        ) + _ENSEMBLE_STEPPER_OPTIONS, deterministic=("master", "meanfield")))
-
-    _register_sgr(sgr)
-
-
-# SGR's homogeneous overshoot hardly depends on gdot and spans 0.06 (quench x0 = 10) to 1.43
-# (x0 = 1.1), and 0.33 (cooling at alpha = 10^-0.5) to 1.34 (1e-3): steps of 0.1 up to 0.4,
-# then 0.2, so both planes get 5-9 readable contours
-SGR_OVERSHOOT_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4)
-# ageing at x = 0.3 overshoots more: 0.04 (t_w = 1e2, gdot = 1e-4) .. 2.5 (t_w = 1e10, gdot = 0.1)
-SGR_AGE_OVERSHOOT_LEVELS = (0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.6, 2.0, 2.4)
-
-
-def _sgr_settings(names, annealing, p):
-    return {n: float(getattr(p, n)) for n in names + ("tau0",) if n != annealing}
-
-
-def _register_sgr(sgr):
-    """SGR: one parent ("sgr", reached with protocol=...) and a model per protocol, each
-    with its own annealing parameter (age: tw, cool: alpha, quench: x0)."""
-    import functools
-
-    common = (
-        Option("eta", "solvent viscosity [G tau0] (> 0), default 0.05"),
-        Option("w", "coupling strength (0 .. 0.5), default 0.05"),
-        Option("delta", "seed amplitude of the trap depths (0 .. 0.5), default 1e-3"),
-        Option("elements", "elements per streamline M (>= 1), default 80000", kind="int", default=80_000),
-        Option("dstrain", "save spacing in strain (default 0.005)"),
-    ) + _ENSEMBLE_STEPPER_OPTIONS
-    own = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
-                    Option("queue", "fast method's thermal yield queue: auto (default: native where it builds, "
-                           "else xla), native (C++, 1.7-1.8x faster a run) or xla", kind="str",
-                           methods=("fast",))),
-               cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
-               quench=())
-    helps = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",
-                 x0="equilibration temperature before the quench (> 1)")
-    units = dict(tw="tau0", alpha="1/tau0", x0="x_g")
-    axes = dict(tw=(r"sample age $t_w$ [$\tau_0$]", False), alpha=(r"cooling rate $\alpha$", False),
-                x0=(r"quench temperature $x_0$", False))
-    for protocol in sgr.PROTOCOLS:
-        ann = sgr.ANNEALING[protocol]
-        register(Model(
-            name=f"sgr-{protocol}", description=f"soft glassy rheology, protocol {protocol}",
-            annealing=ann, annealing_help=helps[ann],
-            params=functools.partial(sgr.sgr_params, protocol=protocol), solve=sgr.solve_sgr,
-            solve_homogeneous=sgr.homogeneous_curves, run=functools.partial(sgr.run_sgr, protocol=protocol),
-            methods=("fast", "paper"), homogeneous_methods=("renewal", "fast", "paper"),
-            banding=obs.banding_std, banding_name="banding_std",
-            default_strain_max=sgr.default_strain_max, dstrain=sgr.DSTRAIN,
-            streamlines=dict(fast=20, paper=20), tail=0.3,
-            physical=dict(age=("x",), cool=("x0",), quench=())[protocol] + ("eta", "w", "delta"),
-            annealing_units=units[ann], capacity=sgr.CAPACITY, lockstep=lambda method: method != "fast",
-            member_bytes=sgr.member_bytes, cost=sgr.run_cost,
-            compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
-            overshoot_levels=SGR_AGE_OVERSHOOT_LEVELS if protocol == "age" else SGR_OVERSHOOT_LEVELS,
-            steady=sgr.steady_value, check=sgr.check_sweep, resolve=sgr.resolve_sweep_options,
-            deterministic=("renewal",),
-            annealing_axis=axes[ann], options=own[protocol] + common,
-            settings=functools.partial(_sgr_settings, sgr.reported(protocol)[1:], ann)))
-    register(Model(
-        name="sgr", description="soft glassy rheology (SI section 2): --protocol age|cool|quench",
-        annealing="protocol parameter", annealing_help="tw (age), alpha (cool) or x0 (quench)",
-        params=sgr.sgr_params, solve=sgr.solve_sgr, solve_homogeneous=sgr.homogeneous_curves,
-        run=sgr.run_sgr, methods=("fast", "paper"), homogeneous_methods=("renewal", "fast", "paper"),
-        banding=obs.banding_std, banding_name="banding_std", default_strain_max=sgr.default_strain_max,
-        dstrain=sgr.DSTRAIN, streamlines=dict(fast=20, paper=20), tail=0.3, physical=("eta", "w", "delta"),
-        variant_option="protocol", variants=sgr.PROTOCOLS))

@@ -334,7 +334,9 @@ def sgr_stability_figure(res, path):
     if hasattr(res, "omega_factor"):
         return sgr_ageing_stability_figure(res, path)
     s = res.summary()
-    ann = "x0" if s["protocol"] == "quench" else "alpha"
+    from .models import get_model
+
+    ann = get_model("sgr").variant(s["protocol"]).annealing
     plt, fig, ax = _slow_shear_panels(
         res, [(res.Sigma, "k-", r"$\Sigma(\bar\gamma)$, renewal curve"), (res.dSigma, "C0--", r"$\partial_\gamma\Sigma$"),
               (res.dSeed, "C1:", r"$\partial\Sigma/\partial s$ (seed, autodiff)")],

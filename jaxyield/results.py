@@ -248,7 +248,7 @@ class Run:
         observables, n_steps and status over seed; parameters, settings and units in attrs."""
         import xarray as xr
 
-        from . import __version__
+        from ._version import __version__
 
         o = self.observables()
         seed = np.arange(self.n_seeds)

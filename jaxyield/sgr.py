@@ -40,7 +40,6 @@ from __future__ import annotations
 import math
 
 import functools
-import time
 
 import equinox as eqx
 import jax
@@ -51,8 +50,8 @@ from . import _ensemble, _ensemble_fast
 from . import _validate as V
 from ._ensemble import FAST_COMPILER_OPTIONS, YieldLaw
 from ._runtime import as_f64 as _f64
-from ._runtime import check_strain, compiled, require_x64, save_grid, x64
-from .results import Curves, Run, Status, make_curves, trim
+from ._runtime import check_strain, require_x64, save_grid, x64
+from .results import Status, make_curves, trim
 
 PROTOCOLS = ("age", "cool", "quench")
 ANNEALING = {"age": "tw", "cool": "alpha", "quench": "x0"}  # each protocol's annealing parameter
@@ -695,11 +694,7 @@ def check_sweep(p, method, streamlines, options):
 HOMOGENEOUS_METHODS = ("renewal", "fast", "paper")
 
 
-def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=None, x0=None,
-            homogeneous=False, eta=0.05, w=0.05, delta=1e-3, streamlines=20, elements=80_000,
-            seeds=1, seed=0, strain_max=None, method=None, dstrain=None, dt=PAPER_DT, chunk=512,
-            h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, memory_budget=4e9,
-            queue=None):
+def run_sgr(gdot, annealing=None, *, protocol=None, **kw):
     """Run SGR at one state point over ``seeds`` ensembles; returns a :class:`jaxyield.Run`.
     protocol age (tw, x), cool (alpha, x0) or quench (x0); ``annealing`` is the protocol's
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
@@ -709,45 +704,46 @@ def run_sgr(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alpha=N
     :mod:`jaxyield._native` where it builds, 1.7-1.8x faster a run, else the XLA one),
     "native" or "xla" (the chunked loop).  lag_max defaults to NATIVE_LAG_MAX with the
     native queue (see :func:`fast_config`); ``config["queue"]`` says which ran."""
-    with x64():
-        p = sgr_params(gdot, annealing, protocol=protocol, x=x, tw=tw, alpha=alpha, x0=x0, eta=eta, w=w,
-                       delta=delta)
-        seeds = V.integer("seeds", seeds, lo=1, hi=100_000)
-        seed = V.integer("seed", seed, lo=0, hi=2**31 - 1)
-        n, m, chunk = _ensemble.check_sizes(streamlines, elements, chunk)
-        allowed = HOMOGENEOUS_METHODS if homogeneous else ("fast", "paper")
-        method = allowed[0] if method is None else V.choice("method", method, allowed)
-        _check_queue(p, method, queue)
-        strain_max = default_strain_max(p) if strain_max is None else V.number("strain_max", strain_max, lo=0, lo_open=True)
-        ds = DSTRAIN if dstrain is None else V.number("dstrain", dstrain, lo=0, lo_open=True)
-        t0 = time.perf_counter()
-        strain, t_real = save_grid(strain_max, ds, CAPACITY)
-        cfg = dict(protocol=p.protocol, homogeneous=homogeneous, method=method, streamlines=n, elements=m)
-        if method == "renewal":
-            exe, comp = compiled("sgr-renewal", (), homogeneous_curves, p, strain, out=lambda leaves: Curves(*leaves))
-            c = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], exe(p, strain))
-            curves = trim(Curves(c.strain[0], c.stress, c.banding, c.n_steps, c.status), t_real)
-            cfg.update(streamlines=1, elements=0)
-            return Run("sgr", p, curves, config=cfg, wall_s=time.perf_counter() - t0, compile_s=comp, tail=0.3,
-                       reported=reported(p.protocol), banding_measure="banding_std", steady=steady_value(p))
-        keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-        if method == "fast":
-            opts = fast_config(p, dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
-                                                              predict=predict), queue=queue))
-            opts["max_steps"] = V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2)
-            if p.protocol == "age":
-                cfg["queue"] = opts["queue"]
-            batch = seeds
-        else:
-            opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
-            _ensemble.check_paper_stability(p, opts["dt"])
-            state = 56 * n * m
-            batch = max(1, min(seeds, int(V.number("memory_budget", memory_budget, lo=state) // state)))
-        one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
-                                        homogeneous=homogeneous, **opts)
-        curves, comp = _ensemble.run_seeds("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())),
-                                           one, p, keys, strain, batch, method == "fast")
-        curves = trim(curves, t_real)
-        wall = time.perf_counter() - t0
-        return Run("sgr", p, curves, config=cfg, wall_s=wall, compile_s=comp, tail=0.3,
-                   reported=reported(p.protocol), banding_measure="banding_std")
+    from .models import get_model, run
+
+    model = get_model("sgr").variant(protocol)
+    if annealing is None:
+        annealing = kw.pop(model.annealing, None)
+    elif kw.get(model.annealing) is not None:
+        raise ValueError(f"give {model.annealing} once (as annealing or by name)")
+    return run(model, gdot, annealing, **kw)
+
+
+def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, streamlines, elements=80_000,
+           dt=PAPER_DT, chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000,
+           memory_budget=4e9, queue=None):
+    """SGR's methods for :func:`jaxyield._runner.run_point`."""
+    from ._runner import Solved, deterministic_curve, keys_for, run_seeds
+
+    n, m, chunk = _ensemble.check_sizes(20 if streamlines is None else streamlines, elements, chunk)
+    _check_queue(p, method, queue)
+    ds = DSTRAIN if dstrain is None else dstrain
+    strain, t_real = save_grid(strain_max, ds, CAPACITY)
+    cfg = dict(protocol=p.protocol, homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+    if method == "renewal":
+        curves, comp = deterministic_curve("sgr-renewal", (), homogeneous_curves, p, strain, t_real)
+        cfg.update(streamlines=1, elements=0)
+        return Solved(curves, cfg, comp, steady=steady_value(p))
+    keys = keys_for(seed, seeds)
+    if method == "fast":
+        opts = fast_config(p, dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
+                                                          predict=predict), queue=queue))
+        opts["max_steps"] = V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2)
+        if p.protocol == "age":
+            cfg["queue"] = opts["queue"]
+        batch = seeds
+    else:
+        opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
+        _ensemble.check_paper_stability(p, opts["dt"])
+        state = 56 * n * m
+        batch = max(1, min(seeds, int(V.number("memory_budget", memory_budget, lo=state) // state)))
+    one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
+                                    homogeneous=homogeneous, **opts)
+    curves, comp = run_seeds("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())), one, p, keys,
+                             strain, batch, FAST_COMPILER_OPTIONS if method == "fast" else None)
+    return Solved(trim(curves, t_real), cfg, comp)

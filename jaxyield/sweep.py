@@ -170,8 +170,12 @@ class Plan:
         # every point's parameters, validated now (one line for a bad value)
         self.params = [[model.params(g, a, **physical) for a in annealing_values] for g in gdot]
         p0 = self.params[0][0]
+        # default: every field that params() takes back as a keyword
+        import inspect
+
+        takes = set(list(inspect.signature(model.params).parameters)[2:])
         self.physical = (model.settings(p0) if model.settings is not None else
-                         {f: float(getattr(p0, f)) for f in _fields(p0) if f not in ("gdot", model.annealing)})
+                         {f: float(getattr(p0, f)) for f in _fields(p0) if f in takes})
         model.check(p0, method, streamlines, options)
         # an option given at its default is the option not given: one store for both
         defaults = {o.name: o.default for o in model.options if o.default is not None}
@@ -288,7 +292,7 @@ class SweepStore:
         if not os.path.exists(path):
             if not create:
                 raise ValueError(f"{self.directory} is not a phase-diagram store (no manifest.json)")
-            from . import __version__
+            from ._version import __version__
             from ._runtime import _source_hash
 
             _make_dirs(self.chunks)
@@ -860,7 +864,7 @@ def _dataset(plan, rec, hom, st):
     """The records of the plan's grid as an xarray.Dataset."""
     import xarray as xr
 
-    from . import __version__
+    from ._version import __version__
     from .results import Status
 
     G, A, K = plan.gdot.size, plan.values.size, plan.seeds

@@ -2,7 +2,7 @@
 the Fig. 2c/2d fits end to end.
 
 1. Gradient against forward, fluidity, at (gdot, tw) over Fig. 2's range: the forward solve
-   is jaxyield.fit.fluidity_peak (diffrax event solve, Tsit5, rtol 1e-12); the gradient
+   is jaxyield.entries.fluidity.fluidity_peak (diffrax event solve, Tsit5, rtol 1e-12); the gradient
    with respect to log tw (a) by forward mode through that solve (jax.jvp; diffrax
    ForwardMode), (b) by reverse mode as the fits take it (jax.grad through the custom VJP
    that hands over (a)), (c) by central finite differences (2 forward solves, for the
@@ -35,6 +35,7 @@ from benchlib import make_log, write_report
 import jaxyield as jy
 from jaxyield import fit
 from jaxyield import fluidity as fl
+from jaxyield.entries import fluidity as fe
 
 jax.config.update("jax_enable_x64", True)
 log = make_log("bench_fit")
@@ -45,7 +46,7 @@ PEAKS = (17.0, 5.0)
 
 
 def peak(g, lt):
-    return fit.fluidity_peak(fl.FluidityParams(gdot=g, tw=jnp.exp(lt)))[0]
+    return fe.fluidity_peak(fl.FluidityParams(gdot=g, tw=jnp.exp(lt)))[0]
 
 
 def median_time(f, *args, repeats):
@@ -114,7 +115,7 @@ FIT_GDOT = [1e-4, 1e-3, 1e-2, 1e-1]
 def model_gradient_rows(repeats):
     rows = []
     for model, (pts, _, _) in MODEL_POINTS.items():
-        spec = fit._TARGETS[model]
+        spec = jy.get_model(model).overshoot_fit
         fx = spec.check_fixed({})
         g = jnp.array([p[0] for p in pts])
         th = jnp.array([float(spec.to(p[1])) for p in pts])

@@ -158,7 +158,7 @@ def test_sgr_ageing_up_to_its_limit_still_ages():
 
 
 def test_declared_option_defaults_are_the_ones_the_runs_use():
-    """Option.default (what a sweep drops as "not given") equals the run function's own
+    """Option.default (what a sweep drops as "not given") equals the model runner's own
     default, or the fast stepper's FAST_DEFAULTS where the signature says None."""
     import inspect
 
@@ -168,7 +168,7 @@ def test_declared_option_defaults_are_the_ones_the_runs_use():
     checked = 0
     for name, module in modules.items():
         m = jy.get_model(name)
-        sig = inspect.signature(m.run).parameters
+        sig = inspect.signature(m.runner).parameters
         for opt in m.options:
             if opt.default is None:
                 continue

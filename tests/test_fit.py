@@ -13,13 +13,14 @@ import jaxyield as jy
 from jaxyield import cli
 from jaxyield import fit
 from jaxyield import fluidity as fl
+from jaxyield.entries import fluidity as fe
 
 
 def _params(gdot, log_tw, eta=0.05):
     return fl.FluidityParams(gdot=gdot, tw=jnp.exp(log_tw), eta=eta)
 
 
-_peak = jax.jit(lambda g, lt, eta: fit.fluidity_peak(_params(g, lt, eta))[0])
+_peak = jax.jit(lambda g, lt, eta: fe.fluidity_peak(_params(g, lt, eta))[0])
 
 
 def _closed_form_peak(gdot, tw, eta=0.05, strain0=None):
@@ -38,7 +39,7 @@ def _closed_form_peak(gdot, tw, eta=0.05, strain0=None):
 
 @pytest.mark.parametrize("gdot, tw", [(1e-3, 1e6), (1e-5, 1e14), (1e-1, 3e4)])
 def test_peak_is_the_closed_form_peak(gdot, tw):
-    peak, strain, found = jax.jit(fit.fluidity_peak)(fl.FluidityParams(gdot=gdot, tw=tw))
+    peak, strain, found = jax.jit(fe.fluidity_peak)(fl.FluidityParams(gdot=gdot, tw=tw))
     want, x = _closed_form_peak(gdot, tw)
     assert bool(found)
     assert abs(float(peak) - want) < 5e-9 * want, (float(peak), want)  # ODE rtol 1e-12
@@ -53,7 +54,7 @@ def test_peak_at_the_range_edges():
     own error is ~1e-8)."""
     g, tw, t0 = np.array([(1e-2, 1e30, 1.0), (1e-1, 1e20, 1.0), (1e-6, 1e30, 1e-3), (1.0, 1e30, 1e3),
                           (1e-3, 1e-3, 1.0), (1e-4, 1e12, 1e3)]).T
-    f = jax.jit(jax.vmap(lambda a, b, c: fit.fluidity_peak(fl.FluidityParams(gdot=a, tw=b, tau0=c))))
+    f = jax.jit(jax.vmap(lambda a, b, c: fe.fluidity_peak(fl.FluidityParams(gdot=a, tw=b, tau0=c))))
     peak, _, found = (np.asarray(x) for x in f(jnp.asarray(g), jnp.asarray(tw), jnp.asarray(t0)))
     grid = jnp.linspace(0.0, 400.0, 400001)
     for i in range(g.size):
@@ -68,11 +69,11 @@ def test_peak_at_the_range_edges():
 
 def test_no_overshoot_is_flagged():
     """tw below the steady tau (1 + 1/gdot): the stress rises monotonically, no peak."""
-    _, _, found = jax.jit(fit.fluidity_peak)(fl.FluidityParams(gdot=1e-2, tw=10.0))
+    _, _, found = jax.jit(fe.fluidity_peak)(fl.FluidityParams(gdot=1e-2, tw=10.0))
     assert not bool(found)
 
 
-_peak_jvp = jax.jit(lambda x, v: jax.jvp(lambda a: fit.fluidity_peak(_params(a[0], a[1], a[2]))[0], (x,), (v,))[1])
+_peak_jvp = jax.jit(lambda x, v: jax.jvp(lambda a: fe.fluidity_peak(_params(a[0], a[1], a[2]))[0], (x,), (v,))[1])
 
 
 @pytest.mark.parametrize("arg", [1, 2])
@@ -91,7 +92,7 @@ def test_peak_gradients_against_finite_differences(arg):
 def test_reverse_mode_through_forward_grad_and_vmap():
     """jax.grad of forward_grad(f) (what optax differentiates) against central differences,
     and grad of a vmapped sum equals vmap of grad."""
-    q = fit.forward_grad(lambda lt, g: fit.fluidity_peak(_params(g, lt))[0])
+    q = fit.forward_grad(lambda lt, g: fe.fluidity_peak(_params(g, lt))[0])
     lt = jnp.log(jnp.array([1e6, 1e8, 1e10]))
     g = jnp.array([1e-3, 1e-2, 1e-4])
     grads = jax.jit(jax.vmap(jax.grad(q)))(lt, g)
@@ -190,7 +191,7 @@ def test_ode_curve_is_the_closed_form_with_its_derivatives():
 
     def both(x):
         vals = dict(zip(names, x))
-        return fit._fl_curve(vals, strain)[0], fit._fl_curve_exact(vals, strain)[0]
+        return fe.curve_ode(vals, strain)[0], fe.curve_exact(vals, strain)[0]
 
     x = jnp.asarray([v[k] for k in names])
     ode, exact = both(x)
@@ -221,7 +222,7 @@ def test_curve_fit_refusals():
         fit.fit_curve(s, s, free=("tw",))
     with pytest.raises(ValueError, match="method must be one of"):
         fit.fit_curve(s, s, free=("tw",), gdot=1e-3, method="rk4")
-    with pytest.raises(ValueError, match="method applies to model fluidity only"):
+    with pytest.raises(ValueError, match="method applies to models with curve methods only"):
         fit.fit_curve(s, s, model="epm", free=("ltilde",), gdot=1e-3, method="ode")
     with pytest.raises(ValueError, match="more data points"):
         fit.fit_curve(s[:2], s[:2], free=("tw", "G"), gdot=1e-3)

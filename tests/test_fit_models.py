@@ -12,6 +12,8 @@ import pytest
 
 import jaxyield as jy
 from jaxyield import cli, fit, sgr
+from jaxyield.entries import epm as epm_entry
+from jaxyield.entries import sgr as sgr_entry
 from jaxyield._epm_master import master_equation_curve
 from jaxyield._runtime import x64
 from jaxyield.observables import first_peak
@@ -78,21 +80,21 @@ def _fd_check(spec, g, theta, over):
 
 
 def test_epm_peak_gradient_against_central_differences():
-    d, fd = _fd_check(fit._target("epm"), 1e-3, -np.log(0.1), 1.0)
+    d, fd = _fd_check(jy.get_model("epm").overshoot_fit, 1e-3, -np.log(0.1), 1.0)
     assert d > 0 and abs(d - fd) < 1e-5 * abs(fd)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("protocol, theta", [("quench", -np.log(0.5)), ("cool", -np.log(1e-2)), ("age", np.log(1e6))])
 def test_sgr_peak_gradients_against_central_differences(protocol, theta):
-    d, fd = _fd_check(fit._target("sgr", protocol), 1e-2, theta, 1.0)
+    d, fd = _fd_check(jy.get_model("sgr").variant(protocol).overshoot_fit, 1e-2, theta, 1.0)
     assert d > 0 and abs(d - fd) < 1e-5 * abs(fd)
 
 
 def _epm_peak_fine(gdot, ltilde):
     """The first peak of a master-equation curve on a 4x finer grid (n_per_lc = 4000)."""
     with x64():
-        u, s = master_equation_curve(gdot, ltilde, fit.EPM_STRAIN, n_per_lc=4000)
+        u, s = master_equation_curve(gdot, ltilde, epm_entry.FIT_STRAIN, n_per_lc=4000)
         return float(first_peak(u, s)[0])
 
 
@@ -131,7 +133,7 @@ def test_sgr_quench_fit_against_the_renewal_curve(capsys):
     assert out["converged"] and abs(out["achieved"] - 1.0) <= 1e-6 and out["iterations"] <= 30
     with x64():
         p = sgr.sgr_params(1e-2, out["value"], protocol="quench")
-        u = 0.0025 * np.arange(int(round(fit.SGR_STRAIN["quench"] / 0.0025)) + 1)
+        u = 0.0025 * np.arange(int(round(sgr_entry.FIT_STRAIN["quench"] / 0.0025)) + 1)
         peak = first_peak(u, np.asarray(sgr.homogeneous_curves(p, jnp.asarray(u)).stress))[0]
         over = peak - float(sgr.steady_stress(p))
     assert abs(over - 1.0) < 5e-4
@@ -148,7 +150,7 @@ def test_sgr_cool_and_age_fits(protocol, target, quantity):
     for g, v in zip(r.gdot, r.value):
         with x64():
             p = sgr.sgr_params(g, v, protocol=protocol)
-            u = 0.0025 * np.arange(int(round(fit.SGR_STRAIN[protocol] / 0.0025)) + 1)
+            u = 0.0025 * np.arange(int(round(sgr_entry.FIT_STRAIN[protocol] / 0.0025)) + 1)
             q = first_peak(u, np.asarray(sgr.homogeneous_curves(p, jnp.asarray(u)).stress))[0]
             q -= float(sgr.steady_stress(p)) if quantity == "overshoot" else 0.0
         assert abs(q - target) < 3e-3 * target, (name, g, v, q)

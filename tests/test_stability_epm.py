@@ -25,7 +25,7 @@ def test_autodiff_slope_is_the_si_closed_form():
     """d Sigma/d gamma = 1 - l_c P0(l_c - gamma) (SI), and the peak where it vanishes."""
     with x64():
         g = jnp.linspace(0.0, LC * 0.999, 301)
-        S, d1, d2 = (np.asarray(a) for a in st._slow_slopes(g, 0.1, 1.0, 1.0))
+        S, d1, d2 = (np.asarray(a) for a in st.epm._slow_slopes(g, 0.1, 1.0, 1.0))
     want = 1.0 - LC * norm.pdf(LC - np.asarray(g), scale=0.1)
     assert np.max(np.abs(d1 - want)) < 1e-12
     gp, _ = st.epm_slow_peak(0.1)
@@ -51,7 +51,7 @@ def test_noise_variance_against_sampling():
         v = s.var()
         se = np.sqrt((np.mean((s - s.mean()) ** 4) - v * v) / s.size)
         with x64():
-            got = float(st._slow_noise_var(jnp.float64(gamma), 0.3))
+            got = float(st.epm._slow_noise_var(jnp.float64(gamma), 0.3))
         assert abs(got - v) < 5 * se, (gamma, got, v, se)
 
 

@@ -67,8 +67,8 @@ def test_sampled_forcing_against_the_renewal_moments():
         m1, m2 = (np.asarray(a) for a in sgr.renewal_moments(p, L, du))
         at = np.array([0.5, 1.5, 3.0])
         idx = np.round(at / du).astype(int)
-        F, short = jax.jit(lambda k: st._sgr_streamline_forcing(p, k, n, m, jnp.asarray(at), 32))(jax.random.PRNGKey(3))
-        _, short2 = st._sgr_streamline_forcing(p, jax.random.PRNGKey(3), 4, 50, jnp.asarray(at), 2)
+        F, short = jax.jit(lambda k: st.sgr._sgr_streamline_forcing(p, k, n, m, jnp.asarray(at), 32))(jax.random.PRNGKey(3))
+        _, short2 = st.sgr._sgr_streamline_forcing(p, jax.random.PRNGKey(3), 4, 50, jnp.asarray(at), 2)
     F = np.asarray(F)
     assert float(short) == 0.0 and float(short2) > 0.1  # 40% of the elements yield twice by strain 3
     var_l = m2[idx] - m1[idx] ** 2
@@ -164,13 +164,16 @@ def test_a_failed_analysis_says_so(capsys, monkeypatch):
     the CLI one line on stderr with exit status 1 (never numbers that look like a result)."""
     import dataclasses
 
-    real = st.sgr_stability
+    entry = jy.get_model("sgr-cool")
+    real = entry.stability.fn
 
     def broken(*args, **kw):
         r = real(*args, **kw)
         return dataclasses.replace(r, banding_linear=np.where(r.strain > 0.5, np.nan, r.banding_linear))
 
-    monkeypatch.setattr(st, "sgr_stability", broken)
+    # the CLI reaches the analysis through the registry entry
+    monkeypatch.setitem(jy.models._REGISTRY, "sgr-cool",
+                        dataclasses.replace(entry, stability=dataclasses.replace(entry.stability, fn=broken)))
     code = cli.main(["stability", "sgr", "--protocol", "cool", "--gdot", "1e-2", "--alpha", "1e-2",
                      "--elements", "100", "--streamlines", "4", "--json"])
     cap = capsys.readouterr()
@@ -242,7 +245,7 @@ def test_tangent_with_force_balance_equals_two_nonlinear_streamlines():
         p = sgr.sgr_params(1e-2, 1e4, protocol="age")
         L, du, nc = 61, 0.05, 128
         keys = jax.random.split(jax.random.PRNGKey(0), 2)
-        lin = jax.jit(lambda q, k, lam: st._sgr_thermal_linear(q, L, du, nc, 1000.0, k, lam, jnp.full(2, lam)))
+        lin = jax.jit(lambda q, k, lam: st.sgr_ageing._sgr_thermal_linear(q, L, du, nc, 1000.0, k, lam, jnp.full(2, lam)))
         two = jax.jit(lambda q, lam: _two_streamlines(q, L, du, 1e-6, nc, lam))
         R = {}
         for lam in (0.0, 4.0):

@@ -1,0 +1,204 @@
+"""Curve fits: model parameters fitted to a measured stress-strain curve by least squares
+(optax L-BFGS on log parameters), with uncertainties from the Hessian of the loss
+(autodiff), for any registered model with a ``curve_fit`` (:class:`jaxyield.CurveFitSpec`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import _validate as V
+from .._runtime import compiled_together, x64
+from ..io import check_curve
+from ._optim import forward_grad, lbfgs
+from .overshoot import _fitted
+
+# the curve fit's post-processing (the fitted curve and the Hessian) runs once: compiled
+# without LLVM's optimisation (about 1 s less to compile; results equal to ~1e-14)
+POST_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+@dataclasses.dataclass
+class CurveFit:
+    """A fit of model parameters to a measured stress-strain curve."""
+
+    model: str
+    free: tuple
+    values: dict             # fitted (free) and fixed parameter values
+    std: dict                # 1-sigma uncertainty of each free parameter (same units)
+    rel_std: dict            # std / value (the std of log value)
+    correlation: np.ndarray  # of the free parameters' logs
+    rms_residual: float      # [G]
+    r2: float
+    iterations: int
+    converged: bool
+    loss: float
+    strain: np.ndarray
+    stress: np.ndarray       # the data
+    fitted: np.ndarray       # the model at the data's strains
+    wall_s: float
+    protocol: str = None     # sgr: the preparation protocol
+    method: str = None       # fluidity: "exact" (closed form) or "ode" (diffrax solve)
+
+    def summary(self):
+        extra = {} if self.protocol is None else dict(protocol=self.protocol)
+        if self.method is not None:
+            extra["method"] = self.method
+        return dict(model=self.model, **extra, free=list(self.free), values=self.values, std=self.std, rel_std=self.rel_std,
+                    correlation=self.correlation.tolist(), rms_residual=self.rms_residual, r2=self.r2,
+                    n_points=int(self.strain.size), iterations=self.iterations, converged=self.converged,
+                    loss=self.loss, wall_s=self.wall_s)
+
+
+def fit_curve(strain, stress, *, model="fluidity", free=("tw",), init=None, max_iter=200, gtol=1e-9, protocol=None,
+              method=None, **fixed):
+    """Fit the free parameters of the model's homogeneous curve to (strain, stress) by
+    least squares (optax L-BFGS on log parameters within the bounds of its registry
+    entry's :class:`jaxyield.CurveFitSpec`); returns a
+    :class:`CurveFit` with uncertainties from the Hessian of the loss (autodiff):
+    Cov(log theta) = s^2 H^-1, s^2 = sum r^2 / (n - k), H of 0.5 sum r^2.  Models:
+    fluidity (the homogeneous curve; tw, eta, G, tau0, gdot), epm (the master equation;
+    ltilde, eta, tau0, gdot) and sgr (the renewal curve of ``protocol``: age (tw, x, ...),
+    cool (alpha, x0, ...) or quench (x0, ...), each with eta, tau0, gdot).  method
+    (fluidity only): "exact" (default; the closed form of the homogeneous curve) or "ode"
+    (the diffrax solve of the model's vector field, Tsit5 at rtol 1e-12).  fixed: the
+    other parameters (gdot is required, free or fixed; the rest default to the model's).
+    init: starting values of free parameters (default: tw, the EPM's ltilde or the SGR
+    protocol's annealing, the best of a scan (the spec's scan), the others their defaults)."""
+    m = _fitted(model, protocol, "curve_fit", "fit curve")
+    spec = m.curve_fit
+    if spec.methods:
+        method = V.choice("method", spec.methods[0] if method is None else method, spec.methods)
+    elif method is not None:
+        raise ValueError(f"method applies to models with curve methods only (got model {model!r})")
+    name, protocol, model = m.family, m.variant_value or None, m.name
+    bounds = spec.bounds
+    free = tuple(free)
+    if not free:
+        raise ValueError("free must name at least one parameter")
+    bad = sorted(set(free) - set(bounds))
+    if bad or len(set(free)) != len(free):
+        raise ValueError(f"free: unknown or repeated parameter(s) {', '.join(bad) or free} "
+                         f"(allowed: {', '.join(bounds)})")
+    bad = sorted(set(fixed) - set(bounds))
+    if bad:
+        raise ValueError(f"unknown parameter(s) {', '.join(bad)} (allowed: {', '.join(bounds)})")
+    clash = sorted(set(fixed) & set(free))
+    if clash:
+        raise ValueError(f"parameter(s) {', '.join(clash)} given both as free and fixed")
+    strain, stress = check_curve(strain, stress)
+    if strain.size <= len(free):
+        raise ValueError(f"need more data points ({strain.size}) than free parameters ({len(free)})")
+    values = dict(spec.defaults, **{k: V.number(k, v, lo=0, lo_open=True) for k, v in fixed.items()})
+    if "gdot" not in values and "gdot" not in free:
+        raise ValueError("gdot must be given (fixed) or named free")
+    init = dict(init or {})
+    for k, v in init.items():
+        if k not in free:
+            raise ValueError(f"init names {k!r}, which is not free")
+        lo, hi = bounds[k]
+        V.number(k, v, lo=lo, hi=hi)
+    max_iter = V.integer("max_iter", max_iter, lo=1, hi=100_000)
+    t0 = time.perf_counter()
+    with x64():
+        # starting values: init, else the defaults; a free tw without init starts from the
+        # best of a scan of log tw (TW_SCAN) with the others at their starting values
+        start = {k: float(init[k]) if k in init else float(spec.defaults.get(k, spec.start.get(k, 1.0)))
+                 for k in free}
+        if "gdot" in free and "gdot" not in init:
+            raise ValueError("init must give gdot when gdot is free")
+        scan_name, scan_values = spec.scan
+        scan = free.index(scan_name) if (scan_name in free and scan_name not in init) else -1
+        lo = np.log([bounds[k][0] for k in free])
+        hi = np.log([bounds[k][1] for k in free])
+        x0 = np.log([start[k] for k in free])
+        z0 = np.log((x0 - lo) / (hi - x0))  # inverse of the sigmoid map
+        fx = {k: jnp.float64(v) for k, v in values.items()}
+        S, Y = jnp.asarray(strain), jnp.asarray(stress)
+        scale = jnp.float64(np.mean(stress**2))
+        curve, ckey = spec.curve(strain, method)
+        # the solve and the post-processing (its Hessian) compile side by side
+        (exe, _), (post, _) = compiled_together(
+            (f"fit-curve-{model}", (free, max_iter, gtol, strain.size, scan, ckey),
+             lambda z, s, y, f, sc: _curve_solve(z, s, y, f, free, lo, hi, max_iter, gtol, sc, scan, curve,
+                                                 scan_values), (jnp.asarray(z0), S, Y, fx, scale)),
+            (f"fit-curve-{model}-post", (free, strain.size, ckey),
+             lambda lg, s, y, f: _curve_post(lg, s, y, f, free, curve), (jnp.asarray(x0), S, Y, fx),
+             POST_COMPILER_OPTIONS))
+        z, it, loss, ok, gnorm = exe(jnp.asarray(z0), S, Y, fx, scale)
+        logs = lo + (hi - lo) * jax.nn.sigmoid(z)
+        vals = dict(values, **{k: float(np.exp(v)) for k, v in zip(free, np.asarray(logs))})
+        pred, solved, H = (np.asarray(a) for a in post(jnp.asarray(logs), S, Y, fx))
+        r = pred - stress
+        n, k = strain.size, len(free)
+        s2 = float(np.sum(r**2)) / max(n - k, 1)
+        try:
+            cov = s2 * np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            cov = np.full((k, k), np.inf)
+        sd = np.sqrt(np.abs(np.diag(cov)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(sd, sd)
+    wall = time.perf_counter() - t0
+    ss_tot = float(np.sum((stress - stress.mean()) ** 2))
+    return CurveFit(name, free, vals, {kk: float(vals[kk] * sd[i]) for i, kk in enumerate(free)},
+                    {kk: float(sd[i]) for i, kk in enumerate(free)}, corr, float(np.sqrt(np.mean(r**2))),
+                    1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else float("nan"), int(it),
+                    bool(ok) and bool(solved), float(loss), strain, stress, pred, wall, protocol, method)
+
+
+def _curve_post(logs, strain, stress, fixed, free, curve):
+    """The fitted curve, whether its solve succeeded, and the Hessian of 0.5 sum r^2 in the
+    free parameters' logs (forward over forward mode through the solve)."""
+    def values(lg):
+        return dict(fixed, **{name: jnp.exp(lg[i]) for i, name in enumerate(free)})
+
+    def half_sse(lg):
+        return 0.5 * jnp.sum((curve(values(lg), strain)[0] - stress) ** 2)
+
+    pred, ok = curve(values(logs), strain)
+    return pred, ok, jax.jacfwd(jax.jacfwd(half_sse))(logs)
+
+
+def _curve_solve(z0, strain, stress, fixed, free, lo, hi, max_iter, gtol, scale, scan, curve, scan_values):
+    """L-BFGS on z (theta = lo + (hi - lo) sigmoid(z), theta = log value) of
+    0.5 mean(r^2) / scale (scale: mean(stress^2), an argument, not baked into the
+    compiled code); stops when |grad| <= gtol or after max_iter.  scan >= 0: first set
+    z[scan] to the best of scan_values."""
+    lo, hi = jnp.asarray(lo), jnp.asarray(hi)
+
+    def model(z, s, f, y, sc):  # everything traced passed in: no closure over the outer trace
+        logs = lo + (hi - lo) * jax.nn.sigmoid(z)
+        v = dict(f, **{name: jnp.exp(logs[i]) for i, name in enumerate(free)})
+        return 0.5 * jnp.mean((curve(v, s)[0] - y) ** 2) / sc
+
+    # one jitted loss: every call site below (the scan, the optimiser's values and
+    # gradients, the line search) reuses its trace instead of tracing the solver anew
+    q = forward_grad(jax.jit(model))
+    if scan >= 0:
+        zs = jnp.log((np.log(scan_values) - lo[scan]) / (hi[scan] - np.log(scan_values)))
+        losses = jax.vmap(lambda zz: q(z0.at[scan].set(zz), strain, fixed, stress, scale))(zs)
+        z0 = z0.at[scan].set(zs[jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))])
+    loss = lambda z: q(z, strain, fixed, stress, scale)
+    opt = lbfgs()
+    vg = optax.value_and_grad_from_state(loss)
+
+    def cond(c):
+        z, state, it, g = c
+        return (it < max_iter) & (g > gtol)
+
+    def body(c):
+        z, state, it, _ = c
+        value, grad = vg(z, state=state)
+        upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(z, upd), state, it + 1, optax.tree.norm(grad)
+
+    z, state, it, g = jax.lax.while_loop(cond, body, (z0, opt.init(z0), jnp.int32(0), jnp.float64(jnp.inf)))
+    value, grad = jax.value_and_grad(loss)(z)
+    gn = jnp.linalg.norm(grad)
+    return z, it, value, gn <= gtol * 10, gn
