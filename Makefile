@@ -31,12 +31,12 @@ test-slow: $(STAMP)
 
 # the documentation site in site/ (warnings are errors): the generated pages first
 docs: $(STAMP)
-	$(BIN)/python scripts/docs_pages.py
+	$(BIN)/python tools/docs_pages.py
 	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict --quiet
 
 # execute every notebook at its small size and save it with its outputs (figures included)
 notebooks: $(STAMP)
-	$(BIN)/python scripts/run_notebooks.py
+	$(BIN)/python tools/run_notebooks.py
 
 # JupyterLab on the notebooks (installs the notebooks extra first)
 lab: $(STAMP)
@@ -44,20 +44,20 @@ lab: $(STAMP)
 	$(BIN)/python -m jupyter lab notebooks/
 
 bench: $(STAMP)
-	$(BIN)/python scripts/bench_fluidity.py --seeds 10 --repeats 3
+	$(BIN)/python benchmarks/bench_fluidity.py --seeds 10 --repeats 3
 
 # fluidity fast scheme against the paper's at two brittle, slow points: 30 paper and 120 fast
 # seeds each (about 100 min on one core; resumes an interrupted run): docs/benchmarks.md
 bench-brittle: $(STAMP)
-	$(BIN)/python scripts/bench_fluidity_brittle.py --seeds 30 --fast-seeds 120 --batch 15 --out out
+	$(BIN)/python benchmarks/bench_fluidity_brittle.py --seeds 30 --fast-seeds 120 --batch 15 --out out
 
 bench-epm: $(STAMP)
-	$(BIN)/python scripts/bench_epm.py --estimate-slow
+	$(BIN)/python benchmarks/bench_epm.py --estimate-slow
 
 # phase diagrams end to end in fresh processes (compilation included): Fig. 3, Fig. 5,
 # scaling with points, devices and Dask workers, and the paper scheme's estimated cost
 bench-phase: $(STAMP)
-	$(BIN)/python scripts/bench_phase.py --out out
+	$(BIN)/python benchmarks/bench_phase.py --out out
 
 figures: $(STAMP)
 	$(BIN)/python scripts/fig2_fluidity.py --out out
@@ -85,7 +85,7 @@ figures-sgr-planes: $(STAMP)
 
 # SGR speed against error: the paper's scheme against ours, one case per protocol
 bench-sgr: $(STAMP)
-	$(BIN)/python scripts/bench_sgr.py --out out
+	$(BIN)/python benchmarks/bench_sgr.py --out out
 
 # linear stability against the nonlinear runs: fluidity (Fig. 3's plane, the cutoff) and the
 # athermal EPM and SGR (slow-shear force balance against each streamline's strain)
@@ -99,7 +99,7 @@ figures-stability: $(STAMP)
 # the overshoot gradient's cost against the forward solve, the Fig. 2c/2d fits, the EPM's and
 # SGR's gradients and fits, and a curve fit
 bench-fit: $(STAMP)
-	$(BIN)/python scripts/bench_fit.py --out out
+	$(BIN)/python benchmarks/bench_fit.py --out out
 
 clean:
 	rm -rf $(VENV) out site .pytest_cache

@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["kick_operator", "meanfield_curve", "meanfield_solve"]
+__all__ = ["kick_operator", "meanfield_curve", "meanfield_solve", "renewal_oscillations"]
 
 
 def _check_pos(name, v):
@@ -248,3 +248,35 @@ def meanfield_curve(gdot, ltilde, strain_max, *, w=0.05, eta=0.05, tau0=1.0, dt=
     r = meanfield_solve(gdot, ltilde, strain_max, w=w, eta=eta, tau0=tau0, dt=dt,
                         dstrain=dstrain)
     return r["strain"], r["Sigma"]
+
+
+def renewal_oscillations(strain, stress, gdot, *, floor=1e-3, ss_periods=4, tau0=1.0, start=None):
+    """The ringing of a homogeneous EPM curve after its first peak (numpy): the first peak
+    (searched before 2 l_c) and its strain, the half peak-to-trough amplitude in each whole
+    renewal period P = l_c + gdot tau0 after it, their decay factor a period (exp of the
+    slope of log amplitude over the periods 1, 2, ... while the amplitude exceeds 3 floor,
+    the curve's noise floor; NaN with fewer than two), the steady stress (the mean over the
+    last ss_periods periods), the overshoot and S_max = max(-d Sigma/d gamma, 0).  start:
+    the strain the periods count from (default: the first peak's)."""
+    g, s = np.asarray(strain, float), np.asarray(stress, float)
+    lc = math.sqrt(2.0)
+    P = lc + gdot * tau0
+    i0 = int(np.argmax(np.where(g < 2.0 * lc, s, -np.inf)))
+    g0 = g[i0] if start is None else float(start)
+    amps, k = [], 0
+    while g0 + (k + 1) * P <= g[-1] + 1e-12:
+        m = (g >= g0 + k * P) & (g < g0 + (k + 1) * P)
+        amps.append(0.5 * float(s[m].max() - s[m].min()))
+        k += 1
+    amps = np.array(amps)
+    used = []
+    for k in range(1, len(amps)):
+        if amps[k] <= 3.0 * floor:
+            break
+        used.append(k)
+    decay = (float(math.exp(np.polyfit(np.array(used, float), np.log(amps[used]), 1)[0])) if len(used) >= 2
+             else float("nan"))
+    steady = float(np.mean(s[g >= g[-1] - ss_periods * P]))
+    return dict(peak=float(s[i0]), strain_at_peak=float(g[i0]), steady=steady, overshoot=float(s[i0]) - steady,
+                amps=amps, decay=decay, decay_windows=len(used),
+                S_max=float(max(0.0, np.max(-np.diff(s) / np.diff(g)))))

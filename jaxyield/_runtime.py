@@ -151,10 +151,13 @@ def _source_hash():
 
     h = hashlib.sha256()
     folder = os.path.dirname(os.path.abspath(__file__))
-    for name in sorted(os.listdir(folder)):
-        if name.endswith(".py"):
-            with open(os.path.join(folder, name), "rb") as fh:
-                h.update(name.encode() + fh.read())
+    files = []
+    for root, dirs, names in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        files += [os.path.join(root, n) for n in names if n.endswith(".py")]
+    for path in sorted(files):
+        with open(path, "rb") as fh:
+            h.update(os.path.relpath(path, folder).encode() + fh.read())
     return h.hexdigest()
 
 

@@ -180,7 +180,7 @@ def solve_homogeneous(p: FluidityParams, strain, *, rtol=1e-10, atol=1e-10, dtyp
     """Homogeneous ("banding forbidden") run: adaptive Tsit5 on (sigma, log tau), steps
     of at most DSTRAIN_MAX strain.  Returns :class:`jaxyield.Curves` (banding 0) on the
     saved strains ``strain``.  solver: "tsit5" (default) or "kvaerno5" (implicit, kept for
-    comparison, see scripts/bench_fluidity.py).
+    comparison, see benchmarks/bench_fluidity.py).
 
     float32 is safe here (the log-tau variable keeps 1/tau at 1e-12 exact): the peak
     agrees with float64 to ~1e-5 relative with rtol >= 1e-6.

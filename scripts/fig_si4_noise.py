@@ -26,6 +26,7 @@ import numpy as np
 
 import jaxyield as jy
 from jaxyield import plotting
+from jaxyield.compare import drop_strain
 
 # kernels called directly here compute in float64; compiled kernels are kept in the
 # persistent cache (~/.cache/jaxyield/xla or $JAXYIELD_CACHE_DIR) across invocations
@@ -36,13 +37,6 @@ GDOT = 1e-3
 TW = 1e12
 NS = [3.0, 3.167, 3.33, 3.5, 4.0, 4.5, 5.0]
 STRAIN_MAX = 28.0  # past the homogeneous peak (18.0) and every banded drop and recovery
-
-
-def drop_strain(strain, stress):
-    """Strain at the steepest stress drop (where -dSigma/dgamma is largest)."""
-    slope = np.diff(stress) / np.diff(strain)
-    i = int(np.argmin(slope))
-    return float(0.5 * (strain[i] + strain[i + 1]))
 
 
 def main(argv=None):
@@ -71,7 +65,7 @@ def main(argv=None):
         ok, steps, wall = bool(band.ok[0]), int(band.n_steps[0]), band.wall_s
         o = {k: float(v) for k, v in jy.observables.summarize(strain, s, b).items()}
         row = dict(n=n, delta_abs=delta_abs, delta_rel=delta_abs / GDOT, S_max=o["S_max"],
-                   B_max=o["B_max"], strain_at_drop=drop_strain(strain, s),
+                   B_max=o["B_max"], strain_at_drop=float(drop_strain(strain, s)),
                    strain_at_peak=o["strain_at_peak"], peak_stress=o["peak_stress"],
                    ok=ok, n_steps=steps, wall_s=wall)
         rows.append(row)

@@ -157,7 +157,7 @@ def test_ranges_parse_or_are_refused_in_one_line(text):
 def test_cli_phase_diagram_refuses_in_one_line_or_plans(capsys, monkeypatch, tmp_path, gdot, tw, seeds):
     """Arbitrary ranges on the phase-diagram command, stopped where it would start running:
     each refusal is one line with exit status 2."""
-    from jaxyield import sweep
+    from jaxyield.sweep import execute as sweep
 
     planned = []
 

@@ -3,7 +3,7 @@
 - every ```python block of the README and of the docs pages runs, a page's blocks in order
   in one namespace, in a fresh working directory (the costlier pages in `make test-slow`);
 - every ``jaxyield ...`` line of a ```bash block parses with the CLI's own parser, every
-  ``python scripts/X.py`` names a script and every ``make T`` a Makefile target;
+  ``python scripts/X.py`` (or benchmarks/, experiments/, tools/) names a script and every ``make T`` a Makefile target;
 - the generated pages (CLI and API reference, benchmarks) equal what their sources give;
 - the README stays short, with install, Python and CLI on its first screen.
 """
@@ -22,6 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md"] + sorted(p for p in (ROOT / "docs").rglob("*.md") if "notebooks" not in p.parts)
 FENCE = re.compile(r"^(?P<indent>[ ]*)```(?P<lang>[\w+-]*)[^\n]*\n(?P<body>.*?)^(?P=indent)```[ ]*$", re.M | re.S)
 
+
+
+# the folders of runnable files outside the package
+HOMES = ("scripts", "benchmarks", "experiments", "tools")
 
 def blocks(path, lang):
     """The bodies of the ```lang fenced blocks of a markdown file, dedented, in order."""
@@ -106,7 +110,7 @@ def test_shell_lines_name_real_commands():
                 except (_UsageError, SystemExit) as e:
                     bad.append(f"{_rel(page)}: {cmd}: {e}")
             elif words[0] in ("python", ".venv/bin/python", "python3") and len(words) > 1 \
-                    and words[1].startswith("scripts/"):
+                    and words[1].split("/")[0] in HOMES:
                 n += 1
                 if not (ROOT / words[1]).is_file():
                     bad.append(f"{_rel(page)}: {cmd}: no such script")
@@ -120,13 +124,13 @@ def test_shell_lines_name_real_commands():
 
 
 def test_generated_pages_are_current():
-    spec = importlib.util.spec_from_file_location("docs_pages", ROOT / "scripts" / "docs_pages.py")
+    spec = importlib.util.spec_from_file_location("docs_pages", ROOT / "tools" / "docs_pages.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     for name, make in mod.PAGES.items():
         want = make().rstrip() + "\n"
         have = (ROOT / "docs" / name).read_text(encoding="utf-8")
-        assert have == want, f"docs/{name} is out of date: run python scripts/docs_pages.py"
+        assert have == want, f"docs/{name} is out of date: run python tools/docs_pages.py"
 
 
 def test_api_page_lists_every_public_name():
@@ -190,7 +194,8 @@ def test_site_builds_without_warnings(tmp_path):
 def test_cited_tests_and_scripts_exist():
     """Every test the docs cite (tests/f.py::name, and ::name or `test_name` after it on the
     same line) is a test function of that file, and every cited script exists."""
-    token = re.compile(r"tests/(test_\w+\.py)(?:::(\w+))?|::(test_\w+)|`(test_\w+)`|scripts/(\w+\.py)")
+    token = re.compile(r"tests/(test_\w+\.py)(?:::(\w+))?|::(test_\w+)|`(test_\w+)`"
+                       r"|((?:scripts|benchmarks|experiments|tools)/\w+\.py)")
     bad, n = [], 0
     for page in PAGES:
         for line in page.read_text(encoding="utf-8").splitlines():
@@ -199,8 +204,8 @@ def test_cited_tests_and_scripts_exist():
                 f, name, cont, bare, script = m.groups()
                 if script:
                     n += 1
-                    if not (ROOT / "scripts" / script).is_file():
-                        bad.append(f"{_rel(page)}: scripts/{script}")
+                    if not (ROOT / script).is_file():
+                        bad.append(f"{_rel(page)}: {script}")
                     continue
                 if f:
                     current = f

@@ -16,31 +16,10 @@ from jaxyield._epm_meanfield import (
     kick_operator,
     meanfield_curve,
     meanfield_solve,
+    renewal_oscillations,
 )
 
 LC = math.sqrt(2.0)
-
-
-# --- observables as in scripts/epm_homogeneous_variants.py (noise floor -> fixed 1e-3) ---
-def _analyse(g, s, gdot, floor=1e-3, ss_periods=4):
-    g, s = np.asarray(g), np.asarray(s)
-    P = LC + gdot  # renewal period, tau0 = 1
-    i0 = int(np.argmax(np.where(g < 2 * LC, s, -np.inf)))
-    amps, k = [], 0
-    while g[i0] + (k + 1) * P <= g[-1] + 1e-12:
-        m = (g >= g[i0] + k * P) & (g < g[i0] + (k + 1) * P)
-        amps.append(0.5 * float(s[m].max() - s[m].min()))
-        k += 1
-    amps = np.array(amps)
-    ku = []
-    for k in range(1, len(amps)):
-        if amps[k] <= 3 * floor:
-            break
-        ku.append(k)
-    decay = math.exp(np.polyfit(np.array(ku, float), np.log(amps[ku]), 1)[0])
-    return {"S_max": float(np.max(-np.diff(s) / np.diff(g))), "peak": float(s[i0]),
-                "steady": float(np.mean(s[g >= g[-1] - ss_periods * P])), "decay": decay,
-                "n_fit": len(ku)}
 
 
 def test_w0_equals_master_equation():
@@ -140,8 +119,9 @@ TOL = {"S_max": 0.15, "peak": 0.005, "steady": 0.002, "decay": 0.02}
 def test_reference_ensemble(lt):
     gdot = 1e-2
     g, S = meanfield_curve(gdot, lt, 20.0, w=0.05)
-    a = _analyse(g, S, gdot)
-    assert a["n_fit"] >= 8
+    a = renewal_oscillations(g, S, gdot)
+    a["S_max"] = float(np.max(-np.diff(S) / np.diff(g)))
+    assert a["decay_windows"] >= 8
     for k, tol in TOL.items():
         assert abs(a[k] - REF[lt][k]) < tol, (k, a[k], REF[lt][k])
 

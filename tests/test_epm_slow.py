@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import jaxyield as jy
+from jaxyield.compare import z_score
 
 pytestmark = pytest.mark.slow
 
@@ -11,13 +12,6 @@ pytestmark = pytest.mark.slow
 # the paper's Dt = 0.05 itself moves Sigma by ~1e-3 near the peak (measured: peak 1.2544 at
 # Dt = 0.05, 1.2531 at 0.0125, gdot = 1e-3), where the seed scatter is ~1e-4: a bias floor
 DT_BIAS = 1.5e-3
-
-
-def _z(a, b, floor=0.0):
-    """|difference of means| / (combined standard error, with a floor), per column."""
-    a, b = np.atleast_2d(a), np.atleast_2d(b)
-    se = np.sqrt(a.var(0, ddof=1) / a.shape[0] + b.var(0, ddof=1) / b.shape[0] + floor**2)
-    return np.abs(a.mean(0) - b.mean(0)) / np.maximum(se, 1e-12)
 
 
 @pytest.mark.parametrize("gdot,lt,k,sm", [
@@ -35,10 +29,10 @@ def test_fast_matches_paper_scheme_in_distribution(gdot, lt, k, sm):
     fast = jy.run_epm(gdot, lt, seed=1, method="fast", **kw)
     paper = jy.run_epm(gdot, lt, seed=2, method="paper", **kw)
     of, op = fast.observables(), paper.observables()
-    assert _z(np.asarray(of["S_max"])[:, None], np.asarray(op["S_max"])[:, None])[0] < 3.5
+    assert z_score(np.asarray(of["S_max"])[:, None], np.asarray(op["S_max"])[:, None])[0] < 3.5
     lb = lambda o: np.log10(np.asarray(o["B_max"]))[:, None]
-    assert _z(lb(of), lb(op))[0] < 3.5
-    z = _z(np.asarray(fast.stress), np.asarray(paper.stress), DT_BIAS)[1:]
+    assert z_score(lb(of), lb(op))[0] < 3.5
+    z = z_score(np.asarray(fast.stress), np.asarray(paper.stress), DT_BIAS)[1:]
     assert np.max(z) < 4.5, (np.max(z), float(fast.strain[1 + np.argmax(z)]))
     assert np.all(fast.ok) and np.all(paper.ok)
 
@@ -53,8 +47,8 @@ def test_fast_long_and_short_steps_agree_in_banded_flow():
     assert np.all(a.ok) and np.all(b.ok)
     assert int(np.max(a.n_steps)) < int(np.min(b.n_steps)) / 2
     oa, ob = a.observables(), b.observables()
-    assert _z(oa["S_max"][:, None], ob["S_max"][:, None])[0] < 3.5
+    assert z_score(oa["S_max"][:, None], ob["S_max"][:, None])[0] < 3.5
     lb = lambda o: np.log10(o["B_max"])[:, None]
-    assert _z(lb(oa), lb(ob))[0] < 3.5
-    z = _z(a.stress, b.stress)[1:]
+    assert z_score(lb(oa), lb(ob))[0] < 3.5
+    z = z_score(a.stress, b.stress)[1:]
     assert np.max(z) < 4.5, (np.max(z), float(a.strain[1 + np.argmax(z)]))

@@ -32,7 +32,7 @@ def test_notebooks_exist():
 
 @each
 def test_notebook_is_committed_with_outputs(notebook):
-    # committed as scripts/run_notebooks.py (make notebooks) leaves it: run top to bottom
+    # committed as tools/run_notebooks.py (make notebooks) leaves it: run top to bottom
     # at the committed size, SMALL = True, so the outputs are what the committed code gives
     nb = nbformat.read(notebook, as_version=4)
     code = [c for c in nb.cells if c.cell_type == "code"]

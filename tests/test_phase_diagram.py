@@ -260,7 +260,7 @@ def test_parse_values_ranges_and_lists():
     np.testing.assert_allclose(parse_values("gdot", "1e-5:1e-1:5"), [1e-5, 1e-4, 1e-3, 1e-2, 1e-1])
     np.testing.assert_allclose(parse_values("tw", "1e2,1e4"), [1e2, 1e4])
     np.testing.assert_allclose(parse_values("tw", "3:3:1"), [3.0])
-    from jaxyield.sweep import _values
+    from jaxyield.sweep.plan import _values
 
     np.testing.assert_allclose(_values("gdot", "1e-3:1e-1:3"), [1e-3, 1e-2, 1e-1])  # the API takes strings too
 

@@ -1,4 +1,4 @@
-"""The sweep's device pool (jaxyield.sweep._run_on_devices) with a stand-in for run_chunk:
+"""The sweep's device pool (jaxyield.sweep.execute._run_on_devices) with a stand-in for run_chunk:
 each device takes the next chunk when it is free, every chunk runs once, and errors and
 Ctrl-C stop new chunks but keep those running."""
 
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from jaxyield import sweep
+from jaxyield.sweep import execute as sweep
 
 
 def _fake(monkeypatch, fail=()):

@@ -6,7 +6,7 @@ both alike.  Prints per point the warm wall times, their ratio (old/new, medians
 whether the two runs are bit-identical (stress and B curves, step and rebuild counts):
 a change meant only to make the step cheaper must keep "same": true.
 
-    python scripts/ab_fast_stepper.py [--against REV] [--protocol quench|cool|age]
+    python experiments/ab_fast_stepper.py [--against REV] [--protocol quench|cool|age]
         [--points G:A,G:A,...] [--elements M] [--repeats R] [--queues]
 
 --queues (ageing): instead of a revision, the working tree's XLA thermal queue ("old")

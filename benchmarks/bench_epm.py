@@ -36,7 +36,7 @@ elements yield, so a lower bound); ours runs in full there (no errors: no refere
 errors at gdot = 1e-4 come from both methods at a reduced size the paper can afford
 (--small-elements, default M = 2000), rows labelled with their M.
 
-    python scripts/bench_epm.py [--elements M] [--seeds K] [--strain-max S] [--quick]
+    python benchmarks/bench_epm.py [--elements M] [--seeds K] [--strain-max S] [--quick]
                                 [--estimate-slow] [--out FILE]
 """
 
@@ -54,6 +54,7 @@ import numpy as np
 from benchlib import fmt, make_log, ratio, table, timed, write_report
 
 import jaxyield as jy
+from jaxyield.compare import seed_std, smoothed_std
 from jaxyield import epm
 
 # kernels called directly here compute in float64; compiled kernels are kept in the
@@ -108,18 +109,10 @@ def stats(strain, r):
     s = np.asarray(o["S_max"])
     b = np.log10(np.maximum(np.asarray(o["B_max"]), 1e-300))
     curves = np.asarray(r.stress)
-    sd = lambda x, **k: x.std(ddof=1, **k) if x.shape[0] > 1 else np.zeros_like(x.mean(**k))
+    sd = lambda x, axis=0: seed_std(x, axis)
     return dict(S=float(s.mean()), S_std=float(sd(s)), logB=float(b.mean()), logB_std=float(sd(b)),
                 curve=curves.mean(0), curve_std=sd(curves, axis=0),
                 ok=bool(np.all(np.asarray(r.ok))), steps=float(np.mean(np.asarray(r.n_steps))))
-
-
-def smoothed_std(std, half):
-    """RMS of the seed std over +-half saved points (fewer at the ends)."""
-    c = np.concatenate([[0.0], np.cumsum(std**2)])
-    i = np.arange(std.size)
-    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, std.size)
-    return np.sqrt((c[hi] - c[lo]) / (hi - lo))
 
 
 def errors(st, ref, strain):
@@ -255,7 +248,7 @@ def main(argv=None):
         windows = {g: a.strain_max for g in windows}
         small_window = a.strain_max
     floor = not a.no_floor
-    cmd = "python scripts/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = "python benchmarks/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     for case in CASES:
         gdot, _ = case

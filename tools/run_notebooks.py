@@ -16,8 +16,8 @@ the notebook and the cell, if an output holds an error, a path under /tmp, a dat
 the checkout or of the home folder.
 
     make notebooks                                     # all of them
-    .venv/bin/python scripts/run_notebooks.py          # the same
-    .venv/bin/python scripts/run_notebooks.py 02_epm notebooks/04_sgr.ipynb   # some of them
+    .venv/bin/python tools/run_notebooks.py          # the same
+    .venv/bin/python tools/run_notebooks.py 02_epm notebooks/04_sgr.ipynb   # some of them
 """
 
 import argparse

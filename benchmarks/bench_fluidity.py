@@ -2,8 +2,8 @@
 
 Run from the repository root:
 
-    .venv/bin/python scripts/bench_fluidity.py            # full benchmark (long)
-    .venv/bin/python scripts/bench_fluidity.py --quick    # smoke test, about 2 minutes
+    .venv/bin/python benchmarks/bench_fluidity.py            # full benchmark (long)
+    .venv/bin/python benchmarks/bench_fluidity.py --quick    # smoke test, about 2 minutes
     make bench                                            # the same as the first line
 
 Useful options: --seeds N (default 10), --repeats N (default 3), --fair-grid N (default

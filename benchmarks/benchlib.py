@@ -102,7 +102,7 @@ def write_report(path, text, obj):
     """Write ``text`` to ``path`` and ``obj`` as JSON next to it (same name, .json).
 
     ``obj`` gets the run's ``date`` and ``machine`` (CPU count and architecture) unless it
-    has them: the benchmarks page (scripts/docs_pages.py) prints both.  Returns the JSON
+    has them: the benchmarks page (tools/docs_pages.py) prints both.  Returns the JSON
     file's path."""
     import platform
     import time

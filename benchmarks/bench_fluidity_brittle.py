@@ -30,9 +30,9 @@ interrupted run loses nothing, and a run with more seeds only adds batches.
 
 Run from the repository root, on one core (as the reported timings were):
 
-    OPENBLAS_NUM_THREADS=1 taskset -c 1 .venv/bin/python scripts/bench_fluidity_brittle.py \\
+    OPENBLAS_NUM_THREADS=1 taskset -c 1 .venv/bin/python benchmarks/bench_fluidity_brittle.py \\
         [--seeds 32] [--fast-seeds K] [--batch 8] [--points 1e-4:1e12 1e-4:1e10] [--out out]
-    .venv/bin/python scripts/bench_fluidity_brittle.py --quick      # smoke test, < 1 min
+    .venv/bin/python benchmarks/bench_fluidity_brittle.py --quick      # smoke test, < 1 min
 
 One paper seed at gdot = 1e-4 is 2.7e7-3.4e7 explicit steps: about 90-100 s on one core
 in batches of 15 (200 s alone); a fast seed is about 1 s.  Writes

@@ -47,7 +47,7 @@ yields' share of the cost carries over); ours is measured for one seed at the de
 setting; the paper's full run is measured too for one seed (unless --no-big-paper, or its
 estimate exceeds --big-budget), which checks the estimate (no errors there: one seed each).
 
-    python scripts/bench_sgr.py [--quick] [--seeds K] [--elements M] [--out DIR] [--repeats R]
+    python benchmarks/bench_sgr.py [--quick] [--seeds K] [--elements M] [--out DIR] [--repeats R]
                                 [--big-elements M] [--big-budget S] [--strain-max S]
                                 [--no-floor] [--cases quench,cool,age] [--no-big-paper]
 """
@@ -66,6 +66,7 @@ import numpy as np
 from benchlib import fmt, make_log, ratio, table, timed, write_report
 
 import jaxyield as jy
+from jaxyield.compare import drop_strain, seed_std, smoothed_std
 from jaxyield import sgr
 
 jy.enable_compilation_cache()
@@ -131,17 +132,11 @@ def paper_steps(window):
     return per_save * int(np.ceil(window / DSTRAIN - 1e-9))
 
 
-def drop_strain(strain, stress):
-    """(K,) strain of the steepest stress drop: midpoint of the saved interval of max -dΣ/dγ."""
-    i = np.argmax(-np.diff(stress, axis=-1), axis=-1)
-    return 0.5 * (strain[i] + strain[i + 1])
-
-
 def stats(r):
     o = r.observables()
     stress = np.asarray(r.stress)
     strain = np.asarray(r.strain)
-    sd = lambda x, **kw: x.std(ddof=1, **kw) if x.shape[0] > 1 else np.zeros_like(x.mean(**kw))
+    sd = lambda x, axis=0: seed_std(x, axis)
     b = np.asarray(o["B_max"])
     per_seed = dict(S=np.asarray(o["S_max"]), logB=np.log10(np.maximum(b, 1e-300)),
                     peak=np.asarray(o["peak_stress"]), gpk=np.asarray(o["strain_at_peak"]),
@@ -152,14 +147,6 @@ def stats(r):
         st[key], st[key + "_std"] = float(v.mean()), float(sd(v))
         st[key + "_seeds"] = v
     return st
-
-
-def smoothed_std(std, half):
-    """RMS of the seed std over +-half saved points (fewer at the ends)."""
-    c = np.concatenate([[0.0], np.cumsum(std**2)])
-    i = np.arange(std.size)
-    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, std.size)
-    return np.sqrt((c[hi] - c[lo]) / (hi - lo))
 
 
 ERR_KEYS = [("dS", "S"), ("dB", "logB"), ("dPk", "peak"), ("dGpk", "gpk"), ("dGdrop", "gdrop")]
@@ -481,7 +468,7 @@ def main(argv=None):
     cases = [c[:4] + (windows[c[0]],) for c in CASES + [AGE] if c[0] in wanted]
     cfg = dict(gdot=GDOT, streamlines=N, elements=m, seeds=k, repeats=repeats, big=big, short_steps=short,
                windows=windows, dt=DT, dstrain=DSTRAIN, fast_settings=FAST, quick=a.quick, load_start=_load())
-    cmd = "python scripts/bench_sgr.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = "python benchmarks/bench_sgr.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     for case in cases:
         rows += case_block(case, m, k, repeats, not a.no_floor, big, short, a.big_budget,

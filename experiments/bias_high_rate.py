@@ -3,15 +3,15 @@
 The fast scheme (method="fast") eliminates the force-balance mode and seeds log tau with
 the strain it leaves behind.  That seeding assumed gdot tau0 << 1, i.e. a slope 1 of the
 rejuvenation term gdot/(1 + gdot tau0); its true slope is 1/(1 + gdot tau0)^2 (0.83 at
-gdot = 0.1, 0.98 at 1e-2), and jaxyield now multiplies the seed noise by it.  This script
-checks what bias is left: at gdot = 0.1 (tw = 1e3, 1e5, 1e7) and gdot = 1e-2 (tw = 1e7),
+gdot = 0.1, 0.98 at 1e-2), and jaxyield multiplies the seed noise by it.  This
+measures what bias is left: at gdot = 0.1 (tw = 1e3, 1e5, 1e7) and gdot = 1e-2 (tw = 1e7),
 K seeds of each scheme on 300 streamlines and the default strain window, independent
 noise (fast seed=1, paper seed=2).  Per point: mean +- SE of S_max and log10 B_max,
 Delta = fast - paper, z = Delta / combined SE, Delta / paper seed std, relative Delta S,
 and the closed-form homogeneous S_max on the same strain grid (a reference for both
 schemes' deterministic part, e.g. the paper scheme's own Dt error at tw = 1e3).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python scripts/bias_high_rate.py [--seeds 16]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python experiments/bias_high_rate.py [--seeds 16]
         [--out out/bias_high_rate.md]      (JSON goes next to it, same stem)
 """
 
@@ -27,22 +27,17 @@ import jax
 import numpy as np
 
 import jaxyield as jy
+from jaxyield import compare
 
 jy.enable_compilation_cache()
 
 POINTS = [(0.1, 1e3), (0.1, 1e5), (0.1, 1e7), (1e-2, 1e7)]
 STREAMLINES = 300
 SEEDS = {"fast": 1, "paper": 2}
-BEFORE = ("Before the correction (fast seed slope 1; same grid, 16 seeds, seeds 1/2): "
-          "fast − paper Δlog10 B_max = +0.047, +0.113, +0.085 at γ̇ = 0.1, tw = 1e3/1e5/1e7 "
-          "and +0.364 at γ̇ = 1e-2, tw = 1e7, with z_B = 1.08, 1.18, 1.47, 1.73; "
-          "S_max at γ̇ = 0.1, tw = 1e7 was +9.3% (z 1.25).")
-
 
 def msd(x):
-    x = np.asarray(x, float)
-    sd = float(np.std(x, ddof=1)) if len(x) > 1 else float("nan")
-    return dict(mean=float(np.mean(x)), std=sd, se=sd / math.sqrt(len(x)), n=len(x))
+    mean, sd, se = (float(v) for v in compare.seed_stats(x))
+    return dict(mean=mean, std=sd, se=se, n=len(x))
 
 
 def versus(a, b):
@@ -103,7 +98,7 @@ def table(rows, seeds, runtime):
            "grid; p/hom−1, f/hom−1 = each scheme's mean S_max relative to it.", "",
            "Walls (s, compilation included): " + "; ".join(
                f"({r['gdot']:g},{r['tw']:g}) fast {r['fast']['wall_s']:.0f}, paper "
-               f"{r['paper']['wall_s']:.0f}" for r in rows), "", BEFORE]
+               f"{r['paper']['wall_s']:.0f}" for r in rows)]
     return "\n".join(md) + "\n"
 
 
@@ -122,7 +117,7 @@ def main(argv=None):
     with open(args.out, "w") as fh:
         fh.write(md)
     meta = dict(seeds=args.seeds, streamlines=STREAMLINES, seed=SEEDS, runtime_s=runtime,
-                jaxyield=jy.__version__, jax=jax.__version__, before_correction=BEFORE)
+                jaxyield=jy.__version__, jax=jax.__version__)
     with open(os.path.splitext(args.out)[0] + ".json", "w") as fh:
         json.dump(dict(meta=meta, rows=rows), fh, indent=1)
 

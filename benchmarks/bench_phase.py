@@ -3,8 +3,8 @@ the paper scheme's estimated cost of Fig. 3.
 
 Run from the repository root:
 
-    .venv/bin/python scripts/bench_phase.py                # full benchmark (about 15 min on 2 cores)
-    .venv/bin/python scripts/bench_phase.py --quick        # smoke test, a few minutes
+    .venv/bin/python benchmarks/bench_phase.py                # full benchmark (about 15 min on 2 cores)
+    .venv/bin/python benchmarks/bench_phase.py --quick        # smoke test, a few minutes
     make bench-phase                                       # the same as the first line
 
 Options: --out DIR (default out), --only fig3,fig5,scaling,balance,paper (sections),

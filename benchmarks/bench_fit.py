@@ -17,7 +17,7 @@ the Fig. 2c/2d fits end to end.
 4. Overshoot fits of a row of 4 rates for each of those models (cold, then warm).
 5. A curve fit (fluidity: tw, G, tau0 free) to a 200-point synthetic curve, cold and warm.
 
-    python scripts/bench_fit.py [--repeats R] [--out DIR]
+    python benchmarks/bench_fit.py [--repeats R] [--out DIR]
 """
 
 from __future__ import annotations
@@ -199,7 +199,7 @@ def main(argv=None):
     cfit = curve_fit_rows()
     grad, err = gradient_rows(a.repeats)
     mgrad = model_gradient_rows(a.repeats)
-    lines = ["# Fitting benchmark", "", f"`python scripts/bench_fit.py --repeats {a.repeats}`; total {time.perf_counter() - t0:.0f} s.",
+    lines = ["# Fitting benchmark", "", f"`python benchmarks/bench_fit.py --repeats {a.repeats}`; total {time.perf_counter() - t0:.0f} s.",
              "", f"## Gradient of the homogeneous peak with respect to log tw (fluidity, {len(POINTS)} points "
              f"{POINTS}, one vmapped batch; median of {a.repeats} warm calls)", "",
              "| method | wall ms | / forward | max rel. err. vs central FD |", "|---|---|---|---|"]

@@ -32,7 +32,7 @@ Predicted decay factors per period (fundamental, dephasing of independent clocks
      exp(-(1 - cos(4 pi w l_c/P)) - 2 (1 - cos(2 pi w l_c/P))) ~ 0.75 for w = 0.05.
 
 Writes out/epm_homogeneous_variants.{md,json,png} (or --out PREFIX.*).  Usage:
-    python scripts/epm_homogeneous_variants.py [--elements 20000] [--streamlines 20]
+    python experiments/epm_homogeneous_variants.py [--elements 20000] [--streamlines 20]
         [--seeds 2] [--seed 0] [--strain-max 20] [--dstrain 0.005]
         [--points 1e-2:0.1,1e-2:0.0562,...] [--fig-point 1e-2:0.1] [--out PREFIX]
 Default: M = 20000 (the paper's 80000 costs 4x; the kick-dephasing rate per element does
@@ -50,6 +50,7 @@ import time
 import numpy as np
 
 import jaxyield as jy
+from jaxyield._epm_meanfield import renewal_oscillations
 
 jy.enable_compilation_cache()  # compiled kernels kept across invocations (~/.cache/jaxyield/xla)
 
@@ -65,56 +66,13 @@ def period(gdot):
     return LC + gdot  # tau0 = 1
 
 
-def first_peak(g, s):
-    sel = g < 2.0 * LC
-    i = int(np.argmax(np.where(sel, s, -np.inf)))
-    return i, float(s[i])
-
-
-def window_amps(g, s, g0, P):
-    """Half peak-to-trough of s in the whole windows [g0 + kP, g0 + (k+1)P)."""
-    out = []
-    k = 0
-    while g0 + (k + 1) * P <= g[-1] + 1e-12:
-        m = (g >= g0 + k * P) & (g < g0 + (k + 1) * P)
-        out.append(0.5 * float(np.max(s[m]) - np.min(s[m])))
-        k += 1
-    return np.array(out)
-
-
-def decay_fit(amps, floor):
-    """exp(slope) of log amp vs k over k = 1.. while amp > 3 floor; (factor, n_used)."""
-    k_used = []
-    for k in range(1, len(amps)):
-        if amps[k] <= 3.0 * floor:
-            break
-        k_used.append(k)
-    if len(k_used) < 2:
-        return float("nan"), len(k_used)
-    ks = np.array(k_used, float)
-    slope = np.polyfit(ks, np.log(amps[k_used]), 1)[0]
-    return float(math.exp(slope)), len(k_used)
-
-
-def steady(g, s, P, n_periods):
-    m = g >= g[-1] - n_periods * P
-    return float(np.mean(s[m]))
-
-
-def s_max_np(g, s):
-    return float(max(0.0, np.max(-np.diff(s) / np.diff(g))))
-
-
 def analyse(g, s, gdot, floor, ss_periods):
-    P = period(gdot)
-    i0, pk = first_peak(g, s)
-    amps = window_amps(g, s, g[i0], P)
-    fac, n_used = decay_fit(amps, floor)
-    ss = steady(g, s, P, ss_periods)
-    return dict(peak=pk, strain_at_peak=float(g[i0]), steady=ss, overshoot=pk - ss,
+    o = renewal_oscillations(g, s, gdot, floor=floor, ss_periods=ss_periods)
+    amps = o["amps"]
+    return dict(peak=o["peak"], strain_at_peak=o["strain_at_peak"], steady=o["steady"], overshoot=o["overshoot"],
                 amps=amps.tolist(), amp_1=float(amps[1]), amp_end=float(amps[-1]),
-                ratio_end_1=float(amps[-1] / amps[1]), decay_factor=fac, decay_windows=n_used,
-                S_max_np=s_max_np(g, s))
+                ratio_end_1=float(amps[-1] / amps[1]), decay_factor=o["decay"], decay_windows=o["decay_windows"],
+                S_max_np=o["S_max"])
 
 
 def predicted(gdot, w):
@@ -153,8 +111,8 @@ def run_point(gdot, lt, a):
     SB = np.asarray(rB.stress)[:, :n]
     SB0 = np.asarray(rB0.stress)[:, :n]
     P = period(gdot)
-    i0, _ = first_peak(g, SA)
-    floor = float(np.median([np.median(window_amps(g, SB0[k] - SA, g[i0], P))
+    g0 = renewal_oscillations(g, SA, gdot)["strain_at_peak"]
+    floor = float(np.median([np.median(renewal_oscillations(g, SB0[k] - SA, gdot, start=g0)["amps"])
                              for k in range(SB0.shape[0])]))
     res = dict(gdot=gdot, ltilde=lt, period=P, noise_floor=floor, renewal=renewal(gdot, a.eta))
     res["pred_decay_A"], res["pred_decay_B"] = predicted(gdot, a.w)
