@@ -1,7 +1,7 @@
 """A/B of the ensemble core's fast stepper: a committed revision against the working tree.
 
-Both versions of jaxyield/_ensemble_fast.py run in one process, on the same SGR points and
-keys, alternating (old, new, then new, old, ...), so that the machine's drift falls on
+Both versions of the stepper (jaxyield/_ensemble_fast.py and its _fast_*.py modules) run in
+one process, on the same SGR points and keys, alternating (old, new, then new, old, ...), so that the machine's drift falls on
 both alike.  Prints per point the warm wall times, their ratio (old/new, medians) and
 whether the two runs are bit-identical (stress and B curves, step and rebuild counts):
 a change meant only to make the step cheaper must keep "same": true.
@@ -24,6 +24,7 @@ import argparse
 import hashlib
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -34,24 +35,35 @@ import numpy as np
 ANNEALING = {"quench": "x0", "cool": "alpha", "age": "tw"}
 
 
+STEPPER = re.compile(r"^jaxyield/(_ensemble_fast|_fast_\w+)\.py$")
+
+
 def load_revision(rev):
-    """The stepper module as of git revision ``rev`` (imported under another name)."""
+    """The stepper as of git revision ``rev``: its modules (``jaxyield/_ensemble_fast.py``
+    and the ``_fast_*.py`` it is split into) imported as one package under another name,
+    their imports of each other kept within it and the rest of jaxyield the working tree's."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    git = lambda *a: subprocess.run(["git", "-C", root, *a], check=True, capture_output=True, text=True).stdout
     try:
-        src = subprocess.run(["git", "-C", root, "show", f"{rev}:jaxyield/_ensemble_fast.py"], check=True,
-                             capture_output=True, text=True).stdout
+        names = [m.group(1) for m in map(STEPPER.match, git("ls-tree", "--name-only", rev, "jaxyield/").split())
+                 if m]
+        sources = {name: git("show", f"{rev}:jaxyield/{name}.py") for name in names}
     except subprocess.CalledProcessError as e:
         print(f"ab_fast_stepper.py: cannot read revision {rev!r}: {e.stderr.strip()}", file=sys.stderr)
         sys.exit(2)
-    src = src.replace("from . import", "from jaxyield import").replace("from ._", "from jaxyield._")
-    src = src.replace("from .results", "from jaxyield.results")
-    path = os.path.join(tempfile.mkdtemp(), "fast_old.py")
-    with open(path, "w") as fh:
-        fh.write(src)
-    spec = importlib.util.spec_from_file_location("fast_old", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    folder = os.path.join(tempfile.mkdtemp(), "fast_old")
+    os.makedirs(folder)
+    own = "|".join(names)
+    for name, src in sources.items():
+        src = re.sub(rf"from \.({own}) import", r"from fast_old.\1 import", src)
+        src = re.sub(r"from \.(\w*) import", r"from jaxyield.\1 import", src)
+        src = src.replace("from jaxyield. import", "from jaxyield import")
+        with open(os.path.join(folder, f"{name}.py"), "w") as fh:
+            fh.write(src)
+    with open(os.path.join(folder, "__init__.py"), "w") as fh:
+        fh.write("")
+    sys.path.insert(0, os.path.dirname(folder))
+    return importlib.import_module("fast_old._ensemble_fast")
 
 
 def parse_points(text):

@@ -90,7 +90,8 @@ def _check_against_closed_form(d):
     st.one_of(number, st.sampled_from(["fast", "paper", "master", "age", "cool", "quench"]))), max_size=5),
        out=st.sampled_from([None, "/nonexistent/dir/f.npz", "/", "f.txt"]))
 def test_cli_parser_refuses_in_one_line_or_runs(capsys, monkeypatch, model, args, out):
-    """Arbitrary flag sets, stopped before any run: every refusal is one line with exit 2."""
+    """Arbitrary flag sets, stopped where the model's runner would start (every input
+    validated): every refusal is one line with exit 2."""
     import dataclasses
 
     from jaxyield.models import _REGISTRY
@@ -102,7 +103,7 @@ def test_cli_parser_refuses_in_one_line_or_runs(capsys, monkeypatch, model, args
         raise KeyboardInterrupt  # cli.main answers 130: nothing is computed
 
     for name, m in list(_REGISTRY.items()):
-        monkeypatch.setitem(_REGISTRY, name, dataclasses.replace(m, run=stop))
+        monkeypatch.setitem(_REGISTRY, name, dataclasses.replace(m, runner=stop))
     argv = ["run", model]
     for flag, v in args:
         argv += [flag, v]
