@@ -6,7 +6,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 
 # The kernels need float64 and refuse without it; the high-level API scopes it itself
-# (tests/test_x64_scope.py checks that setting in a fresh process).
+# (tests/test_interface.py::test_import_sets_nothing_global_and_runs_scope_float64 checks
+# that in a fresh process).
 jax.config.update("jax_enable_x64", True)
 
 import tempfile  # noqa: E402

@@ -205,6 +205,14 @@ def test_cli_run_phase_diagram_plot(capsys, tmp_path):
     assert (tmp_path / "pd" / "phase_diagram.png").stat().st_size > 10_000
 
 
+def test_cli_phase_diagram_without_a_store(capsys):
+    """phase-diagram, like jy.phase_diagram(store=None), runs without --out and keeps nothing."""
+    assert cli.main(["phase-diagram", "maxwell", "--gdot", "0.5", "--lam0", "0.01,30", "--strain-max", "6",
+                     "--quiet", "--json", "--devices", "1"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["store"] is None and len(d["S_max"]) == 1 and len(d["S_max"][0]) == 2
+
+
 def test_fit_overshoot_hits_the_target():
     target = 1.0
     r = jy.fit_overshoot("maxwell", [0.2, 0.5], target, quantity="peak")

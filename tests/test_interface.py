@@ -278,3 +278,18 @@ def test_a_program_with_a_host_callback_compiles_with_the_disk_cache_on():
 
     exe, _ = _runtime.compiled("test-host-callback", (), fn, jnp.arange(3.0), out=lambda leaves: leaves)
     np.testing.assert_allclose(np.asarray(exe(jnp.arange(3.0))[0]), [0.0, 2.0, 4.0])
+
+
+def test_one_default_protocol_at_every_layer(capsys):
+    """SGR without a protocol is the registry's default (quench) in jy.run, run_sgr, the
+    CLI's run and the registry lookup alike, and the results agree bit for bit."""
+    assert jy.get_model("sgr").variant(None).name == f"sgr-{jy.get_model('sgr').variant_default}" == "sgr-quench"
+    a = jy.run("sgr", 1e-2, 2.0, homogeneous=True)
+    b = jy.run_sgr(1e-2, 2.0, homogeneous=True)
+    c = jy.run("sgr", 1e-2, 2.0, homogeneous=True, protocol="quench")
+    assert a.config["protocol"] == "quench"
+    np.testing.assert_array_equal(a.stress, b.stress)
+    np.testing.assert_array_equal(a.stress, c.stress)
+    assert main(["run", "sgr", "--gdot", "1e-2", "--x0", "2", "--homogeneous", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["protocol"] == "quench" and d["peak_stress"] == pytest.approx(a.summary()["peak_stress"], rel=1e-12)

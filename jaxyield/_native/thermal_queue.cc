@@ -1,6 +1,6 @@
 // The thermal yield queue of the fast ensemble stepper (phase 2 of one step), as an XLA
 // FFI custom call on the CPU.  It does what the chunked queue loop of
-// jaxyield/_ensemble_fast.py:step does for a thermal law (SGR at x > 0), one yield at a
+// jaxyield/_fast_step.py:step does for a thermal law (SGR at x > 0), one yield at a
 // time in exact time order (a binary heap), so it needs no chunk cut and no second queue.
 // Units: time in tau0 units as in the Python code (h, ty, rest), clocks in Exp(1) units of
 // the integrated hazard, strains in units of the yield strain, float32 per element.
