@@ -1,6 +1,8 @@
 """What the built-in models' entries share: the default solvent viscosity, the settings of
-the streamline-ensemble steppers (EPM and SGR) and the ensemble flags of their stability
-analyses."""
+the streamline-ensemble steppers (EPM and SGR), the ensemble flags of their stability
+analyses, and figures drawn on demand."""
+
+import importlib
 
 from ..models import Option
 
@@ -34,3 +36,9 @@ def ensemble_stability_options(own):
         Option("seed", "base random seed of the banded runs (default 0)", kind="int"),
         Option("banded", "also run the banded ensemble (paper scheme) to measure", kind="flag"),
         Option("dt", "time step of the banded runs (default 0.05)"))
+
+
+def figure(name):
+    """``jaxyield.plotting.<name>(result, path)``, imported when first drawn (matplotlib is
+    not loaded until a figure is asked for)."""
+    return lambda result, path: getattr(importlib.import_module("jaxyield.plotting"), name)(result, path)

@@ -13,7 +13,8 @@ from .._epm_master import master_equation_curve, steady_stress_renewal
 from ..fit._optim import peak_quantity
 from ..models import Analysis, CurveFitSpec, Model, Option, OvershootFit, register
 from ..observables import banding_variance
-from ._shared import ENSEMBLE_STEPPER_OPTIONS, ETA, ensemble_stability_options
+from ..stability import epm_stability
+from ._shared import ENSEMBLE_STEPPER_OPTIONS, ETA, ensemble_stability_options, figure
 
 FIT_STRAIN = 3.0  # the overshoot fit's window: the first peak lies before l_c + a few 1/k (l_c = sqrt 2)
 
@@ -36,18 +37,6 @@ def curve(values, strain, cap):
 def _curve(strain, method=None):
     cap = float(np.ceil(float(np.max(strain)) + 1e-9))
     return (lambda v, s: curve(v, s, cap)), cap
-
-
-def _stability(gdot, ltilde, **options):
-    from ..stability import epm_stability
-
-    return epm_stability(gdot, ltilde, **options)
-
-
-def _figure(result, path):
-    from ..plotting import epm_stability_figure
-
-    return epm_stability_figure(result, path)
 
 
 MODEL = register(Model(
@@ -83,10 +72,10 @@ MODEL = register(Model(
         defaults=dict(eta=ETA, tau0=1.0), start=dict(ltilde=0.1), scan=("ltilde", np.logspace(-2.5, 0.4, 30)),
         curve=_curve),
     stability=Analysis(
-        fn=_stability, help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes",
+        fn=epm_stability, help="athermal EPM: slow-shear dgamma = dgamma(0)/d_gamma Sigma, autodiff slopes",
         options=ensemble_stability_options((Option("eta", f"solvent viscosity (default {ETA})"),
                                             Option("w", "coupling strength of the banded runs (default 0.05)"))),
-        banded_only=("dt",), figure=_figure,
+        banded_only=("dt",), figure=figure("epm_stability_figure"),
         report=("strain_at_peak", "strain_at_peak_master", "dgamma0", "omega_max", "strain_omega_positive",
                 "predicted_B_max", "measured_B_max", "holds_until_si", "holds_until_linear", "wall_s"),
         title=lambda s: (f"epm stability gdot={s['gdot']:g} ltilde={s['ltilde']:g} "

@@ -15,8 +15,9 @@ import optimistix as optx
 from .. import fluidity as fl
 from ..models import Analysis, CurveFitSpec, Model, Option, OvershootFit, register
 from ..observables import banding_range
+from ..stability import fluidity_stability
+from ._shared import ETA, figure
 
-ETA = 0.05         # default solvent viscosity [G tau0]
 RTOL_ODE = 1e-12   # the fits' solves: the peak to ~1e-9 relative (against the closed form)
 STRAIN_CAP = 400.0  # the peak is searched up to this strain (it lies at ~1.5 log(gdot tw) + O(1))
 
@@ -102,18 +103,6 @@ def _curve(strain, method=None):
     return (curve_ode, "ode") if method == "ode" else (curve_exact, "exact")
 
 
-def _stability(gdot, tw, **options):
-    from ..stability import fluidity_stability
-
-    return fluidity_stability(gdot, tw, **options)
-
-
-def _figure(result, path):
-    from ..plotting import stability_figure
-
-    return stability_figure(result, path)
-
-
 MODEL = register(Model(
     name="fluidity", description="thermal fluidity model (paper Eqs. 1-2)",
     annealing="tw", annealing_help="sample age before shear [tau0] (>= 1e-3)",
@@ -152,7 +141,7 @@ MODEL = register(Model(
         defaults=dict(eta=ETA, G=1.0, tau0=1.0), start=dict(tw=1e6),
         scan=("tw", np.logspace(0.0, 20.0, 41)), curve=_curve, methods=("exact", "ode")),
     stability=Analysis(
-        fn=_stability, help="fluidity model: autodiff Jacobians along the homogeneous run",
+        fn=fluidity_stability, help="fluidity model: autodiff Jacobians along the homogeneous run",
         options=(
             Option("k", "the mode's wavenumber, m*pi (default pi)"),
             Option("eta", "solvent viscosity (default 0.05)"),
@@ -164,7 +153,7 @@ MODEL = register(Model(
             Option("seeds", "banded realisations (default 4)", kind="int"),
             Option("seed", "base random seed of the banded runs (default 0)", kind="int"),
             Option("streamlines", "cells of the banded runs (default 300)", kind="int")),
-        banded_only=("seeds", "seed", "streamlines"), figure=_figure,
+        banded_only=("seeds", "seed", "streamlines"), figure=figure("stability_figure"),
         report=("omega_max", "strain_omega_positive", "rel_err_omega_vs_minus_dSigma_dt",
                 "rel_err_omega_si_vs_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
                 "log_growth_si_over_drop", "predicted_B_max", "measured_B_max", "wall_s"),

@@ -16,7 +16,7 @@ from ..fit._optim import peak_quantity
 from ..models import Analysis, CurveFitSpec, Model, Option, OvershootFit, register
 from ..observables import banding_std
 from ..stability import sgr_ageing_stability, sgr_athermal_stability
-from ._shared import ENSEMBLE_STEPPER_OPTIONS, ETA, ensemble_stability_options
+from ._shared import ENSEMBLE_STEPPER_OPTIONS, ETA, ensemble_stability_options, figure
 
 DEFAULT_PROTOCOL = "quench"
 
@@ -103,12 +103,6 @@ def _curve_fit(protocol):
                         scan=scan, curve=functools.partial(_curve, protocol))
 
 
-def _figure(result, path):
-    from ..plotting import sgr_stability_figure
-
-    return sgr_stability_figure(result, path)
-
-
 _COMMON_STABILITY = (Option("eta", f"solvent viscosity (default {ETA})"),
                      Option("w", "coupling strength (default 0.05)"),
                      Option("delta", "seed amplitude of the trap depths (default 1e-3)"),
@@ -127,13 +121,13 @@ def _stability(protocol):
                 (Option("x", "noise temperature of ageing and shear (default 0.3)"),) + _COMMON_STABILITY
                 + (Option("noise_samples", "realisations of the linear noise approximation (default 16; its rms "
                           "has a relative error of about 1/sqrt(2K))", kind="int"),)),
-            banded_only=("dt", "seeds"), figure=_figure, title=title,
+            banded_only=("dt", "seeds"), figure=figure("sgr_stability_figure"), title=title,
             report=("strain_at_peak", "omega_over_minus_dSigma_dt", "stress_drop", "log_growth_over_drop",
                     "predicted_B_at_peak", "predicted_B_max", "measured_B_max", "holds_until_linear", "wall_s"))
     own = (Option("x0", "equilibrium temperature of the start (default 5)"),) if protocol == "cool" else ()
     return Analysis(fn=functools.partial(sgr_athermal_stability, protocol=protocol), help="SGR athermal: quasi-static force balance on the renewal curve",
                     options=ensemble_stability_options(own + _COMMON_STABILITY), banded_only=("dt",),
-                    figure=_figure, title=title, report=_ATHERMAL_REPORT)
+                    figure=figure("sgr_stability_figure"), title=title, report=_ATHERMAL_REPORT)
 
 
 def _settings(names, annealing, p):
