@@ -277,12 +277,13 @@ def _is_variant(name):
 
 
 def run(model, gdot, annealing, **kw):
-    """Run any registered model at one (gdot, annealing value): ``run("fluidity", 1e-3,
-    1e9, seeds=4)``, ``run("sgr", 1e-3, 1.5, protocol="quench")``.  Keyword options are
-    the model's ``run`` options; one that the chosen method does not read is refused."""
-    m = get_model(model, kw)
-    check_applies(m, kw)
-    return m.run(gdot, annealing, **kw)
+    """Run any registered model at one (gdot, annealing value) and return a
+    :class:`jaxyield.Run`: ``run("fluidity", 1e-3, 1e9, seeds=4)``, ``run("sgr", 1e-3, 1.5,
+    protocol="quench")`` (a model with variants without its option: the default one).
+    Keyword options: homogeneous, method, seeds, seed, strain_max, dstrain, streamlines,
+    the physical parameters and the model's options; one that the chosen method does not
+    read is refused (see :func:`jaxyield._runner.run_point`)."""
+    return get_model(model, kw).run(gdot, annealing, **kw)
 
 
 def resolved_method(model, method, homogeneous):
