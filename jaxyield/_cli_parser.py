@@ -30,15 +30,11 @@ def _parser():
     run = sub.add_parser("run", help="run one model at one state point")
     models = run.add_subparsers(dest="model", required=True, parser_class=_Parser)
     for model in _entry_models():
-        mp = models.add_parser(model.name, help=model.description)
-        mp.add_argument("--gdot", required=True, help="imposed mean shear rate [1/tau0] (> 0)")
-        _annealing_args(mp, model, "")
+        mp = _point_parser(models, model, "imposed mean shear rate [1/tau0] (> 0)", "", "realisations (>= 1)")
         mp.add_argument("--homogeneous", action="store_true",
                         help="forbid banding (methods: " + ", ".join(model.homogeneous_methods) + ")")
         defaults = ", ".join(f"{k} {v}" for k, v in model.streamlines.items())
         mp.add_argument("--streamlines", default=None, help=f"y-resolution: streamlines/cells (default {defaults})")
-        mp.add_argument("--seeds", default="1", help="realisations (>= 1)")
-        mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
         mp.add_argument("--strain-max", default=None, help="strain window (default: the model's)")
         mp.add_argument("--method", default=None,
                         help="banded: " + ", ".join(model.methods) + f" (default {model.methods[0]})")
@@ -51,15 +47,22 @@ def _parser():
     return p
 
 
+def _point_parser(models, model, gdot_help, annealing_what, seeds_help):
+    """A model's subcommand with its shear rate(s), annealing, seeds and base seed."""
+    mp = models.add_parser(model.name, help=model.description)
+    mp.add_argument("--gdot", required=True, help=gdot_help)
+    _annealing_args(mp, model, annealing_what)
+    mp.add_argument("--seeds", default="1", help=seeds_help)
+    mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
+    return mp
+
+
 def _sweep_parsers(sub):
     pd = sub.add_parser("phase-diagram", help="S_max, B_max, overshoot over a (gdot x annealing) plane")
     models = pd.add_subparsers(dest="model", required=True, parser_class=_Parser)
     for model in _entry_models():
-        mp = models.add_parser(model.name, help=model.description)
-        mp.add_argument("--gdot", required=True, help="shear rates: a:b:n (log-spaced) or v1,v2,...")
-        _annealing_args(mp, model, "values: a:b:n (log-spaced) or v1,v2,...; ")
-        mp.add_argument("--seeds", default="1", help="realisations per point (>= 1)")
-        mp.add_argument("--seed", default="0", help="base random seed (>= 0)")
+        mp = _point_parser(models, model, "shear rates: a:b:n (log-spaced) or v1,v2,...",
+                           "values: a:b:n (log-spaced) or v1,v2,...; ", "realisations per point (>= 1)")
         mp.add_argument("--out", default=None, help="results folder: a resumable store, written as the sweep runs "
                                                     "(without it the results are printed and nothing is kept)")
         mp.add_argument("--method", default=None, help="banded: " + ", ".join(model.methods))
