@@ -168,9 +168,11 @@ class Model:
     # any default that depends on the machine made explicit (SGR ageing: the yield queue),
     # so that a store is never resumed with other physics
     resolve: Callable = lambda params, method, options: options
-    annealing_axis: tuple = ("annealing", False)
+    # (label, inverted) of the annealing axis in phase-diagram plots (None: the parameter's
+    # name, increasing)
+    annealing_axis: tuple = None
     # settings(params) -> {name: float}: the physical parameters a sweep records and passes
-    # back to params() (default: every field but gdot and the annealing one)
+    # back to params() (default: every field that params() takes as a keyword)
     settings: Callable = None
     # reported(params) -> names: the parameters a run's summary reports (default: gdot,
     # the annealing parameter and the physical ones)
@@ -193,6 +195,8 @@ class Model:
 
             names = tuple(inspect.signature(self.params).parameters)[2:]
             object.__setattr__(self, "physical", names)
+        if self.annealing_axis is None:
+            object.__setattr__(self, "annealing_axis", (self.annealing, False))
 
     @property
     def family(self):
