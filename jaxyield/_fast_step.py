@@ -18,34 +18,13 @@ from ._fast_lists import (_append, _blocks, _compact, _earliest, _from_key, _lad
 from ._fast_state import BIG, _at, _block, _put, _rates
 
 
-class _Queue(NamedTuple):
-    """The carry of a step's phase 2: the queue head and length, the element arrays and
-    watch list it updates (as in :class:`FastState`), the main queue, the stress jumps it
-    accumulates (n, 2), its key, the second queue (thermal: length and live entries), an
-    overflow flag and the chunk count."""
-
-    head: jax.Array
-    qlen: jax.Array
-    l_rel: jax.Array
-    clock: jax.Array
-    slot: jax.Array
-    owner: jax.Array
-    wi: jax.Array
-    wl: jax.Array
-    wc: jax.Array
-    wlen: jax.Array
-    qpos: jax.Array
-    qty: jax.Array
-    jumps: jax.Array
-    key: jax.Array
-    wthr: jax.Array
-    wq: jax.Array
-    cpos: jax.Array
-    cty: jax.Array
-    clen: jax.Array
-    clive: jax.Array
-    over: jax.Array
-    it: jax.Array
+# The carry of a step's phase 2: the queue head and length, the element arrays and watch
+# list it updates (as in FastState), the main queue, the stress jumps it accumulates (n, 2),
+# its key, the second queue (thermal: its length and live entries), an overflow flag and
+# the chunk count.
+_Queue = NamedTuple("_Queue", [(name, jax.Array) for name in (
+    "head", "qlen", "l_rel", "clock", "slot", "owner", "wi", "wl", "wc", "wlen", "qpos", "qty", "jumps", "key",
+    "wthr", "wq", "cpos", "cty", "clen", "clive", "over", "it")])
 
 
 class _Chunk(NamedTuple):
