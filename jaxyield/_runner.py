@@ -50,7 +50,9 @@ def run_point(model, gdot, annealing, *, homogeneous=False, method=None, seeds=1
     from .models import check_applies
 
     runner = model.runner or generic_runner
-    accepted = set(inspect.signature(runner).parameters) - {"model", "p"} - set(_COMMON)
+    named = {n for n, q in inspect.signature(runner).parameters.items()
+             if q.kind not in (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)}
+    accepted = named - {"model", "p"} - set(_COMMON)
     unknown = sorted(set(options) - set(model.physical) - accepted - {o.name for o in model.options})
     if unknown:
         raise ValueError(f"unknown option(s) {', '.join(unknown)} for model {model.name!r}; allowed: "
