@@ -10,7 +10,8 @@ export MPLBACKEND ?= Agg
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+# the install compiles the native kernel (setup.py; JAXYIELD_NATIVE=0 make venv: without it)
+$(STAMP): pyproject.toml setup.py $(wildcard jaxyield/_native/*.cc)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test,docs]'
@@ -102,4 +103,4 @@ bench-fit: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py --out out
 
 clean:
-	rm -rf $(VENV) out site .pytest_cache
+	rm -rf $(VENV) out site .pytest_cache build jaxyield/_native/*.so

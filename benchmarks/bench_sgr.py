@@ -11,10 +11,10 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the earlier
   default), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
   stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
-  Ageing runs these four settings on the XLA thermal yield queue (queue="xla"), and adds
-  the row "ours, default, native queue": the run with no fast option given, i.e. the
-  native queue (jaxyield._native, where it builds) with its own lag_max
-  (jaxyield.sgr.NATIVE_LAG_MAX), at both sizes, for its speed-up and its errors.
+  Ageing's default has lag_max 1e-3 (jaxyield.sgr.AGE_FAST_DEFAULTS); it runs these four
+  settings on the XLA thermal yield queue (queue="xla"), and adds the row "ours, default,
+  native queue": the same settings on the native queue (jaxyield._native), at both sizes,
+  so the two queues' speeds and errors stand side by side at one physics.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -85,7 +85,7 @@ AGE = ("age", 1e4, "age tw=1e4 x=0.3", {"x": 0.3}, 4.0)
 FAST = [("coarse", 1e-2, 10.0, 0.0, 1e-2), ("unpredicted", 2.5e-3, 10.0, 0.0, 2.5e-3),
         ("default", 1e-2, 10.0, 0.3, 2.5e-3), ("fine", 5e-4, 1.0, 0.0, 5e-4)]
 DEFAULT = FAST[2]
-assert dict(zip(("dl_max", "h_max", "predict", "lag_max"), DEFAULT[1:])) == dict(sgr.FAST_DEFAULTS, h_max=10.0)
+assert dict(zip(("dl_max", "h_max", "predict", "lag_max"), DEFAULT[1:])) == sgr.FAST_DEFAULTS
 SEED_PAPER, SEED_FLOOR, SEED_OURS = 0, 1, 2   # jy.run's seed: keys split from PRNGKey(seed)
 SHORT_STEPS = 200
 SMOOTH = 0.05          # strain half-width of the RMS smoothing of the paper's seed std of Σ
@@ -116,13 +116,25 @@ def queue_opts(case):
     return dict(queue="xla") if case[0] == "age" else {}
 
 
+def fast_rows(case):
+    """The settings rows of a case: FAST, with ageing's own default lag_max."""
+    if case[0] != "age":
+        return FAST
+    lag = sgr.AGE_FAST_DEFAULTS["lag_max"]
+    return [(n, dl, hm, pr, lag if n == "default" else lg) for n, dl, hm, pr, lg in FAST]
+
+
+def default_row(case):
+    return next(r for r in fast_rows(case) if r[0] == "default")
+
+
 def native_default(case, m, k, window, repeats):
-    """Ageing's default run (no fast option given: the native queue where it builds, with
-    its lag_max): (runs, warm wall of a batch, warm walls, the setting, the queue that ran)."""
-    rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window), repeats)
-    q = rf.config.get("queue", "xla")
-    lag = sgr.NATIVE_LAG_MAX if q == "native" else DEFAULT[4]
-    return rf, w, ws, setting(*DEFAULT[1:4], lag), q
+    """Ageing's default settings on the native queue: (runs, warm wall of a batch, warm
+    walls, the setting, the queue that ran)."""
+    _, dl, hm, pr, lag = default_row(case)
+    rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, queue="native"), repeats)
+    assert all(rf.config[k] == v for k, v in dict(dl_max=dl, h_max=hm, predict=pr, lag_max=lag).items()), rf.config
+    return rf, w, ws, setting(dl, hm, pr, lag), rf.config["queue"]
 
 
 def paper_steps(window):
@@ -218,18 +230,18 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
                         stats(r2), ref))
     calib = calibrate(case, m, k, short_steps, repeats, paper_wall, rows[0], tag)
     default_wall = None
-    for name, dl, hm, pr, lag in FAST:
+    for name, dl, hm, pr, lag in fast_rows(case):
         log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}, predict {pr:g}, lag_max {lag:g}), {k} seeds")
         fn = lambda dl=dl, hm=hm, pr=pr, lag=lag: run(case, "fast", m, k, SEED_OURS, window, dl_max=dl, h_max=hm,
                                                       predict=pr, lag_max=lag, **queue_opts(case))
         rf, w, ws = timed_batch(fn, repeats)
         st = stats(rf)
-        rows.append(row(case, m, window, f"ours, {name}", setting(dl, hm, pr), w / k, st, ref,
+        rows.append(row(case, m, window, f"ours, {name}", setting(dl, hm, pr, lag), w / k, st, ref,
                         compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k)))
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (warm batches {[round(x, 2) for x in ws]} s), ok={st['ok']}")
         if name == "default":
             default_wall = w / k
-    if case[0] == "age":  # the default run: the native thermal queue (beside the XLA one's rows)
+    if case[0] == "age":  # the default settings on the native thermal queue (beside the XLA one's rows)
         rf, w, ws, st_name, q = native_default(case, m, k, window, repeats)
         st = stats(rf)
         rows.append(row(case, m, window, f"ours, default, {q} queue", st_name, w / k, st, ref,
@@ -286,16 +298,16 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
             rows.append(row(case, mb, window, "paper (measured, 1 seed)", f"Dt {DT:g}", paper_wall, stats(r),
                             compile_s=r.compile_s, lower_bound_over_measured=est / paper_wall))
             log(f"{tag}: paper: {paper_wall:.3g} s/run; estimate (lower bound) / measured = {est / paper_wall:.3g}")
-    name, dl, hm, pr, lag = DEFAULT
+    name, dl, hm, pr, lag = default_row(case)
     if predicted is not None and predicted > big_budget:
         log(f"{tag}: ours skipped (predicted {predicted:.0f} s > {big_budget:.0f} s)")
-        rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr), None,
+        rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr, lag), None,
                         timing=f"skipped: predicted {predicted:.0f} s > budget {big_budget:.0f} s"))
         return rows
     log(f"{tag}: ours, {name}, 1 seed")
     rf, w, ws = timed_batch(lambda: run(case, "fast", mb, 1, SEED_OURS, window, dl_max=dl, h_max=hm,
                                         predict=pr, lag_max=lag, **queue_opts(case)), 1)
-    rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr), w, stats(rf),
+    rows.append(row(case, mb, window, f"ours, {name}", setting(dl, hm, pr, lag), w, stats(rf),
                     timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")

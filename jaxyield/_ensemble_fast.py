@@ -21,7 +21,7 @@ main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a c
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
 an earlier entry of the same chunk.  Measured bias and cost: docs/models/sgr.md.  With
-``queue="native"`` (SGR ageing's default where it builds, see jaxyield.sgr.fast_config) a
+``queue="native"`` (SGR ageing's default where it can run, see jaxyield.sgr.fast_config) a
 thermal step's queue runs instead in :mod:`jaxyield._native`: one yield at a time in exact
 time order from a binary heap, the same physics, its own random streams, about 3x cheaper
 a yield.
@@ -189,8 +189,8 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
     predicted as h times a running average of the jump rate (weight ``predict`` for the
     last step); lag_max then bounds the prediction's error instead of the jumps.
     queue (thermal laws): "xla" (the chunked loop, this function's default), "native"
-    (the C++ queue, :mod:`jaxyield._native`; SGR ageing's default where it builds, with a
-    smaller lag_max: jaxyield.sgr.fast_config) or "auto" (native where it is available).
+    (the C++ queue, :mod:`jaxyield._native`, on the CPU; SGR ageing's default where it
+    can run: jaxyield.sgr.fast_config) or "auto" (native where it is available).
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
     native = resolve_queue(queue) if law.thermal else False
     s = n * m

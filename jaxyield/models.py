@@ -165,9 +165,13 @@ class Model:
     steady: Callable = None
     check: Callable = lambda params, method, streamlines, options: None
     # resolve(params, method, options) -> options: the options a sweep stores and runs, with
-    # any default that depends on the machine made explicit (SGR ageing: the yield queue),
-    # so that a store is never resumed with other physics
+    # every default that sets the physics made explicit (SGR: the fast method's step
+    # settings), so that a store is never resumed with other physics
     resolve: Callable = lambda params, method, options: options
+    # options that say which implementation ran without changing the law (SGR ageing's
+    # yield queue): resolved by each process that runs a chunk, recorded per run as
+    # ``ran_<name>``, and not part of a store's settings
+    recorded_options: tuple = ()
     # (label, inverted) of the annealing axis in phase-diagram plots (None: the parameter's
     # name, increasing)
     annealing_axis: tuple = None

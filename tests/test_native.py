@@ -2,6 +2,8 @@
 bookkeeping the rest of the stepper relies on, and against the pure-XLA chunked queue in
 distribution, one step at a time from the same state."""
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -13,29 +15,44 @@ from jaxyield import _ensemble, _native, sgr
 from jaxyield import _ensemble_fast as F
 from jaxyield._runtime import x64
 
-# without any C++ compiler the stepper runs its XLA queue (tested elsewhere); with one, the
-# kernel must build and load
-pytestmark = pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler here")
+# The kernel is built at install (setup.py); only a package installed without it on purpose
+# (JAXYIELD_NATIVE=0) skips these tests, and there the XLA queue is tested elsewhere.
+pytestmark = pytest.mark.skipif(not _native.installed() and os.environ.get("JAXYIELD_NATIVE") == "0",
+                                reason="installed without the native kernel (JAXYIELD_NATIVE=0)")
 
 N, M, BLOCK, CHUNK = 8, 2000, 1024, 256
 H = 4.0  # tau0: one step of a young sample yields a few percent of its elements
 
 
-def test_the_kernel_builds_and_is_agings_default():
-    assert _native.available(), _native.why_unavailable()
+def test_the_installed_kernel_is_agings_default_with_the_same_step_settings():
+    assert _native.installed() and _native.available(), _native.why_unavailable()
+    assert _native.build_info()["path"].startswith(os.path.dirname(_native.__file__))
     assert F.resolve_queue("auto") and F.resolve_queue("native") and not F.resolve_queue("xla")
     r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
     assert r.finished.all() and r.config["queue"] == "native"  # a window on the rise: WINDOW
-    # each queue with its own default lag_max; a given one is kept
+    # the config records the step settings that ran: ageing's, whichever queue
+    assert {k: r.config[k] for k in sgr.AGE_FAST_DEFAULTS} == sgr.AGE_FAST_DEFAULTS
     age = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
-    assert sgr.fast_config(age, {})["lag_max"] == sgr.NATIVE_LAG_MAX < sgr.FAST_DEFAULTS["lag_max"]
-    assert sgr.fast_config(age, {"queue": "xla"}) == dict(sgr.FAST_DEFAULTS, queue="xla")
+    assert sgr.AGE_FAST_DEFAULTS["lag_max"] < sgr.FAST_DEFAULTS["lag_max"]
+    assert sgr.fast_config(age, {}) == dict(sgr.AGE_FAST_DEFAULTS, queue="native")
+    assert sgr.fast_config(age, {"queue": "xla"}) == dict(sgr.AGE_FAST_DEFAULTS, queue="xla")
     assert sgr.fast_config(age, {"lag_max": 0.01, "queue": None})["lag_max"] == 0.01
     assert "queue" not in sgr.fast_config(sgr.sgr_params(1e-2, 1.5, protocol="quench"), {"queue": None})
     with pytest.raises(ValueError, match="queue must be one of"):
         F.resolve_queue("gpu")
     with pytest.raises(ValueError, match="queue applies to"):
         jy.run("sgr", 1e-2, 1.5, protocol="quench", queue="native", streamlines=4, elements=500)
+
+
+def test_auto_takes_the_xla_queue_off_the_cpu(monkeypatch):
+    """On an accelerator (here: the default backend made to say gpu) the CPU kernel cannot
+    run: auto takes the XLA queue with the same settings, native is a one-line error."""
+    monkeypatch.setattr(_native.jax, "default_backend", lambda: "gpu")
+    assert not _native.available() and "default backend is gpu" in _native.why_unavailable()
+    age = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
+    assert sgr.fast_config(age, {}) == dict(sgr.AGE_FAST_DEFAULTS, queue="xla")
+    with pytest.raises(ValueError, match="queue='native' is unavailable here: it runs on the CPU"):
+        F.resolve_queue("native")
 
 
 @pytest.fixture(scope="module")
@@ -116,12 +133,41 @@ def test_native_and_xla_queues_agree_step_by_step(young):
 
 
 def test_a_sweep_stores_the_queue_it_ran(tmp_path):
-    """A phase-diagram store records ageing's queue as it resolved (native here), so that
-    it is never resumed with the other queue's physics: that is refused in one line."""
+    """A phase-diagram store records the step settings as physics and the queue each run
+    took as a record: resuming with the other queue reuses the stored runs (same law) and
+    says which queues ran; other step settings are refused in one line."""
     kw = dict(protocol="age", tw=[1e3], seeds=1, streamlines=4, elements=500, strain_max=0.2, progress=False)
     ds = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **kw)
     assert ds.attrs["option_queue"] == "native" and bool(np.isfinite(ds.max_stress).all())
-    again = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", queue="native", **kw)
-    assert again.attrs["n_reused"] == 1
-    with pytest.raises(ValueError, match="other settings"):
-        jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", queue="xla", **kw)
+    assert ds.attrs["option_lag_max"] == sgr.AGE_FAST_DEFAULTS["lag_max"]
+    again = jy.phase_diagram("sgr", [1e-2, 2e-2], store=tmp_path / "s", queue="xla", **kw)
+    assert again.attrs["n_reused"] == 1 and again.attrs["n_computed"] == 1
+    assert again.attrs["option_queue"] == "native,xla"
+    with pytest.raises(ValueError, match="other settings.*lag_max"):
+        jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", lag_max=2.5e-3, **kw)
+
+
+AGREE_SEEDS = 48
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tw", [1e2, 1e4])
+def test_native_and_xla_runs_agree_in_distribution(tw):
+    """Whole runs, both queues, the same point and default settings, 48 seeds each (N = 4,
+    M = 500, gdot = 1e-2, x = 0.3; a young and an old sample): the peak stress, its strain
+    and S_max agree within 4 combined standard errors (a false alarm about once in 16000 a
+    quantity).  The power, from the measured spreads: a shift of 5.6 se is caught 95 times
+    in 100, i.e. 1.8% (t_w = 1e2) and 0.9% (1e4) of the peak stress, 5.9% and 2.0% of its
+    strain, 18% and 22% of S_max.  Measured: |z| <= 0.92 at both points."""
+    kw = dict(protocol="age", streamlines=4, elements=500, seeds=AGREE_SEEDS)
+    out = {}
+    for q in ("native", "xla"):
+        r = jy.run("sgr", 1e-2, tw, queue=q, seed=11 if q == "native" else 12, **kw)
+        assert r.ok.all() and r.config["queue"] == q, r.status
+        stress, strain = np.asarray(r.stress), np.asarray(r.strain)
+        out[q] = dict(peak=stress.max(axis=-1), strain_pk=strain[stress.argmax(axis=-1)],
+                      S_max=np.asarray(r.observables()["S_max"]))
+    for name in out["native"]:
+        a, b = out["native"][name], out["xla"][name]
+        se = np.hypot(a.std(ddof=1), b.std(ddof=1)) / np.sqrt(AGREE_SEEDS)
+        assert abs(a.mean() - b.mean()) < 4 * se, (tw, name, a.mean(), b.mean(), se)

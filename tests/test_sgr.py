@@ -412,8 +412,10 @@ import jaxyield as jy
 from jaxyield import sgr
 r = jy.run("sgr", 1e-2, 1e3, protocol="age", streamlines=4, elements=500, strain_max=0.2)
 assert r.finished.all() and r.config["queue"] == "xla", r.config
+# the same step settings as on the native queue, recorded in the run's config
+assert {k: r.config[k] for k in sgr.AGE_FAST_DEFAULTS} == sgr.AGE_FAST_DEFAULTS, r.config
 p = sgr.sgr_params(1e-2, 1e3, protocol="age", x=0.3)
-assert sgr.fast_config(p, {})["lag_max"] == sgr.FAST_DEFAULTS["lag_max"]
+assert sgr.fast_config(p, {}) == dict(sgr.AGE_FAST_DEFAULTS, queue="xla")
 try:
     jy.run("sgr", 1e-2, 1e3, protocol="age", queue="native", streamlines=4, elements=500, strain_max=0.2)
 except ValueError as e:
@@ -426,7 +428,7 @@ print("fallback ok")
 
 def test_ageing_falls_back_to_the_xla_queue_without_the_kernel():
     """Where the native kernel is unavailable (here: turned off), ageing's default runs the
-    XLA queue at its own lag_max, and asking for native is a clear ValueError."""
+    XLA queue with the same step settings, and asking for native is a clear ValueError."""
     import os
     import subprocess
     import sys

@@ -1,103 +1,84 @@
 """Native (C++) kernels called from jitted code through XLA's FFI, on the CPU.
 
 One kernel so far: the thermal yield queue of the fast ensemble stepper
-(``thermal_queue.cc``; what it computes: :func:`thermal_queue`).  It is compiled on first
-use with the machine's C++ compiler (``$CXX``, else ``g++``/``c++``) against the FFI
-headers that jaxlib ships, into a cache folder (``$JAXYIELD_NATIVE_DIR``, else
-``~/.cache/jaxyield``), named by a hash of the source, the jaxlib version and the
-compiler, so a rebuild happens only when one of them changes.  ``make venv`` builds it.
+(``thermal_queue.cc``; what it computes: :func:`thermal_queue`).  It is compiled when the
+package is built (``pip install .``, ``make venv``; see setup.py) into the extension module
+``jaxyield._native._kernels``, so a wheel carries it and nothing is compiled at run time.
 
-SGR ageing uses it by default (``queue="auto"``: where it builds, see
-jaxyield.sgr.fast_config), or on request (``queue="native"``).  Where no compiler is found
-or the build fails, :func:`available` is False (the reason: :func:`why_unavailable`) and
-"auto" falls back to the pure-XLA queue, which gives the same law (other random streams).  ``JAXYIELD_NATIVE=0`` turns the kernel off.
+SGR ageing runs it by default (``queue="auto"``) where it is usable: installed, on the
+CPU, and not turned off by ``JAXYIELD_NATIVE=0`` at run time.  Elsewhere "auto" takes the
+pure-XLA queue, which has the same step settings and the same law (other random streams);
+:func:`available` says which, :func:`why_unavailable` why not.  A package installed
+without the kernel (``JAXYIELD_NATIVE=0`` at install) says so once, when this module is
+first imported.
 """
 
 from __future__ import annotations
 
-import ctypes
 import functools
-import hashlib
+import importlib
+import importlib.util
 import os
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
+import warnings
 
 import jax
 import jax.numpy as jnp
 
-SOURCE = Path(__file__).with_name("thermal_queue.cc")
 TARGET = "jaxyield_thermal_queue"
-_reason = None
+
+_kernels = _MISSING = None
+if importlib.util.find_spec(f"{__name__}._kernels") is None:
+    _MISSING = ("jaxyield is installed without its native kernel (JAXYIELD_NATIVE=0 at install); "
+                "SGR ageing runs the XLA yield queue")
+else:
+    try:
+        _kernels = importlib.import_module(f"{__name__}._kernels")
+    except ImportError as e:  # built, but not loadable here (another platform's build)
+        _MISSING = f"jaxyield's native kernel does not load here ({str(e).splitlines()[0]}); reinstall jaxyield"
+if _MISSING is not None:
+    warnings.warn(_MISSING, stacklevel=2)
 
 
-def _compiler():
-    for c in (os.environ.get("CXX"), "g++", "c++", "clang++"):
-        if c and shutil.which(c):
-            return shutil.which(c)
+def installed():
+    """Whether the package was installed with its native kernel."""
+    return _kernels is not None
+
+
+def build_info():
+    """Where the kernel module is and the jaxlib it was compiled against (None without it)."""
+    if _kernels is None:
+        return None
+    return dict(path=_kernels.__file__, jaxlib=_kernels.jaxlib_version)
+
+
+def _reason():
+    """Why the kernel cannot run in this process now (None when it can)."""
+    if os.environ.get("JAXYIELD_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return "turned off by JAXYIELD_NATIVE=0"
+    if _kernels is None:
+        return _MISSING
+    backend = jax.default_backend()
+    if backend != "cpu":
+        return f"it runs on the CPU and the default backend is {backend}"
     return None
 
 
-def _cache_dir():
-    d = os.environ.get("JAXYIELD_NATIVE_DIR")
-    return Path(d) if d else Path.home() / ".cache" / "jaxyield"
-
-
-def build(verbose=False):
-    """Compile the kernel library if it is not in the cache yet; its path.  Raises
-    RuntimeError (with the compiler's message) when it cannot be built."""
-    import jaxlib
-
-    cxx = _compiler()
-    if cxx is None:
-        raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
-    flags = ["-O2", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
-    src = SOURCE.read_bytes()
-    tag = hashlib.sha256(b" ".join([src, jaxlib.__version__.encode(), cxx.encode(), *map(str.encode, flags)]))
-    out = _cache_dir() / f"thermal_queue-{tag.hexdigest()[:16]}.so"
-    if out.exists():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    cmd = [cxx, *flags, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        os.unlink(tmp)
-        raise RuntimeError(f"building {SOURCE.name} failed: {r.stderr.strip()[-2000:]}")
-    os.replace(tmp, out)  # atomic: concurrent builders (test workers) each write their own tmp
-    if verbose:
-        print(f"built {out}")
-    return out
-
-
 @functools.lru_cache(maxsize=None)
-def _load():
-    """Build (if needed), load and register the kernel; True when it is usable."""
-    global _reason
-    if os.environ.get("JAXYIELD_NATIVE", "1") == "0":
-        _reason = "turned off by JAXYIELD_NATIVE=0"
-        return False
-    try:
-        lib = ctypes.cdll.LoadLibrary(str(build()))
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JyThermalQueue), platform="cpu")
-    except (RuntimeError, OSError, AttributeError) as e:
-        _reason = str(e).splitlines()[0]
-        return False
-    return True
+def _register():
+    jax.ffi.register_ffi_target(TARGET, _kernels.thermal_queue, platform="cpu")
 
 
 def available():
     """Whether the native thermal queue can be used here."""
-    return _load()
+    if _reason() is not None:
+        return False
+    _register()
+    return True
 
 
 def why_unavailable():
     """Why :func:`available` is False (None when it is True)."""
-    _load()
-    return _reason
-
+    return _reason()
 
 def thermal_queue(l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, thr, qpos, qty, qlen,
                   ge, gd, gref, margin, h, tau0, x, k, xg, w, decay_rate, t_left, seed):

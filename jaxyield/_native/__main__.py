@@ -1,17 +1,13 @@
-"""``python -m jaxyield._native``: build the native kernels now (``make venv`` does), and say
-where they are or why they cannot be built (exit status 0 either way: without them the
-steppers use their pure-XLA paths)."""
+"""``python -m jaxyield._native``: say whether the native kernels are installed and usable
+here, and if not why (exit status 0 either way: without them the steppers use their
+pure-XLA paths)."""
 
-import sys
-
-from . import available, build, why_unavailable
+from . import available, build_info, why_unavailable
 
 if __name__ == "__main__":
-    try:
-        path = build()
-    except RuntimeError as e:
-        print(f"jaxyield: native thermal queue not built ({str(e).splitlines()[0]}); the XLA queue will be used",
-              file=sys.stderr)
+    info = build_info()
+    if info is None:
+        print(f"jaxyield: no native thermal queue ({why_unavailable()}); the XLA queue runs")
     else:
-        ok = available()
-        print(f"jaxyield: native thermal queue {path}" + ("" if ok else f" (unusable: {why_unavailable()})"))
+        state = "in use" if available() else f"not used here: {why_unavailable()}"
+        print(f"jaxyield: native thermal queue {info['path']} (jaxlib {info['jaxlib']} headers; {state})")

@@ -12,9 +12,9 @@
 // their data while its rebirth is computed (13-19% less).  Tried and not
 // kept, no gain measured: prefetching the kicked elements a few yields ahead, the next
 // event's list entry, the kicked members' list entries, 2 MB pages for the element arrays
-// (madvise), and phase 1 (the pass over W) in here; README, SGR, "The native thermal
-// queue".  Built on first use by jaxyield/_native/__init__.py with the C++ compiler and
-// the FFI headers that jaxlib ships.
+// (madvise), and phase 1 (the pass over W) in here; docs/models/sgr.md, "Native queue".
+// Compiled with the package (setup.py) against the FFI headers that jaxlib ships;
+// module.cc hands the handler to Python.
 
 #include <algorithm>
 #include <chrono>

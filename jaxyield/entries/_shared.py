@@ -15,7 +15,7 @@ ENSEMBLE_STEPPER_OPTIONS = (
     Option("h_max", "fast method's longest step [tau0] (default 10)", default=10.0, methods=("fast",)),
     Option("dl_max", "fast method's most strain of a streamline per step (default 0.01)", default=0.01,
            methods=("fast",)),
-    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025; SGR ageing on the native queue 1e-3)",
+    Option("lag_max", "fast method's most stress-jump strain per step that the rates miss (default 0.0025; SGR ageing 1e-3)",
            methods=("fast",)),
     Option("predict", "fast method's weight of the last step in the predicted jump rate, 0 <= p < 1 (0: off; "
            "default 0.3)", default=0.3, methods=("fast",)),

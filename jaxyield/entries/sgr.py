@@ -142,8 +142,9 @@ _COMMON = (
     Option("dstrain", "save spacing in strain (default 0.005)"),
 ) + ENSEMBLE_STEPPER_OPTIONS
 _OWN = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
-                 Option("queue", "fast method's thermal yield queue: auto (default: native where it builds, "
-                        "else xla), native (C++, 1.7-1.8x faster a run) or xla", kind="str", methods=("fast",))),
+                 Option("queue", "fast method's thermal yield queue: auto (default: native where it can run, "
+                        "else xla), native (C++, 1.7-1.8x faster a run on the CPU) or xla; same physics",
+                        kind="str", methods=("fast",))),
             cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
             quench=())
 _HELP = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",
@@ -170,7 +171,7 @@ for _protocol in sgr.PROTOCOLS:
         member_bytes=sgr.member_bytes, cost=sgr.run_cost,
         compiler_options=lambda method: sgr.FAST_COMPILER_OPTIONS if method == "fast" else None,
         overshoot_levels=AGE_OVERSHOOT_LEVELS if _protocol == "age" else OVERSHOOT_LEVELS,
-        steady=sgr.steady_value, check=sgr.check_sweep, resolve=sgr.resolve_sweep_options,
+        steady=sgr.steady_value, check=sgr.check_sweep, resolve=sgr.resolve_sweep_options, recorded_options=("queue",),
         deterministic=("renewal",), annealing_axis=_AXES[_ann], options=_OWN[_protocol] + _COMMON,
         settings=functools.partial(_settings, sgr.reported(_protocol)[1:], _ann),
         overshoot_fit=_overshoot_fit(_protocol), curve_fit=_curve_fit(_protocol), stability=_stability(_protocol)))

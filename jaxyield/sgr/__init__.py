@@ -48,14 +48,14 @@ from .renewal import (
     CohortState, cohort_curve, cohort_solver, homogeneous_curves, renewal_moments, steady_stress, steady_value,
 )
 from .model import (
-    AGE_QUEUE, FAST_COMPILER_OPTIONS, FAST_DEFAULTS, HOMOGENEOUS_METHODS, NATIVE_LAG_MAX, PAST_PEAK,
+    AGE_QUEUE, FAST_COMPILER_OPTIONS, FAST_DEFAULTS, HOMOGENEOUS_METHODS, AGE_FAST_DEFAULTS, PAST_PEAK,
     PAST_PEAK_AGE, check_sweep, default_strain_max, fast_config, member_bytes, reported,
     resolve_sweep_options, run_cost, run_sgr, runner, solve_sgr,
 )
 
 __all__ = [
     "AGE_MARGIN", "AGE_QUEUE", "ANNEALING", "CAPACITY", "CohortState", "DSTRAIN", "ExponentialTraps",
-    "FAST_COMPILER_OPTIONS", "FAST_DEFAULTS", "HOMOGENEOUS_METHODS", "NATIVE_LAG_MAX", "N_CELLS", "N_TIMES",
+    "FAST_COMPILER_OPTIONS", "FAST_DEFAULTS", "HOMOGENEOUS_METHODS", "AGE_FAST_DEFAULTS", "N_CELLS", "N_TIMES",
     "PAPER_DT", "PAST_PEAK", "PAST_PEAK_AGE", "PROTOCOLS", "PROTOCOL_PARAMS", "SGRParams", "TAIL",
     "TabulatedTraps", "ThermalTrapLaw", "TrapLaw", "age_times", "check_sweep", "cohort_curve",
     "cohort_solver", "default_strain_max", "exponential_masses", "fast_config", "homogeneous_curves",

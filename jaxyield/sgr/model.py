@@ -20,18 +20,22 @@ from .renewal import homogeneous_curves, renewal_moments, steady_value
 
 
 # The fast method's SGR defaults, as the EPM's (jaxyield.epm.FAST_DEFAULTS): steps of up to
-# 0.01 strain on any streamline with the step's stress jumps predicted in its force balance.
-# Against a fine run (dl_max 1e-3, h_max 1) as close as the earlier default (dl_max 0.0025
-# without prediction) in 3-4x fewer steps (docs/models/sgr.md, speed against error).
-FAST_DEFAULTS = dict(dl_max=0.01, lag_max=0.0025, predict=0.3)
+# h_max = 10 tau0 and 0.01 strain on any streamline, with the step's stress jumps predicted
+# in its force balance.  Against a fine run (dl_max 1e-3, h_max 1) as close as the earlier
+# default (dl_max 0.0025 without prediction) in 3-4x fewer steps (docs/models/sgr.md, speed
+# against error).
+FAST_DEFAULTS = dict(h_max=10.0, dl_max=0.01, lag_max=0.0025, predict=0.3)
 
-# Ageing (thermal) runs the native yield queue where it builds (queue "auto"), else the XLA
-# one.  Its default lag_max is smaller: with exact in-step cascades, steps of 0.0025
-# stress-drop strain gave S_max 10% high at M = 2000 (z = 2.4 against the paper's scheme);
-# at 1e-3 it is within noise of the paper's and of the XLA queue's (docs/models/sgr.md, "The native
-# thermal queue"), at 15-20% more steps at M = 80000 and none more at slow shear.
+# Ageing (thermal) takes smaller steps of stress-drop strain, whichever yield queue runs: at
+# lag_max 0.0025 a step's in-step cascades make the drop too sharp (S_max 10% high at
+# M = 2000, z = 2.4 against the paper's scheme); at 1e-3 both queues are within noise of
+# it (docs/models/sgr.md, "One physics, either queue").  At slow shear lag_max never binds.
+AGE_FAST_DEFAULTS = dict(FAST_DEFAULTS, lag_max=1e-3)
+
+# Ageing's yield queue: "auto" runs the native kernel where it can run (jaxyield._native:
+# installed, on the CPU), else the XLA queue.  Both follow one law with one set of step
+# settings; only the random streams differ.
 AGE_QUEUE = "auto"
-NATIVE_LAG_MAX = 1e-3
 
 
 def _check_queue(p, method, queue):
@@ -42,18 +46,18 @@ def _check_queue(p, method, queue):
 
 
 def fast_config(p, fast):
-    """The fast method's options for a run of ``p`` with the given ones (dict; None or
-    absent: the default): FAST_DEFAULTS, and for ageing the queue that runs ("native" or
-    "xla", from ``queue``, default AGE_QUEUE) with its lag_max.  ValueError for a queue
-    given to another protocol, an unknown one, or native where it cannot build."""
+    """The fast method's resolved settings for a run of ``p`` with the given options (dict;
+    None or absent: the default): h_max, dl_max, lag_max, predict from FAST_DEFAULTS
+    (ageing: AGE_FAST_DEFAULTS, whichever queue), and for ageing the queue that runs
+    ("native" or "xla", from ``queue``, default AGE_QUEUE).  ValueError for a queue given
+    to another protocol, an unknown one, or native where it cannot run."""
     fast = {k: v for k, v in fast.items() if v is not None}
     queue = fast.pop("queue", None)
     _check_queue(p, "fast", queue)
     if p.protocol != "age":
         return dict(FAST_DEFAULTS, **fast)
     native = _ensemble_fast.resolve_queue(AGE_QUEUE if queue is None else queue)
-    lag = NATIVE_LAG_MAX if native else FAST_DEFAULTS["lag_max"]
-    return {**FAST_DEFAULTS, "lag_max": lag, **fast, "queue": "native" if native else "xla"}
+    return {**AGE_FAST_DEFAULTS, **fast, "queue": "native" if native else "xla"}
 
 
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
@@ -141,11 +145,13 @@ def member_bytes(method, streamlines, options, capacity):
 
 
 def resolve_sweep_options(p, method, options):
-    """A sweep's options with ageing's yield queue made explicit ("native" or "xla", see
-    :func:`fast_config`): a store made with one queue is not resumed with the other."""
-    if method != "fast" or p.protocol != "age":
+    """A sweep's options with the fast method's step settings resolved (:func:`fast_config`),
+    so that a store records them and is not resumed with other ones, and ageing's yield queue
+    made explicit ("native" or "xla"; recorded, not part of the store's physics)."""
+    if method != "fast":
         return options
-    return dict(options, queue=fast_config(p, {"queue": options.get("queue")})["queue"])
+    step = {k: options.get(k) for k in (*FAST_DEFAULTS, "queue")}
+    return dict(options, **fast_config(p, step))
 
 
 def check_sweep(p, method, streamlines, options):
@@ -170,9 +176,9 @@ def run_sgr(gdot, annealing=None, *, protocol=None, **kw):
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper").
     queue (fast method, ``age``): None or "auto" (the default: the C++ yield queue of
-    :mod:`jaxyield._native` where it builds, 1.7-1.8x faster a run, else the XLA one),
-    "native" or "xla" (the chunked loop).  lag_max defaults to NATIVE_LAG_MAX with the
-    native queue (see :func:`fast_config`); ``config["queue"]`` says which ran."""
+    :mod:`jaxyield._native` where it can run, 1.7-1.8x faster a run, else the XLA one),
+    "native" or "xla" (the chunked loop); the step settings are the same for both.
+    ``config`` records the queue that ran and the resolved step settings."""
     from ..models import get_model, run
 
     model = get_model("sgr").variant(protocol)
@@ -184,7 +190,7 @@ def run_sgr(gdot, annealing=None, *, protocol=None, **kw):
 
 
 def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, streamlines, elements=80_000,
-           dt=PAPER_DT, chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000,
+           dt=PAPER_DT, chunk=512, h_max=None, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000,
            memory_budget=4e9, queue=None):
     """SGR's methods for :func:`jaxyield._runner.run_point`."""
     from .._runner import Solved, deterministic_curve, keys_for, run_seeds
@@ -203,8 +209,7 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
         opts = fast_config(p, dict(_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
                                                           predict=predict), queue=queue))
         opts["max_steps"] = V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2)
-        if p.protocol == "age":
-            cfg["queue"] = opts["queue"]
+        cfg.update(opts)
         batch = seeds
     else:
         opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))

@@ -92,6 +92,11 @@ def _dataset(plan, rec, hom, st):
                  strain_max_setting="model default per point" if s["strain_max"] is None else s["strain_max"],
                  jaxyield_version=__version__, settings=json.dumps(s, sort_keys=True),
                  **plan.physical, **{f"option_{k}": v for k, v in plan.options.items()})
+    for k in plan.model.recorded_options:  # as the stored runs ran: "native", or "native,xla" if mixed
+        attrs.pop(f"option_{k}", None)
+        ran = set(map(str, rec.get(f"ran_{k}", []))) | set(map(str, hom.get(f"ran_{k}", [])))
+        if ran:
+            attrs[f"option_{k}"] = ",".join(sorted(ran))
     if st is not None:
         attrs.update(store=os.path.abspath(st.directory), code=st.manifest.get("code", ""))
     return xr.Dataset(vars_, coords=coords, attrs=attrs)

@@ -96,7 +96,11 @@ def _run_chunk(spec, model, members, n_real, homogeneous, n_dev, device):
         curves = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(curves))
         steady = [model.steady(q) for q in ps[:n_real]] if homogeneous and model.steady else None
     wall = time.perf_counter() - t0
-    return _records(model, spec, members[:n_real], curves, t_real, wall, comp, steady)
+    rec = _records(model, spec, members[:n_real], curves, t_real, wall, comp, steady)
+    if model.recorded_options:  # what this process ran, as the runs themselves resolve it
+        ran = model.resolve(ps[0], spec["method"], dict(spec["options"]))
+        rec.update({f"ran_{k}": np.full(n_real, str(ran[k])) for k in model.recorded_options if k in ran})
+    return rec
 
 
 def _records(model, spec, members, curves, t_real, wall, comp, steady=None):

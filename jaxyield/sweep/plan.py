@@ -138,9 +138,10 @@ class Plan:
         model.check(p0, method, streamlines, options)
         # an option given at its default is the option not given: one store for both
         defaults = {o.name: o.default for o in model.options if o.default is not None}
-        options = {k: v for k, v in model.resolve(p0, method, options).items()
-                   if not (k in defaults and _same(v, defaults[k]))}
-        self.options = options
+        given = {k: v for k, v in options.items() if not (k in defaults and _same(v, defaults[k]))}
+        options = {k: v for k, v in model.resolve(p0, method, given).items() if k not in model.recorded_options}
+        # a recorded option runs as given (None: each process resolves its own default)
+        self.options = dict(options, **{k: given[k] for k in model.recorded_options if k in given})
         if strain_max is None:
             self.strain_max = np.array([[round(model.default_strain_max(p), 9) for p in row] for row in self.params])
         else:
@@ -156,7 +157,8 @@ class Plan:
         return dict(format=FORMAT, model=self.model.name, annealing=self.annealing, method=self.method,
                     streamlines=self.streamlines, seeds=self.seeds, seed=self.seed, dstrain=self.dstrain,
                     strain_max=self.strain_max_setting, curves=self.curves, physical=self.physical,
-                    options=dict(sorted(self.options.items())))
+                    options={k: v for k, v in sorted(self.options.items())
+                             if k not in self.model.recorded_options})
 
 
 
