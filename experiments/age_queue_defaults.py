@@ -1,12 +1,15 @@
-"""Which lag_max meets ageing's accuracy targets with both yield queues?
+"""Which lag_max meets ageing's accuracy targets with both yield queues, and do the two
+queues agree?
 
-SGR ageing (x = 0.3, t_w = 1e4, gdot = 1e-2, N = 20, M = 2000: the SGR benchmark's point,
-where lag_max binds) with K seeds each: the paper's scheme (Dt = 0.05) as the reference,
-and our fast stepper with the native and the XLA queue at each lag_max given.  Prints per
-row S_max, the peak stress and its strain (mean +- standard error over seeds), z of each
-against the paper's, mean steps and warm seconds a run.
+SGR ageing (x = 0.3; by default t_w = 1e4, gdot = 1e-2, N = 20, M = 2000: the SGR
+benchmark's point, where lag_max binds) with K seeds each: the paper's scheme (Dt = 0.05)
+as the reference (--no-paper: the first row is the reference), and our fast stepper with
+the native and the XLA queue at each lag_max given.  Prints per row S_max, the peak stress
+and its strain (mean +- standard error over seeds), z of each against the reference, mean
+steps and warm seconds a run.
 
     python experiments/age_queue_defaults.py [--seeds K] [--lags 1e-3,2.5e-3] [--elements M]
+                                             [--gdot G] [--tw T] [--no-paper]
 """
 
 import argparse
@@ -15,7 +18,7 @@ import numpy as np
 
 import jaxyield as jy
 
-GDOT, TW, N = 1e-2, 1e4, 20
+N = 20
 
 
 def row(r):
@@ -33,15 +36,20 @@ def main():
     ap.add_argument("--elements", type=int, default=2000)
     ap.add_argument("--lags", default="1e-3,2.5e-3")
     ap.add_argument("--strain-max", type=float, default=4.0)
+    ap.add_argument("--gdot", type=float, default=1e-2)
+    ap.add_argument("--tw", type=float, default=1e4)
+    ap.add_argument("--no-paper", action="store_true")
     a = ap.parse_args()
+    GDOT, TW = a.gdot, a.tw
     kw = dict(protocol="age", streamlines=N, elements=a.elements, seeds=a.seeds, strain_max=a.strain_max)
-    ref = jy.run("sgr", GDOT, TW, method="paper", seed=1, **kw)
-    rows = [("paper Dt 0.05", ref, None)]
+    rows = []
+    if not a.no_paper:
+        rows.append(("paper Dt 0.05", jy.run("sgr", GDOT, TW, method="paper", seed=1, **kw), None))
     for lag in map(float, a.lags.split(",")):
         for q in ("native", "xla"):
-            r = jy.run("sgr", GDOT, TW, queue=q, lag_max=lag, seed=2, **kw)
-            r2 = jy.run("sgr", GDOT, TW, queue=q, lag_max=lag, seed=2, **kw)  # warm
-            rows.append((f"{q} lag {lag:g}", r2, float(np.mean(r2.n_steps))))
+            r = jy.run("sgr", GDOT, TW, queue=q, lag_max=lag, seed=2 if q == "native" else 3, **kw)
+            rows.append((f"{q} lag {lag:g}", r, float(np.mean(r.n_steps))))
+    ref = rows[0][1]
     base = row(ref)
     print(f"x = 0.3, t_w = {TW:g}, gdot = {GDOT:g}, N = {N}, M = {a.elements}, {a.seeds} seeds")
     print(f"{'row':18s} {'S_max':>16s} {'z':>5s} {'peak':>18s} {'z':>5s} {'strain_pk':>16s} {'z':>5s} {'steps':>7s} {'s/run':>6s}")
@@ -52,7 +60,7 @@ def main():
             m, se = v[q]
             z = (m - base[q][0]) / np.hypot(se, base[q][1]) if r is not ref else 0.0
             cells.append(f"{m:9.4f} ± {se:6.4f} {z:5.1f}")
-        wall = (r.wall_s - r.compile_s) / a.seeds
+        wall = (r.wall_s - r.compile_s) / a.seeds  # warm: compilation excluded
         print(f"{name:18s} " + " ".join(cells) + f" {'' if steps is None else f'{steps:7.0f}'} {wall:6.3f}")
 
 

@@ -68,7 +68,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--queue", choices=("auto", "xla", "native"), default=None,
-                    help="age: the fast stepper's thermal yield queue (default auto: native, C++, where it builds)")
+                    help="age: the fast stepper's thermal yield queue (default auto: native, C++, on the CPU)")
     args = ap.parse_args(argv)
     q, protocol = args.quick, args.protocol
     elements = args.elements or (2000 if q else 80_000)

@@ -189,8 +189,8 @@ def test_cli_json_keys(capsys):
                                                     ("age", 1e4, "xla")])
 def test_fast_against_paper_in_distribution(protocol, value, queue):
     """Ours against the paper's scheme (Dt = 0.05) at one point per protocol (age at
-    x = 0.3, with the default (native where it builds) and with the XLA thermal queue,
-    each at its own default lag_max): the seed means of the peak
+    x = 0.3, with the default (native on the CPU) and with the XLA thermal queue, both at
+    ageing's default step settings): the seed means of the peak
     stress, its strain and S_max agree within 4 combined standard errors (the paper's B
     saturates in a brittle drop, see DESIGN: not compared)."""
     kw = dict(protocol=protocol, streamlines=8, elements=4000, seeds=8, strain_max=4.0)

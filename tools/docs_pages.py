@@ -220,6 +220,15 @@ def _brittle(name, d):
             "independent seeds.", "", body.strip()]
 
 
+def _sgr_athermal(name, d):
+    """The three-protocol run's quench and cooling rows; ageing has its own, newer section."""
+    rows = [r for r in d["rows"] if not str(r.get("case", "")).startswith("age")]
+    findings = [f for f in d.get("findings", []) if not f.startswith("age")]
+    note = ["", "Its ageing rows are not shown: they ran the XLA queue at the former lag_max 2.5e-3; the next "
+            "section measures ageing at its one setting on both queues."]
+    return _sgr(name, dict(d, rows=rows, findings=findings)) + note
+
+
 def _sgr(name, d):
     import bench_sgr
 
@@ -291,8 +300,8 @@ BENCHES = [  # (file, section title, renderer)
     ("bench_fluidity_homogeneous.json", "Fluidity: the homogeneous solve", _fluidity),
     ("bench_fluidity_brittle.json", "Fluidity: fast against the paper's scheme at brittle points", _brittle),
     ("bench_epm.json", "Elastoplastic model: speed against error", _epm),
-    ("bench_sgr.json", "SGR: speed against error, three protocols", _sgr),
-    ("bench_sgr_age.json", "SGR: thermal ageing with the native queue", _sgr),
+    ("bench_sgr.json", "SGR: speed against error, quench and cooling", _sgr_athermal),
+    ("bench_sgr_age.json", "SGR: thermal ageing on both yield queues", _sgr),
     ("bench_phase.json", "Phase diagrams end to end", _phase),
     ("bench_fit.json", "Gradients and fits", _fit),
 ]
