@@ -31,14 +31,14 @@ def row(r):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=32)
-    ap.add_argument("--elements", type=int, default=2000)
-    ap.add_argument("--lags", default="1e-3,2.5e-3")
-    ap.add_argument("--strain-max", type=float, default=4.0)
-    ap.add_argument("--gdot", type=float, default=1e-2)
-    ap.add_argument("--tw", type=float, default=1e4)
-    ap.add_argument("--no-paper", action="store_true")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    ap.add_argument("--seeds", type=int, default=32, help="K seeds a row")
+    ap.add_argument("--elements", type=int, default=2000, help="M elements a streamline (N = 20)")
+    ap.add_argument("--lags", default="1e-3,2.5e-3", help="comma-separated lag_max values of the fast rows")
+    ap.add_argument("--strain-max", type=float, default=4.0, help="strain window")
+    ap.add_argument("--gdot", type=float, default=1e-2, help="imposed shear rate [1/tau0]")
+    ap.add_argument("--tw", type=float, default=1e4, help="waiting time [tau0]")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper's scheme; the first fast row is the reference")
     a = ap.parse_args()
     GDOT, TW = a.gdot, a.tw
     kw = dict(protocol="age", streamlines=N, elements=a.elements, seeds=a.seeds, strain_max=a.strain_max)

@@ -26,10 +26,11 @@ from .renewal import homogeneous_curves, renewal_moments, steady_value
 # against error).
 FAST_DEFAULTS = dict(h_max=10.0, dl_max=0.01, lag_max=0.0025, predict=0.3)
 
-# Ageing (thermal) takes smaller steps of stress-drop strain, whichever yield queue runs: at
-# lag_max 0.0025 a step's in-step cascades make the drop too sharp (S_max 10% high at
-# M = 2000, z = 2.4 against the paper's scheme); at 1e-3 both queues are within noise of
-# it (docs/models/sgr.md, "One physics, either queue").  At slow shear lag_max never binds.
+# Ageing (thermal) takes smaller steps of stress-drop strain, the same whichever yield
+# queue runs: at lag_max 1e-3 both queues are within noise of the paper's scheme in S_max
+# and the peak's strain (at 0.0025 too, closer to its edge; docs/models/sgr.md, design
+# choices), and the brittle drop of an old sample is resolved more finely.  At slow shear
+# lag_max never binds.
 AGE_FAST_DEFAULTS = dict(FAST_DEFAULTS, lag_max=1e-3)
 
 # Ageing's yield queue: "auto" runs the native kernel where it can run (jaxyield._native:
