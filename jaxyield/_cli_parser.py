@@ -119,7 +119,19 @@ def _sweep_parsers(sub):
     fc = fs.add_parser("curve", help="model parameters fitted to a measured stress-strain curve")
     fc.add_argument("--model", required=True, help=", ".join(fit_models("curve_fit")) + " (its homogeneous curve)")
     fc.add_argument("--protocol", default=None, help="models with protocols: " + _protocol_help("curve_fit"))
-    fc.add_argument("--data", required=True, help="CSV of strain,stress rows (or a file written by run --out .csv)")
+    fc.add_argument("--data", required=True, help="the curve: a file written by run --out (.csv or .npz), or a "
+                    "plain table of strain and stress (comma, semicolon, tab or blank separated; names and units "
+                    "lines, decimal commas, UTF-8 or UTF-16 with BOM)")
+    fc.add_argument("--seeds", default="mean", help="of a run --out file: mean (default: the seed mean), all "
+                    "(every seed a replicate) or a seed's index")
+    fc.add_argument("--columns", default=None, help="of a plain table: strain and stress columns, I,J (0-based; "
+                    "default 0,1, needed beyond two columns)")
+    fc.add_argument("--ignore-header", action="store_true", help="fit a run --out file whose header names "
+                    "another model or protocol")
+    fc.add_argument("--noise", default=None, help="the data's noise level [stress units] (default: the "
+                    "replicates' scatter, else estimated from the data)")
+    fc.add_argument("--accept-warnings", action="store_true", help="exit 0 when the fit converged with warnings "
+                    "(a parameter on its bound, an indefinite Hessian, residuals far above the noise)")
     fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (" + "; ".join(
         f"{v.name}: {', '.join(v.curve_fit.bounds)}" for v in _fitted_variants("curve_fit")) + ")")
     fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")

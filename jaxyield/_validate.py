@@ -1,8 +1,14 @@
-"""Argument checks run in Python before tracing: one clear ValueError per bad input."""
+"""Argument checks run in Python before tracing: one clear ValueError per bad input.
+:func:`param` also lets traced values through (under jit, vmap, grad), checked at run
+time by ``equinox.error_if``."""
 
 from __future__ import annotations
 
 import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 
 
 def number(name, value, *, lo=None, hi=None, lo_open=False, hi_open=False):
@@ -18,11 +24,37 @@ def number(name, value, *, lo=None, hi=None, lo_open=False, hi_open=False):
         or (hi is not None and (x >= hi if hi_open else x > hi))
     )
     if bad:
-        left = "" if lo is None else ("(" if lo_open else "[") + f"{lo:g}"
-        right = "" if hi is None else f"{hi:g}" + (")" if hi_open else "]")
-        rng = f"{left or '(-inf'}, {right or 'inf)'}"
-        raise ValueError(f"{name} must be in {rng} (got {value!r})")
+        raise ValueError(f"{name} must be in {_range(lo, hi, lo_open, hi_open)} (got {value!r})")
     return x
+
+
+def _range(lo, hi, lo_open, hi_open):
+    def fmt(v):
+        return "its bound" if traced(v) else f"{v:g}"
+
+    left = "" if lo is None else ("(" if lo_open else "[") + fmt(lo)
+    right = "" if hi is None else fmt(hi) + (")" if hi_open else "]")
+    return f"{left or '(-inf'}, {right or 'inf)'}"
+
+
+def traced(value):
+    """Whether ``value`` is a JAX tracer (inside jit, vmap or grad)."""
+    return isinstance(value, jax.core.Tracer)
+
+
+def param(name, value, *, lo=None, hi=None, lo_open=False, hi_open=False):
+    """A model parameter: :func:`number` for a concrete value; a traced one (or a traced
+    bound) passes through as a float array, with the range checked when it runs
+    (``equinox.error_if``: an error naming ``name`` and the range, never a silent NaN)."""
+    if not (traced(value) or traced(lo) or traced(hi)):
+        return number(name, value, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+    x = jnp.asarray(value, dtype=float)
+    bad = ~jnp.isfinite(x)
+    if lo is not None:
+        bad = bad | ((x <= lo) if lo_open else (x < lo))
+    if hi is not None:
+        bad = bad | ((x >= hi) if hi_open else (x > hi))
+    return eqx.error_if(x, bad, f"{name} must be finite and in {_range(lo, hi, lo_open, hi_open)}")
 
 
 def integer(name, value, *, lo=1, hi=None):

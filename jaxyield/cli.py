@@ -23,7 +23,7 @@
         [--streamlines N] [--elements M] [--seeds K] [--banded [--dt DT]] [--noise-samples K (age)] [--json] [--plot FILE]
     jaxyield fit overshoot --model fluidity|epm|sgr [--protocol age|cool|quench] --gdot G[,G2,...] --target V
         [--quantity peak|overshoot] [--eta E] [--G G] [--tau0 T] [--rtol R] [--max-iter N] [--json]
-    jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...] [--method exact|ode]
+    jaxyield fit curve --model fluidity|epm|sgr [--protocol age|cool|quench] --data FILE --free tw,eta [--gdot G] [--fixed k=v,...] [--method exact|ode] [--seeds mean|all|I] [--noise S]
         [--init k=v,...] [--max-iter N] [--json] [--plot FILE]
     jaxyield --version
 
@@ -191,32 +191,45 @@ def _pairs(name, text):
 
 def _fit_curve(a):
     from .fit import fit_curve
-    from .io import header_gdot, read_curve
+    from .fit.overshoot import _fitted
+    from .io import read_curve
 
-    strain, stress = read_curve(a.data)
+    m = _fitted(a.model, a.protocol, "curve_fit", "fit curve")
+    seeds = a.seeds if a.seeds in ("mean", "all") else _int_arg("seeds", a.seeds, lo=0)
+    columns = None if a.columns is None else tuple(_int_arg("columns", c, lo=0) for c in a.columns.split(","))
+    data = read_curve(a.data, seeds=seeds, columns=columns, model=m.family, protocol=m.variant_value or None,
+                      check_header=not a.ignore_header)
     free = tuple(x.strip() for x in a.free.split(",") if x.strip())
     fixed = _pairs("fixed", a.fixed)
     if a.gdot is not None:
         fixed["gdot"] = _number_arg("gdot", a.gdot)
-    elif "gdot" not in free and "gdot" not in fixed:
-        g = header_gdot(a.data)
-        if g is None:
-            raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
-        fixed["gdot"] = g
-    r = fit_curve(strain, stress, model=a.model, free=free, init=_pairs("init", a.init),
-                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, method=a.method, **fixed)
+    elif "gdot" not in free and "gdot" not in fixed and (data.meta or {}).get("gdot") is None:
+        raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
+    noise = None if a.noise is None else _number_arg("noise", a.noise)
+    r = fit_curve(data=data, model=a.model, free=free, init=_pairs("init", a.init),
+                  max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, method=a.method,
+                  noise=noise, **fixed)
     s = r.summary()
     from .plotting import curve_fit_figure
 
     if not _figure_and_json(a, curve_fit_figure, r, s):
-        print(f"{r.model} curve fit to {a.data} ({r.strain.size} points): rms residual {r.rms_residual:.4g}, "
-              f"R^2 {r.r2:.6f}, {r.iterations} iterations{'' if r.converged else ', NOT converged'}")
+        print(f"{r.model} curve fit to {a.data} ({r.strain.size} points, {data.seeds}): rms residual "
+              f"{r.rms_residual:.4g} (noise {r.noise:.3g}, {r.noise_source}), R^2 {r.r2:.6f}, "
+              f"{r.iterations} iterations{'' if r.converged else ', NOT converged'}")
         for k in r.free:
-            print(f"  {k:6s} {r.values[k]:.8g} +- {r.std[k]:.3g}")
+            sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"
+            print(f"  {k:6s} {r.values[k]:.8g} {sd}")
     if not r.converged:
         print("jaxyield: error: the curve fit did not converge (see iterations; try --init or fewer --free)",
               file=sys.stderr)
         return 1
+    if r.warnings:
+        for w in r.warnings:
+            print(f"jaxyield: warning: {w}", file=sys.stderr)
+        if not a.accept_warnings:
+            print("jaxyield: error: the fit is doubtful (warnings above; --accept-warnings exits 0)",
+                  file=sys.stderr)
+            return 1
     return 0
 
 

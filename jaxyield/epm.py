@@ -77,15 +77,16 @@ class EPMParams(eqx.Module):
 
 
 def epm_params(gdot, ltilde, eta=0.05, w=0.05, tau0=1.0, G=1.0, E=1.0):
-    """Validated :class:`EPMParams` (ValueError naming any bad argument)."""
+    """Validated :class:`EPMParams` (ValueError naming any bad argument; traced values
+    pass through, checked when they run)."""
     return EPMParams(
-        gdot=V.number("gdot", gdot, lo=0, lo_open=True),
-        ltilde=V.number("ltilde", ltilde, lo=0, lo_open=True),
-        eta=V.number("eta", eta, lo=0, lo_open=True),
-        w=V.number("w", w, lo=0, hi=0.5),
-        tau0=V.number("tau0", tau0, lo=0, lo_open=True),
-        G=V.number("G", G, lo=0, lo_open=True),
-        E=V.number("E", E, lo=0, lo_open=True),
+        gdot=V.param("gdot", gdot, lo=0, lo_open=True),
+        ltilde=V.param("ltilde", ltilde, lo=0, lo_open=True),
+        eta=V.param("eta", eta, lo=0, lo_open=True),
+        w=V.param("w", w, lo=0, hi=0.5),
+        tau0=V.param("tau0", tau0, lo=0, lo_open=True),
+        G=V.param("G", G, lo=0, lo_open=True),
+        E=V.param("E", E, lo=0, lo_open=True),
     )
 
 

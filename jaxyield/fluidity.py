@@ -70,17 +70,19 @@ class FluidityParams(eqx.Module):
 
 
 def fluidity_params(gdot, tw, eta=0.05, l0=1e-3, delta=0.01, G=1.0, tau0=1.0):
-    """Validated :class:`FluidityParams` (ValueError naming any bad argument)."""
+    """Validated :class:`FluidityParams` (ValueError naming any bad argument; traced
+    values pass through, checked when they run)."""
+    tau0 = V.param("tau0", tau0, lo=0, lo_open=True)
     return FluidityParams(
         # beyond these rates the closed form's 1/a = (1 + gdot tau0)/gdot over- or
         # underflows in its square (and no window of 2e6 saves holds a peak near 1e6)
-        gdot=V.number("gdot", gdot, lo=GDOT_MIN, hi=GDOT_MAX),
-        tw=V.number("tw", tw, lo=TAU_FLOOR * V.number("tau0", tau0, lo=0, lo_open=True)),
-        eta=V.number("eta", eta, lo=0, lo_open=True),
-        l0=V.number("l0", l0, lo=0),
-        delta=V.number("delta", delta, lo=0, hi=1.0),  # a seed perturbation, relative to gdot
-        G=V.number("G", G, lo=0, lo_open=True),
-        tau0=V.number("tau0", tau0, lo=0, lo_open=True),
+        gdot=V.param("gdot", gdot, lo=GDOT_MIN, hi=GDOT_MAX),
+        tw=V.param("tw", tw, lo=TAU_FLOOR * tau0),
+        eta=V.param("eta", eta, lo=0, lo_open=True),
+        l0=V.param("l0", l0, lo=0),
+        delta=V.param("delta", delta, lo=0, hi=1.0),  # a seed perturbation, relative to gdot
+        G=V.param("G", G, lo=0, lo_open=True),
+        tau0=tau0,
     )
 
 

@@ -378,12 +378,15 @@ def curve_fit_figure(fit, path):
     import matplotlib.pyplot as plt
 
     fig, (ax, axr) = plt.subplots(2, 1, figsize=(6, 5.5), sharex=True, gridspec_kw=dict(height_ratios=(3, 1)))
-    ax.plot(fit.strain, fit.stress, "k.", ms=3, label="data")
+    stress = np.atleast_2d(fit.stress)
+    for i, y in enumerate(stress):
+        ax.plot(fit.strain, y, "k.", ms=3, label="data" if i == 0 else None)
     ax.plot(fit.strain, fit.fitted, "C0-", label="fit: " + ", ".join(
-        f"{k}={fit.values[k]:.4g}±{fit.std[k]:.2g}" for k in fit.free))
+        f"{k}={fit.values[k]:.4g}" + ("" if fit.std[k] is None else f"±{fit.std[k]:.2g}") for k in fit.free))
     ax.set_ylabel(r"$\Sigma$ [G]")
     ax.legend(fontsize=7)
-    axr.plot(fit.strain, fit.stress - fit.fitted, "k.", ms=3)
+    for y in stress:
+        axr.plot(fit.strain, y - fit.fitted, "k.", ms=3)
     axr.axhline(0.0, color="0.6", lw=0.8)
     axr.set_xlabel(r"strain $\bar\gamma$")
     axr.set_ylabel("residual")

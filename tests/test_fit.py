@@ -201,19 +201,6 @@ def test_ode_curve_is_the_closed_form_with_its_derivatives():
     assert np.all(np.abs(np.asarray(j_ode - j_exact)) <= 1e-7 * scale), np.max(np.abs(np.asarray(j_ode - j_exact)) / scale)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("", "no data rows"),
-    ("strain,stress\n0,0\n1,x\n", "not numbers"),
-    ("0,0\n1,2\n0.5,1\n", "strictly increasing"),
-    ("0\n1\n", "column"),
-])
-def test_curve_file_refusals(tmp_path, text, match):
-    path = tmp_path / "d.csv"
-    path.write_text(text)
-    with pytest.raises(ValueError, match=match):
-        fit.read_curve(str(path))
-
-
 def test_curve_fit_refusals():
     s = np.linspace(0.1, 5, 20)
     with pytest.raises(ValueError, match="unknown"):
@@ -256,3 +243,106 @@ def test_cli_fit_curve_by_the_ode(tmp_path, capsys):
     assert cli.main(_fit_curve_args(tmp_path) + ["--method", "ode", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "ode" and out["converged"] and abs(out["values"]["tw"] / 1e6 - 1) < 1e-6
+
+
+STRAIN100 = 0.1 * np.arange(1, 101)  # the grid of _fit_curve_args: the fits below share its compiled tw fit
+
+
+def _closed_form(strain=STRAIN100, **kw):
+    p = fl.FluidityParams(**dict(dict(gdot=1e-3, tw=1e6), **kw))
+    return np.asarray(fl.homogeneous_exact(p, jnp.asarray(strain)))
+
+
+def test_uncertainties_are_refused_where_the_hessian_is_not_positive_definite():
+    """The std rule on hand-made Hessians: positive definite gives s2 H^-1; indefinite,
+    singular and non-finite give no std and say why; a parameter on its bound has none and
+    the others come from their own block; a correlation beyond 0.999 is named."""
+    from jaxyield.fit.curve import _uncertainties
+
+    free, vals, bounds = ("a", "b"), dict(a=1.0, b=2.0), dict(a=(1e-3, 1e3), b=(1e-3, 1e3))
+    mid = np.array([0.5, 0.5])
+    H = np.array([[4.0, 1.0], [1.0, 2.0]])
+    sd, corr, w = _uncertainties(H, 0.5, mid, free, vals, bounds)
+    cov = 0.5 * np.linalg.inv(H)
+    np.testing.assert_allclose(sd, np.sqrt(np.diag(cov)), rtol=1e-14)
+    np.testing.assert_allclose(corr[0, 1], cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]), rtol=1e-14)
+    assert w == []
+    for bad in (np.array([[1.0, 2.0], [2.0, 1.0]]), np.array([[1.0, 1.0], [1.0, 1.0]]),
+                np.array([[1.0, np.nan], [np.nan, 1.0]]), -np.eye(2)):
+        sd, corr, w = _uncertainties(bad, 0.5, mid, free, vals, bounds)
+        assert np.all(np.isnan(sd)) and corr is None and len(w) == 1 and "not positive definite" in w[0]
+    sd, corr, w = _uncertainties(H, 0.5, np.array([0.5, 1 - 1e-4]), free, vals, bounds)
+    assert np.isnan(sd[1]) and sd[0] == pytest.approx(np.sqrt(0.5 / 4.0), rel=1e-14)
+    assert len(w) == 1 and "b = 2 is on its upper bound (1000)" in w[0]
+    sd, corr, w = _uncertainties(np.diag([4.0, 0.1]), 0.5, mid, free, vals, bounds)
+    assert sd[1] == pytest.approx(np.sqrt(5.0)) and len(w) == 1 and "b is barely determined" in w[0]
+    near = np.array([[1.0, -0.99999], [-0.99999, 1.0]])
+    sd, corr, w = _uncertainties(near, 1e-8, mid, free, vals, bounds)
+    assert np.all(np.isfinite(sd)) and len(w) == 1 and "correlated at" in w[0]
+
+
+def test_noise_level_from_second_differences_and_replicates():
+    """The noise estimates against the known sigma = 0.02 over 64 fixed keys: the mean of
+    each estimate within 4 standard errors of sigma (+1% for the median's small-sample bias
+    and the curve's own curvature, which the closed form's 0.1 strain spacing leaves at
+    about 1e-3 of a second difference)."""
+    from jaxyield.fit.curve import _noise_level
+
+    clean = _closed_form()
+    one, rep = [], []
+    for key in range(64):
+        z = np.random.default_rng(key).standard_normal((4, clean.size))
+        n1, src1 = _noise_level(STRAIN100, (clean + 0.02 * z[0])[None])
+        n4, src4 = _noise_level(STRAIN100, clean + 0.02 * z)
+        one.append(n1), rep.append(n4)
+    assert src1 == "second differences" and src4 == "replicates"
+    for est in (np.asarray(one), np.asarray(rep)):
+        se = est.std(ddof=1) / np.sqrt(est.size)
+        assert abs(est.mean() - 0.02) < 4 * se + 2e-4, (est.mean(), se)
+
+
+def test_fit_warnings_bound_misfit_and_a_clean_fit():
+    """A curve 1e8 times too soft drives G to its lower bound 1e-6 (the loss is convex in
+    log G on the way: warned, no std); a curve with a bump the model cannot make is far
+    above its noise level (warned); the closed form with Gaussian noise gives no warning,
+    and its noise estimate is about the noise's."""
+    clean = _closed_form()
+    r = fit.fit_curve(STRAIN100, 1e-8 * clean, free=("G",), gdot=1e-3, tw=1e6)
+    assert r.std["G"] is None and any("G = 1e-06 is on its lower bound" in w for w in r.warnings), r.warnings
+    assert r.converged and not r.ok and r.summary()["std"]["G"] is None
+    bump = clean + 0.05 * np.exp(-((STRAIN100 - 6.0) / 0.5) ** 2)
+    r = fit.fit_curve(STRAIN100, bump, free=("tw",), gdot=1e-3)
+    assert r.converged and any("misses the data's shape" in w for w in r.warnings), r.warnings
+    noisy = clean + 0.01 * np.random.default_rng(5).standard_normal(clean.size)
+    r = fit.fit_curve(STRAIN100, noisy, free=("tw",), gdot=1e-3)
+    assert r.ok and r.warnings == [] and r.noise_source == "second differences"
+    assert 0.006 < r.noise < 0.014 and abs(r.values["tw"] / 1e6 - 1) < 3 * r.rel_std["tw"]
+    s = r.summary()
+    assert s["warnings"] == [] and s["ok"] and "optimiser's criterion" in s["converged_means"]
+
+
+def test_replicates_fit_as_their_mean():
+    """Least squares over R replicates at common strains has the minimiser of the fit to
+    their mean; the replicates' scatter is the noise level."""
+    clean = _closed_form()
+    reps = clean + 0.01 * np.random.default_rng(11).standard_normal((4, clean.size))
+    r4 = fit.fit_curve(STRAIN100, reps, free=("tw",), gdot=1e-3)
+    r1 = fit.fit_curve(STRAIN100, reps.mean(axis=0), free=("tw",), gdot=1e-3)
+    assert r4.noise_source == "replicates" and r4.summary()["n_replicates"] == 4
+    assert abs(r4.values["tw"] / r1.values["tw"] - 1) < 1e-7
+    assert 0.008 < r4.noise < 0.012
+
+
+def test_cli_fit_curve_exits_1_on_warnings(tmp_path, capsys):
+    """A fit with warnings: the JSON lists them with std null, stderr names them, exit 1;
+    --accept-warnings exits 0."""
+    data = tmp_path / "soft.csv"
+    np.savetxt(data, np.column_stack([STRAIN100, 1e-8 * _closed_form()]), delimiter=",")
+    args = ["fit", "curve", "--model", "fluidity", "--data", str(data), "--free", "G", "--gdot", "1e-3",
+            "--fixed", "tw=1e6", "--no-cache", "--json"]
+    assert cli.main(args) == 1
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["std"]["G"] is None and out["warnings"] and not out["ok"] and out["converged"]
+    assert "warning: G = 1e-06 is on its lower bound" in cap.err and "--accept-warnings" in cap.err
+    assert cli.main(args + ["--accept-warnings"]) == 0

@@ -11,10 +11,10 @@ Gradients are forward mode through the solve, handed to reverse mode by
 :func:`jaxyield.entries.fluidity.fluidity_peak`.
 """
 
-from ..io import check_curve, read_curve
+from ..io import CurveData, check_curve, read_curve
 from ._optim import forward_grad, lbfgs, peak_quantity
 from .curve import CurveFit, fit_curve
 from .overshoot import PEAK_QUANTITIES, FitResult, fit_models, fit_overshoot
 
-__all__ = ["CurveFit", "FitResult", "PEAK_QUANTITIES", "check_curve", "fit_curve", "fit_models", "fit_overshoot",
+__all__ = ["CurveData", "CurveFit", "FitResult", "PEAK_QUANTITIES", "check_curve", "fit_curve", "fit_models", "fit_overshoot",
            "forward_grad", "lbfgs", "peak_quantity", "read_curve"]

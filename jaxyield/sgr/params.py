@@ -7,6 +7,7 @@ import math
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 from .. import _validate as V
 from .._runtime import as_f64 as _f64
@@ -57,7 +58,8 @@ def sgr_params(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alph
                eta=0.05, w=0.05, delta=1e-3, tau0=1.0):
     """Validated :class:`SGRParams` (ValueError naming any bad argument).  ``annealing``
     is the protocol's own parameter (age: tw, cool: alpha, quench: x0), an alternative to
-    naming it.  Defaults: age x = 0.3; cool x0 = 5."""
+    naming it.  Defaults: age x = 0.3; cool x0 = 5.  Traced values pass through, checked
+    when they run."""
     protocol = V.choice("protocol", protocol, PROTOCOLS)
     given = dict(x=x, tw=tw, alpha=alpha, x0=x0)
     own = ANNEALING[protocol]
@@ -73,26 +75,33 @@ def sgr_params(gdot, annealing=None, *, protocol="quench", x=None, tw=None, alph
     if given[own] is None:
         raise ValueError(f"protocol {protocol} needs {own}")
     kw = {}
+    t0 = V.param("tau0", tau0, lo=0, lo_open=True)
     if protocol == "age":
-        kw["x"] = V.number("x", 0.3 if x is None else x, lo=0, hi=1e3)
-        kw["tw"] = V.number("tw", given["tw"], lo=0, hi=1e300)
+        kw["x"] = V.param("x", 0.3 if x is None else x, lo=0, hi=1e3)
+        kw["tw"] = V.param("tw", given["tw"], lo=0, hi=1e300)
         # ageing empties the traps shallower than E* = x ln(tw/tau0) and leaves e^-(E - E*)
         # beyond: the grid's last cell, at TAIL, must sit AGE_MARGIN past E* (mass beyond it
         # below e^-AGE_MARGIN), else deeper ageing would read the same law
-        t0 = V.number("tau0", tau0, lo=0, lo_open=True)
         # (for x > 1 the law tends to equilibrium, whose own tail e^-E(1 - 1/x) fits when
         # 40 (1 - 1/x) >= AGE_MARGIN: no limit then)
         x = kw["x"]
-        deep = 0.0 < x < TAIL / (TAIL - AGE_MARGIN)
-        tw_max = t0 * math.exp(min((TAIL - AGE_MARGIN) / min(x, 1.0), 700.0)) if deep else math.inf
-        if kw["tw"] > tw_max:
-            raise ValueError(f"tw must be <= {tw_max:.3g} tau0 at x={kw['x']:g} (got {kw['tw']:g}): older samples "
-                             f"hold traps deeper than the trap-depth grid (E <= {TAIL:g}) resolves")
+        if V.traced(x) or V.traced(kw["tw"]) or V.traced(t0):
+            deep = (0.0 < x) & (x < TAIL / (TAIL - AGE_MARGIN))
+            depth = jnp.log(jnp.maximum(kw["tw"], 1e-300) / t0) * jnp.minimum(x, 1.0)
+            kw["tw"] = eqx.error_if(jnp.asarray(kw["tw"], float), deep & (depth > TAIL - AGE_MARGIN),
+                                    f"tw must be <= tau0 exp({TAIL - AGE_MARGIN:g} / x): older samples hold traps "
+                                    f"deeper than the trap-depth grid (E <= {TAIL:g}) resolves")
+        else:
+            deep = 0.0 < x < TAIL / (TAIL - AGE_MARGIN)
+            tw_max = t0 * math.exp(min((TAIL - AGE_MARGIN) / min(x, 1.0), 700.0)) if deep else math.inf
+            if kw["tw"] > tw_max:
+                raise ValueError(f"tw must be <= {tw_max:.3g} tau0 at x={kw['x']:g} (got {kw['tw']:g}): older "
+                                 f"samples hold traps deeper than the trap-depth grid (E <= {TAIL:g}) resolves")
     else:
         x0 = 5.0 if given["x0"] is None else given["x0"]
-        kw["x0"] = V.number("x0", x0, lo=1.0, lo_open=True, hi=1e6)
+        kw["x0"] = V.param("x0", x0, lo=1.0, lo_open=True, hi=1e6)
         if protocol == "cool":
-            kw["alpha"] = V.number("alpha", given["alpha"], lo=0, lo_open=True, hi=1e6)
-    return SGRParams(gdot=V.number("gdot", gdot, lo=0, lo_open=True), eta=V.number("eta", eta, lo=0, lo_open=True),
-                     w=V.number("w", w, lo=0, hi=0.5), delta=V.number("delta", delta, lo=0, hi=0.5),
-                     tau0=V.number("tau0", tau0, lo=0, lo_open=True), protocol=protocol, **kw)
+            kw["alpha"] = V.param("alpha", given["alpha"], lo=0, lo_open=True, hi=1e6)
+    return SGRParams(gdot=V.param("gdot", gdot, lo=0, lo_open=True), eta=V.param("eta", eta, lo=0, lo_open=True),
+                     w=V.param("w", w, lo=0, hi=0.5), delta=V.param("delta", delta, lo=0, hi=0.5),
+                     tau0=t0, protocol=protocol, **kw)
