@@ -14,7 +14,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml setup.py $(wildcard jaxyield/_native/*.cc)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,docs]'
+	$(BIN)/python -m pip install -q -e '.[test,docs,posterior]'
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 >/dev/null
 	$(BIN)/python -m jaxyield._native
 	touch $(STAMP)

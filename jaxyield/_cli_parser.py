@@ -130,6 +130,14 @@ def _sweep_parsers(sub):
                     "another model or protocol")
     fc.add_argument("--noise", default=None, help="the data's noise level [stress units] (default: the "
                     "replicates' scatter, else estimated from the data)")
+    fc.add_argument("--posterior", action="store_true", help="also sample the posterior by NUTS (BlackJAX; "
+                    "log-uniform priors within the bounds, Gaussian noise, sigma sampled unless --noise)")
+    fc.add_argument("--chains", default="4", help="--posterior: chains, vmapped (default 4)")
+    fc.add_argument("--draws", default="1000", help="--posterior: draws a chain after warm-up (default 1000)")
+    fc.add_argument("--warmup", default="1000", help="--posterior: window-adaptation steps a chain (default 1000)")
+    fc.add_argument("--key", default="0", help="--posterior: random key (default 0)")
+    fc.add_argument("--out", default=None, help="--posterior: write the draws to FILE (.nc, netCDF-4: ArviZ's "
+                    "groups posterior, sample_stats, observed_data)")
     fc.add_argument("--accept-warnings", action="store_true", help="exit 0 when the fit converged with warnings "
                     "(a parameter on its bound, an indefinite Hessian, residuals far above the noise)")
     fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (" + "; ".join(

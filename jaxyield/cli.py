@@ -206,6 +206,10 @@ def _fit_curve(a):
     elif "gdot" not in free and "gdot" not in fixed and (data.meta or {}).get("gdot") is None:
         raise ValueError("give --gdot (the data's shear rate), or name gdot in --free with --init gdot=...")
     noise = None if a.noise is None else _number_arg("noise", a.noise)
+    if a.posterior:
+        return _fit_posterior(a, data, free, fixed, noise)
+    if a.out:
+        raise ValueError("--out applies to --posterior (the draws)")
     r = fit_curve(data=data, model=a.model, free=free, init=_pairs("init", a.init),
                   max_iter=_int_arg("max-iter", a.max_iter, lo=1), protocol=a.protocol, method=a.method,
                   noise=noise, **fixed)
@@ -228,6 +232,38 @@ def _fit_curve(a):
             print(f"jaxyield: warning: {w}", file=sys.stderr)
         if not a.accept_warnings:
             print("jaxyield: error: the fit is doubtful (warnings above; --accept-warnings exits 0)",
+                  file=sys.stderr)
+            return 1
+    return 0
+
+
+def _fit_posterior(a, data, free, fixed, noise):
+    from .fit.posterior import fit_posterior
+    from .plotting import posterior_figure
+
+    if a.out and not a.out.endswith(".nc"):
+        raise ValueError(f"--out must name a .nc file (got {a.out!r})")
+    p = fit_posterior(data=data, model=a.model, free=free, init=_pairs("init", a.init), protocol=a.protocol,
+                      method=a.method, noise=noise, chains=_int_arg("chains", a.chains, lo=1),
+                      draws=_int_arg("draws", a.draws, lo=10), warmup=_int_arg("warmup", a.warmup, lo=10),
+                      key=_int_arg("key", a.key, lo=0), **fixed)
+    if a.out:
+        p.to_netcdf(a.out)
+    s = p.summary()
+    if not _figure_and_json(a, posterior_figure, p, s):
+        print(f"{p.model} posterior for {a.data}: {p.n_chains} chains x {p.n_draws} draws, "
+              f"{p.divergences} divergences, {p.wall_s:.1f} s")
+        for k, row in p.table.items():
+            lap = p.laplace.std.get(k)
+            print(f"  {k:6s} {row['mean']:.6g} sd {row['sd']:.3g}  90% [{row['q05']:.6g}, {row['q95']:.6g}]  "
+                  f"R-hat {row['rhat']:.3f}  ESS {row['ess']:.0f}"
+                  + ("" if k not in p.free else f"  (Laplace {p.laplace.values[k]:.6g} sd "
+                     f"{'n/a' if lap is None else format(lap, '.3g')})"))
+    if p.warnings or p.laplace.warnings:
+        for w in p.laplace.warnings + p.warnings:
+            print(f"jaxyield: warning: {w}", file=sys.stderr)
+        if not a.accept_warnings:
+            print("jaxyield: error: the posterior is doubtful (warnings above; --accept-warnings exits 0)",
                   file=sys.stderr)
             return 1
     return 0

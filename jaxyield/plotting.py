@@ -394,3 +394,27 @@ def curve_fit_figure(fit, path):
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+def posterior_figure(post, path, n=200):
+    """Data, the posterior predictive curves (n draws: median and 90% band of the model
+    curve) and the point fit of a :class:`jaxyield.fit.posterior.CurvePosterior`."""
+    import matplotlib.pyplot as plt
+
+    curves = post.predictive(n)
+    lo, med, hi = np.quantile(curves, [0.05, 0.5, 0.95], axis=0)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, y in enumerate(np.atleast_2d(post.stress)):
+        ax.plot(post.strain, y, "k.", ms=3, label="data" if i == 0 else None)
+    ax.fill_between(post.strain, lo, hi, color="C1", alpha=0.35, lw=0, label="posterior 90% band")
+    ax.plot(post.strain, med, "C1-", lw=1, label="posterior median")
+    ax.plot(post.strain, post.laplace.fitted, "C0--", lw=1, label="point fit")
+    ax.set_xlabel(r"strain $\bar\gamma$")
+    ax.set_ylabel(r"$\Sigma$ [G]")
+    ax.set_title(", ".join(f"{k} = {post.table[k]['mean']:.4g} ± {post.table[k]['sd']:.2g}" for k in post.free),
+                 fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

@@ -105,7 +105,7 @@ API_GROUPS = [
      ["sgr_params", "SGRParams", "run_sgr", "solve_sgr", "sgr"]),
     ("Observables", "Pure functions of a run's curves.", ["observables", "strain_grid"]),
     ("Stability and fitting", "Linear stability from autodiff Jacobians, and optax fits.",
-     ["fluidity_stability", "epm_stability", "sgr_stability", "stability", "fit_overshoot", "fit_curve", "read_curve", "CurveData", "fit"]),
+     ["fluidity_stability", "epm_stability", "sgr_stability", "stability", "fit_overshoot", "fit_curve", "read_curve", "CurveData", "fit_posterior", "fit"]),
     ("Runtime", "Devices and the compilation cache.",
      ["use_host_devices", "enable_compilation_cache", "default_cache_dir", "count_compilations"]),
 ]

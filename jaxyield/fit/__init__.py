@@ -4,7 +4,8 @@
   peak or overshoot at each of a row of shear rates (the entry's
   :class:`jaxyield.OvershootFit`);
 - :func:`fit_curve`: model parameters fitted to a measured stress-strain curve, with
-  uncertainties from the Hessian of the loss (the entry's :class:`jaxyield.CurveFitSpec`).
+  uncertainties from the Hessian of the loss (the entry's :class:`jaxyield.CurveFitSpec`);
+- :func:`fit_posterior`: their posterior, sampled by NUTS (BlackJAX, an optional extra).
 
 Gradients are forward mode through the solve, handed to reverse mode by
 :func:`forward_grad`.  The fluidity model's differentiable peak is
@@ -15,6 +16,7 @@ from ..io import CurveData, check_curve, read_curve
 from ._optim import forward_grad, lbfgs, peak_quantity
 from .curve import CurveFit, fit_curve
 from .overshoot import PEAK_QUANTITIES, FitResult, fit_models, fit_overshoot
+from .posterior import CurvePosterior, fit_posterior
 
-__all__ = ["CurveData", "CurveFit", "FitResult", "PEAK_QUANTITIES", "check_curve", "fit_curve", "fit_models", "fit_overshoot",
+__all__ = ["CurveData", "CurveFit", "CurvePosterior", "fit_posterior", "FitResult", "PEAK_QUANTITIES", "check_curve", "fit_curve", "fit_models", "fit_overshoot",
            "forward_grad", "lbfgs", "peak_quantity", "read_curve"]
