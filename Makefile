@@ -98,9 +98,10 @@ figures-stability: $(STAMP)
 	$(BIN)/python scripts/fig_stability_sgr_age.py --out out
 
 # the overshoot gradient's cost against the forward solve, the Fig. 2c/2d fits, the EPM's and
-# SGR's gradients and fits, and a curve fit
+# SGR's gradients and fits, a curve fit, and posteriors of curve fits (NUTS)
 bench-fit: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py --out out
+	$(BIN)/python benchmarks/bench_posterior.py --out out
 
 clean:
 	rm -rf $(VENV) out site .pytest_cache build jaxyield/_native/*.so

@@ -52,7 +52,7 @@ from . import sgr  # noqa: E402
 from .sgr import SGRParams, run_sgr, sgr_params, solve_sgr  # noqa: E402
 from .sweep import StoreWarning, crossover, fit_crossover, load, parse_values, phase_diagram  # noqa: E402
 from . import fit, stability  # noqa: E402
-from .fit import CurveData, fit_curve, fit_overshoot, fit_posterior, read_curve  # noqa: E402
+from .fit import CurveData, fit_curve, fit_curves, fit_overshoot, fit_posterior, read_curve  # noqa: E402
 from .stability import epm_stability, fluidity_stability, sgr_stability  # noqa: E402
 
 from . import entries  # noqa: E402,F401  (registers the built-in models)
@@ -66,5 +66,5 @@ __all__ = [
     "homogeneous_curves", "homogeneous_exact", "homogeneous_tau_exact", "observables",
     "run_fluidity", "solve_banded", "use_host_devices", "solve_homogeneous", "steady_stress_exact", "strain_grid",
     "SGRParams", "run_sgr", "sgr", "sgr_params", "solve_sgr",
-    "CurveData", "epm_stability", "fit", "fit_curve", "fit_overshoot", "fit_posterior", "read_curve", "fluidity_stability", "sgr_stability", "stability",
+    "CurveData", "epm_stability", "fit", "fit_curve", "fit_curves", "fit_overshoot", "fit_posterior", "read_curve", "fluidity_stability", "sgr_stability", "stability",
 ]

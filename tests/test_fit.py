@@ -346,3 +346,52 @@ def test_cli_fit_curve_exits_1_on_warnings(tmp_path, capsys):
     assert out["std"]["G"] is None and out["warnings"] and not out["ok"] and out["converged"]
     assert "warning: G = 1e-06 is on its lower bound" in cap.err and "--accept-warnings" in cap.err
     assert cli.main(args + ["--accept-warnings"]) == 0
+
+
+def _three_rates():
+    """Curves at gdot 1e-3, 1e-2, 1e-1 of samples aged 1e6, 1e5, 1e4 (G = 1.2 shared),
+    100 points each, noise 0.01 (fixed keys)."""
+    out = []
+    for i, (g, tw) in enumerate([(1e-3, 1e6), (1e-2, 1e5), (1e-1, 1e4)]):
+        y = _closed_form(gdot=g, tw=tw, G=1.2)
+        out.append(dict(strain=STRAIN100, stress=y + 0.01 * np.random.default_rng(20 + i).standard_normal(y.size),
+                        gdot=g))
+    return out
+
+
+def test_joint_fit_of_curves_at_three_rates():
+    """With G known, the joint fit separates into one fit a curve: the per-curve t_w equal
+    the single fits' (1e-6), their std too once s^2 is pooled (1e-4).  With G shared and free, every value lies within 3 sigma of
+    the truth, and G's sigma is the single fits' over about sqrt(3) (within 25%: three
+    curves' worth of data, each about as informative)."""
+    curves = _three_rates()
+    j = jy.fit_curves(curves, free=("tw",), per_curve=("tw",))
+    s2_joint = sum(100 * r**2 for r in j.rms_residual) / (300 - 3)
+    for i, c in enumerate(curves):
+        s = fit.fit_curve(c["strain"], c["stress"], free=("tw",), gdot=c["gdot"])
+        assert abs(j.per_curve[i]["tw"] / s.values["tw"] - 1) < 1e-6, (i, j.per_curve[i], s.values)
+        # the same Hessian block; only s^2 is pooled over the three curves
+        ratio = np.sqrt(s2_joint / (100 * s.rms_residual**2 / 99))
+        assert abs(j.std[f"tw[{i}]"] / s.std["tw"] / ratio - 1) < 1e-4, (i, j.std, s.std)
+    j = jy.fit_curves(curves, free=("tw", "G"), per_curve=("tw",))
+    assert j.ok, j.warnings
+    assert abs(j.values["G"] - 1.2) < 3 * j.std["G"]
+    for i, tw in enumerate([1e6, 1e5, 1e4]):
+        assert abs(j.per_curve[i]["tw"] - tw) < 3 * j.std[f"tw[{i}]"], (i, j.per_curve[i])
+    singles = [fit.fit_curve(c["strain"], c["stress"], free=("tw", "G"), gdot=c["gdot"]).std["G"] for c in curves]
+    assert abs(j.std["G"] * np.sqrt(3) / np.mean(singles) - 1) < 0.25, (j.std["G"], singles)
+    s = j.summary()
+    assert s["n_curves"] == 3 and s["per_curve_free"] == ["tw"] and s["names"] == ["G", "tw[0]", "tw[1]", "tw[2]"]
+
+
+def test_joint_fit_refusals():
+    curves = _three_rates()
+    for kw, match in [(dict(curves=[]), "non-empty list"),
+                      (dict(curves=curves, free=("tw",), per_curve=("G",)), "per_curve must name free"),
+                      (dict(curves=[dict(strain=STRAIN100, stress=STRAIN100)], free=("tw",)), "needs gdot"),
+                      (dict(curves=curves, free=("tw",), per_curve=("tw",), init=dict(tw=[1e5, 1e6])),
+                       "one value a curve"),
+                      (dict(curves=[dict(curves[0], tw=1e6)], free=("tw",)), "is free"),
+                      (dict(curves=[dict(stress=STRAIN100, gdot=1e-3)], free=("tw",)), "must give strain and stress")]:
+        with pytest.raises(ValueError, match=match):
+            jy.fit_curves(**kw)

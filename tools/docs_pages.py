@@ -105,7 +105,7 @@ API_GROUPS = [
      ["sgr_params", "SGRParams", "run_sgr", "solve_sgr", "sgr"]),
     ("Observables", "Pure functions of a run's curves.", ["observables", "strain_grid"]),
     ("Stability and fitting", "Linear stability from autodiff Jacobians, and optax fits.",
-     ["fluidity_stability", "epm_stability", "sgr_stability", "stability", "fit_overshoot", "fit_curve", "read_curve", "CurveData", "fit_posterior", "fit"]),
+     ["fluidity_stability", "epm_stability", "sgr_stability", "stability", "fit_overshoot", "fit_curve", "fit_curves", "read_curve", "CurveData", "fit_posterior", "fit"]),
     ("Runtime", "Devices and the compilation cache.",
      ["use_host_devices", "enable_compilation_cache", "default_cache_dir", "count_compilations"]),
 ]
@@ -295,6 +295,25 @@ def _fit(name, d):
     return out
 
 
+def _posterior(name, d):
+    out = [f"`make bench-fit` (`{d['command']}`); {_when(name, d)}; {d['total_s']:.0f} s.", "",
+           "NUTS posteriors of curve fits (log-uniform priors, sigma integrated out), cold (compilation "
+           "included) and warm, against the point fit's Laplace (Hessian) intervals:", ""]
+    rows = []
+    for r in d["rows"]:
+        for k, v in r["parameters"].items():
+            rows.append(dict(model=r["model"], run=r["run"], wall_s=r["wall_s"], sampling_s=r["sampling_s"],
+                             divergences=r["divergences"], parameter=k, truth=v["truth"],
+                             posterior=f"{v['mean']:.6g} ± {v['sd']:.3g}",
+                             interval=f"[{v['q05']:.6g}, {v['q95']:.6g}]",
+                             laplace=f"{v['laplace']:.6g} ± {v['laplace_sd']:.3g}", sd_ratio=v["sd_ratio"],
+                             rhat=v["rhat"], ess=v["ess"]))
+    return out + _simple(rows, ["model", "run", "wall_s", "sampling_s", "divergences", "parameter", "truth",
+                                "posterior", "interval", "laplace", "sd_ratio", "rhat", "ess"],
+                         ["model", "run", "wall s", "sampling s", "divergences", "parameter", "truth",
+                          "posterior mean ± sd", "90% interval", "Laplace ± sd", "sd / Laplace sd", "R-hat", "ESS"])
+
+
 BENCHES = [  # (file, section title, renderer)
     ("bench_fluidity.json", "Fluidity: speed against error", _fluidity_banded),
     ("bench_fluidity_homogeneous.json", "Fluidity: the homogeneous solve", _fluidity),
@@ -304,6 +323,7 @@ BENCHES = [  # (file, section title, renderer)
     ("bench_sgr_age.json", "SGR: thermal ageing on both yield queues", _sgr),
     ("bench_phase.json", "Phase diagrams end to end", _phase),
     ("bench_fit.json", "Gradients and fits", _fit),
+    ("bench_posterior.json", "Posteriors of curve fits", _posterior),
 ]
 
 
