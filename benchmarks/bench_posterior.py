@@ -6,7 +6,8 @@ ageing (tw, x free; 200 points of the cohort form, noise 0.005): --chains chains
 --warmup window-adaptation steps and --draws draws each, from a cold start in this process
 (compilation included, the persistent cache off) and warm (the same data, a new key).  Per
 row: wall seconds, divergences, R-hat, effective sample sizes, and per parameter the
-posterior mean and sd against the point fit's value and Hessian sd.
+posterior mean and sd against the point fit's value and Hessian sd.  Then the coverage of
+the 90% intervals over --coverage synthetic data sets of known parameters.
 
     python benchmarks/bench_posterior.py [--chains 4] [--draws 1000] [--warmup 1000] [--out DIR]
 """
@@ -52,6 +53,7 @@ def main(argv=None):
     ap.add_argument("--draws", type=int, default=1000, help="draws a chain")
     ap.add_argument("--warmup", type=int, default=1000, help="window-adaptation steps a chain")
     ap.add_argument("--no-sgr", action="store_true", help="the fluidity case only")
+    ap.add_argument("--coverage", type=int, default=20, help="data sets of the coverage count (0: none)")
     ap.add_argument("--out", default="out", help="folder of bench_posterior.json / .md")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -74,6 +76,22 @@ def main(argv=None):
             log(f"{model} {label}: {wall:.1f} s (sampling {p.wall_s:.1f} s), {p.divergences} divergences, "
                 + "; ".join(f"{k} {v['mean']:.5g} sd {v['sd']:.3g} (Laplace {v['laplace']:.5g} sd "
                             f"{v['laplace_sd']:.3g}) R-hat {v['rhat']:.3f} ESS {v['ess']:.0f}" for k, v in par.items()))
+    coverage = None
+    if a.coverage:
+        # the slow test's check, measured: K data sets (keys 100.. of the test), 100 points each
+        strain = 0.1 * np.arange(1, 101)
+        truth = dict(gdot=1e-3, tw=3e6, G=1.2, sigma=0.01)
+        clean = np.asarray(fl.homogeneous_exact(fl.FluidityParams(gdot=1e-3, tw=3e6, G=1.2), jnp.asarray(strain)))
+        hits = dict(tw=0, G=0, sigma=0)
+        t = time.perf_counter()
+        for key in range(100, 100 + a.coverage):
+            y = clean + 0.01 * np.random.default_rng(key).standard_normal(strain.size)
+            p = jy.fit_posterior(strain, y, free=("tw", "G"), gdot=1e-3, chains=4, draws=400, warmup=400, key=key)
+            for k in hits:
+                hits[k] += bool(p.table[k]["q05"] < truth[k] < p.table[k]["q95"])
+        coverage = dict(data_sets=a.coverage, hits=hits, wall_s=time.perf_counter() - t,
+                        setting="fluidity tw, G; 100 points, noise 0.01; 4 chains x 400 draws, 400 warm-up")
+        log(f"coverage of the 90% intervals over {a.coverage} data sets: {hits}")
     lines = ["# Posterior benchmark", "",
              f"`python benchmarks/bench_posterior.py --chains {a.chains} --draws {a.draws} --warmup {a.warmup}`; "
              f"total {time.perf_counter() - t0:.0f} s.", "",
@@ -87,7 +105,10 @@ def main(argv=None):
                          f"{v['ess']:.0f} |")
     write_report(os.path.join(a.out, "bench_posterior.md"), "\n".join(lines) + "\n",
                  dict(command=f"python benchmarks/bench_posterior.py --chains {a.chains} --draws {a.draws} "
-                              f"--warmup {a.warmup}", rows=rows, total_s=time.perf_counter() - t0))
+                              f"--warmup {a.warmup}", rows=rows, coverage=coverage, total_s=time.perf_counter() - t0))
+    if coverage:
+        lines += ["", f"Coverage of the 90% intervals over {coverage['data_sets']} data sets ({coverage['setting']}): "
+                  + ", ".join(f"{k} {v}/{coverage['data_sets']}" for k, v in coverage["hits"].items())]
     print("\n".join(lines))
 
 

@@ -122,6 +122,8 @@ def _sweep_parsers(sub):
     fc.add_argument("--data", required=True, help="the curve: a file written by run --out (.csv or .npz), or a "
                     "plain table of strain and stress (comma, semicolon, tab or blank separated; names and units "
                     "lines, decimal commas, UTF-8 or UTF-16 with BOM)")
+    fc.add_argument("--per-curve", default=None, help="with several --data files (comma-separated): the free "
+                    "parameters each curve has its own of (e.g. tw); the others are shared")
     fc.add_argument("--seeds", default="mean", help="of a run --out file: mean (default: the seed mean), all "
                     "(every seed a replicate) or a seed's index")
     fc.add_argument("--columns", default=None, help="of a plain table: strain and stress columns, I,J (0-based; "
@@ -142,7 +144,8 @@ def _sweep_parsers(sub):
                     "(a parameter on its bound, an indefinite Hessian, residuals far above the noise)")
     fc.add_argument("--free", required=True, help="parameters to fit, comma-separated (" + "; ".join(
         f"{v.name}: {', '.join(v.curve_fit.bounds)}" for v in _fitted_variants("curve_fit")) + ")")
-    fc.add_argument("--gdot", default=None, help="shear rate of the data (default: from a jaxyield CSV's header)")
+    fc.add_argument("--gdot", default=None, help="shear rate of the data, or one a --data file, comma-separated "
+                    "(default: from a jaxyield file's header)")
     fc.add_argument("--fixed", default=None, help="other parameters, k=v,... (default: the model's)")
     fc.add_argument("--init", default=None, help="starting values of free parameters, k=v,...")
     fc.add_argument("--method", default=None, help="the curve's method, the default first: " + "; ".join(

@@ -197,8 +197,12 @@ def _fit_curve(a):
     m = _fitted(a.model, a.protocol, "curve_fit", "fit curve")
     seeds = a.seeds if a.seeds in ("mean", "all") else _int_arg("seeds", a.seeds, lo=0)
     columns = None if a.columns is None else tuple(_int_arg("columns", c, lo=0) for c in a.columns.split(","))
-    data = read_curve(a.data, seeds=seeds, columns=columns, model=m.family, protocol=m.variant_value or None,
-                      check_header=not a.ignore_header)
+    paths = [x.strip() for x in a.data.split(",") if x.strip()]
+    read = [read_curve(p, seeds=seeds, columns=columns, model=m.family, protocol=m.variant_value or None,
+                       check_header=not a.ignore_header) for p in paths]
+    if len(read) > 1 or a.per_curve:
+        return _fit_curves(a, paths, read)
+    data = read[0]
     free = tuple(x.strip() for x in a.free.split(",") if x.strip())
     fixed = _pairs("fixed", a.fixed)
     if a.gdot is not None:
@@ -223,6 +227,45 @@ def _fit_curve(a):
         for k in r.free:
             sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"
             print(f"  {k:6s} {r.values[k]:.8g} {sd}")
+    return _fit_exit(r, a)
+
+
+def _fit_curves(a, paths, read):
+    from .fit import fit_curves
+    from .plotting import curves_fit_figure
+
+    for flag, given in (("--posterior", a.posterior), ("--noise", a.noise), ("--out", a.out)):
+        if given:
+            raise ValueError(f"{flag} applies to one curve (got {len(paths)} files)")
+    free = tuple(x.strip() for x in a.free.split(",") if x.strip())
+    per = tuple(x.strip() for x in (a.per_curve or "").split(",") if x.strip())
+    fixed = _pairs("fixed", a.fixed)
+    gd = [None] * len(read)
+    if a.gdot is not None:
+        gd = [_number_arg("gdot", g) for g in a.gdot.split(",")]
+        if len(gd) == 1:
+            gd = gd * len(read)
+        if len(gd) != len(read):
+            raise ValueError(f"--gdot must give one rate, or one a file ({len(read)}; got {len(gd)})")
+    curves = []
+    for p, d, g in zip(paths, read, gd):
+        if g is None and "gdot" not in free and (d.meta or {}).get("gdot") is None:
+            raise ValueError(f"give --gdot (one rate a file): {p} has no jaxyield header naming it")
+        curves.append(dict(data=d, **fixed, **({} if g is None else dict(gdot=g))))
+    r = fit_curves(curves, model=a.model, free=free, per_curve=per, protocol=a.protocol, method=a.method,
+                   init=_pairs("init", a.init), max_iter=_int_arg("max-iter", a.max_iter, lo=1))
+    s = dict(r.summary(), data=paths)
+    if not _figure_and_json(a, curves_fit_figure, r, s):
+        print(f"{r.model} joint fit of {len(paths)} curves: {r.iterations} iterations"
+              f"{'' if r.converged else ', NOT converged'}")
+        for k in r.names:
+            v = r.values[k] if k in r.values else r.per_curve[int(k.split('[')[1][:-1])][k.split('[')[0]]
+            sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"
+            print(f"  {k:8s} {v:.8g} {sd}")
+    return _fit_exit(r, a)
+
+
+def _fit_exit(r, a):
     if not r.converged:
         print("jaxyield: error: the curve fit did not converge (see iterations; try --init or fewer --free)",
               file=sys.stderr)

@@ -40,8 +40,8 @@ class OvershootFit:
     """How :func:`jaxyield.fit_overshoot` fits a model's annealing parameter: its name, the
     fitted variable theta = to(value) and back(theta) (theta grows with annealing, so the
     peak grows with it), theta's search range [lo, hi], ``quantity(gdot, theta, over,
-    fixed) -> (peak - over * steady stress, found)`` (every argument may be traced: build
-    the parameter Module directly, not through the validating constructor), and ``fixed``:
+    fixed) -> (peak - over * steady stress, found)`` (every argument may be traced; the
+    Module is built directly, so that no run-time range check enters the fit's loop), and ``fixed``:
     the other parameters, name -> (default, lo, hi, lo_open)."""
 
     parameter: str

@@ -398,20 +398,51 @@ def curve_fit_figure(fit, path):
 
 def posterior_figure(post, path, n=200):
     """Data, the posterior predictive curves (n draws: median and 90% band of the model
-    curve) and the point fit of a :class:`jaxyield.fit.posterior.CurvePosterior`."""
+    curve) and the point fit of a :class:`jaxyield.fit.posterior.CurvePosterior`; below,
+    the residuals from the posterior median with that band and the noise's +-sigma."""
     import matplotlib.pyplot as plt
 
     curves = post.predictive(n)
     lo, med, hi = np.quantile(curves, [0.05, 0.5, 0.95], axis=0)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for i, y in enumerate(np.atleast_2d(post.stress)):
+    fig, (ax, axr) = plt.subplots(2, 1, figsize=(6, 5.5), sharex=True, gridspec_kw=dict(height_ratios=(3, 2)))
+    stress = np.atleast_2d(post.stress)
+    for i, y in enumerate(stress):
         ax.plot(post.strain, y, "k.", ms=3, label="data" if i == 0 else None)
+        axr.plot(post.strain, y - med, "k.", ms=3)
     ax.fill_between(post.strain, lo, hi, color="C1", alpha=0.35, lw=0, label="posterior 90% band")
     ax.plot(post.strain, med, "C1-", lw=1, label="posterior median")
     ax.plot(post.strain, post.laplace.fitted, "C0--", lw=1, label="point fit")
-    ax.set_xlabel(r"strain $\bar\gamma$")
+    axr.fill_between(post.strain, lo - med, hi - med, color="C1", alpha=0.5, lw=0, label="90% band of the curve")
+    sigma = post.noise if post.noise is not None else post.table["sigma"]["mean"]
+    axr.axhline(sigma, color="0.5", lw=0.8, ls=":", label=r"$\pm\sigma$ of the noise")
+    axr.axhline(-sigma, color="0.5", lw=0.8, ls=":")
+    axr.set_xlabel(r"strain $\bar\gamma$")
+    axr.set_ylabel("data − median")
+    axr.legend(fontsize=7)
     ax.set_ylabel(r"$\Sigma$ [G]")
     ax.set_title(", ".join(f"{k} = {post.table[k]['mean']:.4g} ± {post.table[k]['sd']:.2g}" for k in post.free),
+                 fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def curves_fit_figure(fit, path):
+    """Data and fitted curves of a :class:`jaxyield.fit.CurvesFit`, one colour a curve."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, (x, y, f) in enumerate(zip(fit.strain, fit.stress, fit.fitted)):
+        c = f"C{i % 10}"
+        for j, yy in enumerate(np.atleast_2d(y)):
+            ax.plot(x, yy, ".", color=c, ms=2, alpha=0.6)
+        own = ", ".join(f"{k}={v:.3g}" for k, v in fit.per_curve[i].items())
+        ax.plot(x, f, "-", color=c, lw=1, label=own)
+    ax.set_xlabel(r"strain $\bar\gamma$")
+    ax.set_ylabel(r"$\Sigma$ [G]")
+    ax.set_title("shared: " + ", ".join(f"{k}={fit.values[k]:.4g}" for k in fit.free if k not in fit.per_curve_free),
                  fontsize=8)
     ax.legend(fontsize=7)
     fig.tight_layout()

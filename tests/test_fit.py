@@ -395,3 +395,24 @@ def test_joint_fit_refusals():
                       (dict(curves=[dict(stress=STRAIN100, gdot=1e-3)], free=("tw",)), "must give strain and stress")]:
         with pytest.raises(ValueError, match=match):
             jy.fit_curves(**kw)
+
+
+def test_cli_joint_fit_of_several_files(tmp_path, capsys):
+    """fit curve --data A,B,C --per-curve tw --gdot g1,g2,g3: the joint fit of the API (the
+    same values), JSON with every curve's own t_w; refusals exit 2 in one line."""
+    curves = _three_rates()
+    paths = []
+    for i, c in enumerate(curves):
+        paths.append(str(tmp_path / f"c{i}.csv"))
+        np.savetxt(paths[-1], np.column_stack([c["strain"], c["stress"]]), delimiter=",")
+    base = ["fit", "curve", "--model", "fluidity", "--data", ",".join(paths), "--free", "tw,G", "--per-curve", "tw",
+            "--no-cache"]
+    assert cli.main(base + ["--gdot", "1e-3,1e-2,1e-1", "--json", "--plot", str(tmp_path / "j.png")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    j = jy.fit_curves(curves, free=("tw", "G"), per_curve=("tw",))
+    assert out["n_curves"] == 3 and out["ok"] and abs(out["values"]["G"] / j.values["G"] - 1) < 1e-9
+    assert [c["tw"] for c in out["per_curve"]] == pytest.approx([c["tw"] for c in j.per_curve], rel=1e-9)
+    for bad in (["--gdot", "1e-3,1e-2"], ["--gdot", "1e-3,1e-2,1e-1", "--posterior"], []):
+        assert cli.main(base + bad) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("jaxyield: error:") and len(err.splitlines()) == 1, err

@@ -308,10 +308,14 @@ def _posterior(name, d):
                              interval=f"[{v['q05']:.6g}, {v['q95']:.6g}]",
                              laplace=f"{v['laplace']:.6g} ± {v['laplace_sd']:.3g}", sd_ratio=v["sd_ratio"],
                              rhat=v["rhat"], ess=v["ess"]))
+    cov = d.get("coverage")
+    tail = [] if not cov else ["", f"Coverage of the 90% intervals over {cov['data_sets']} synthetic data sets "
+                                   f"({cov['setting']}): " + ", ".join(f"{k} {v}/{cov['data_sets']}"
+                                                                      for k, v in cov["hits"].items()) + "."]
     return out + _simple(rows, ["model", "run", "wall_s", "sampling_s", "divergences", "parameter", "truth",
                                 "posterior", "interval", "laplace", "sd_ratio", "rhat", "ess"],
                          ["model", "run", "wall s", "sampling s", "divergences", "parameter", "truth",
-                          "posterior mean ± sd", "90% interval", "Laplace ± sd", "sd / Laplace sd", "R-hat", "ESS"])
+                          "posterior mean ± sd", "90% interval", "Laplace ± sd", "sd / Laplace sd", "R-hat", "ESS"]) + tail
 
 
 BENCHES = [  # (file, section title, renderer)

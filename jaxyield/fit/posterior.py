@@ -232,7 +232,8 @@ def fit_posterior(strain=None, stress=None, *, data=None, seeds="mean", model="f
         jitter = 0.1 * jax.random.normal(jax.random.key(key + 1), (chains, len(names)))
         zs, ssr, div, acc, step = run(jax.random.split(jax.random.key(key), chains), jnp.asarray(z0)[None, :] + jitter,
                                  jnp.asarray(strain), jnp.asarray(stress), fx, sig, jnp.asarray(lo), jnp.asarray(hi))
-        logs = np.asarray(lo + (hi - lo) * jax.nn.sigmoid(zs))  # (chains, draws, k)
+        zs, ssr, div, acc, step = (np.asarray(v) for v in (zs, ssr, div, acc, step))
+        logs = lo + (hi - lo) / (1.0 + np.exp(-zs))  # (chains, draws, k)
         rhat = np.asarray(blackjax.diagnostics.potential_scale_reduction(jnp.asarray(logs)))
         ess = np.asarray(blackjax.diagnostics.effective_sample_size(jnp.asarray(logs)))
     wall = time.perf_counter() - t0
