@@ -1,15 +1,15 @@
 """Posterior benchmark: the cost of NUTS posteriors of curve fits, and how they compare with
 the Laplace (Hessian) intervals of the point fit.
 
-Fluidity (tw, G free; 200 points of the closed form with noise 0.01, sigma unknown) and SGR
-ageing (tw, x free; 200 points of the cohort form, noise 0.005): --chains chains vmapped,
+Fluidity (tw, G free; 200 points of the closed form with noise 0.01, sigma unknown), and
+with --sgr SGR ageing (tw, x free; 200 points of the cohort form, noise 0.005): --chains chains vmapped,
 --warmup window-adaptation steps and --draws draws each, from a cold start in this process
 (compilation included, the persistent cache off) and warm (the same data, a new key).  Per
 row: wall seconds, divergences, R-hat, effective sample sizes, and per parameter the
 posterior mean and sd against the point fit's value and Hessian sd.  Then the coverage of
 the 90% intervals over --coverage synthetic data sets of known parameters.
 
-    python benchmarks/bench_posterior.py [--chains 4] [--draws 1000] [--warmup 1000] [--out DIR]
+    python benchmarks/bench_posterior.py [--chains 4] [--draws 1000] [--warmup 1000] [--sgr] [--out DIR]
 """
 
 from __future__ import annotations
@@ -52,13 +52,14 @@ def main(argv=None):
     ap.add_argument("--chains", type=int, default=4, help="chains (vmapped)")
     ap.add_argument("--draws", type=int, default=1000, help="draws a chain")
     ap.add_argument("--warmup", type=int, default=1000, help="window-adaptation steps a chain")
-    ap.add_argument("--no-sgr", action="store_true", help="the fluidity case only")
+    ap.add_argument("--sgr", action="store_true", help="add the SGR ageing case (its renewal curve costs about "
+                    "0.1 s an evaluation: hours at the default draws)")
     ap.add_argument("--coverage", type=int, default=20, help="data sets of the coverage count (0: none)")
     ap.add_argument("--out", default="out", help="folder of bench_posterior.json / .md")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     rows = []
-    for model, kw, xs, ys, free, truth in cases(a.no_sgr):
+    for model, kw, xs, ys, free, truth in cases(not a.sgr):
         for label, key in (("cold", 0), ("warm", 1)):
             t = time.perf_counter()
             p = jy.fit_posterior(xs, ys, model=model, free=free, gdot=truth["gdot"], chains=a.chains, draws=a.draws,

@@ -307,7 +307,7 @@ def _posterior(name, d):
                              posterior=f"{v['mean']:.6g} ± {v['sd']:.3g}",
                              interval=f"[{v['q05']:.6g}, {v['q95']:.6g}]",
                              laplace=f"{v['laplace']:.6g} ± {v['laplace_sd']:.3g}", sd_ratio=v["sd_ratio"],
-                             rhat=v["rhat"], ess=v["ess"]))
+                             rhat=f"{v['rhat']:.3f}", ess=f"{v['ess']:.0f}"))
     cov = d.get("coverage")
     tail = [] if not cov else ["", f"Coverage of the 90% intervals over {cov['data_sets']} synthetic data sets "
                                    f"({cov['setting']}): " + ", ".join(f"{k} {v}/{cov['data_sets']}"
