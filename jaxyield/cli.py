@@ -227,7 +227,7 @@ def _fit_curve(a):
         for k in r.free:
             sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"
             print(f"  {k:6s} {r.values[k]:.8g} {sd}")
-    return _fit_exit(r, a)
+    return _fit_exit(r.converged, r.warnings, a)
 
 
 def _fit_curves(a, paths, read):
@@ -262,19 +262,21 @@ def _fit_curves(a, paths, read):
             v = r.values[k] if k in r.values else r.per_curve[int(k.split('[')[1][:-1])][k.split('[')[0]]
             sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"
             print(f"  {k:8s} {v:.8g} {sd}")
-    return _fit_exit(r, a)
+    return _fit_exit(r.converged, r.warnings, a)
 
 
-def _fit_exit(r, a):
-    if not r.converged:
+def _fit_exit(converged, warnings, a, what="fit"):
+    """A fit's exit status: 1 where it did not converge, or has warnings (each printed on
+    stderr) and --accept-warnings is not given; else 0."""
+    if not converged:
         print("jaxyield: error: the curve fit did not converge (see iterations; try --init or fewer --free)",
               file=sys.stderr)
         return 1
-    if r.warnings:
-        for w in r.warnings:
+    if warnings:
+        for w in warnings:
             print(f"jaxyield: warning: {w}", file=sys.stderr)
         if not a.accept_warnings:
-            print("jaxyield: error: the fit is doubtful (warnings above; --accept-warnings exits 0)",
+            print(f"jaxyield: error: the {what} is doubtful (warnings above; --accept-warnings exits 0)",
                   file=sys.stderr)
             return 1
     return 0
@@ -302,14 +304,7 @@ def _fit_posterior(a, data, free, fixed, noise):
                   f"R-hat {row['rhat']:.3f}  ESS {row['ess']:.0f}"
                   + ("" if k not in p.free else f"  (Laplace {p.laplace.values[k]:.6g} sd "
                      f"{'n/a' if lap is None else format(lap, '.3g')})"))
-    if p.warnings or p.laplace.warnings:
-        for w in p.laplace.warnings + p.warnings:
-            print(f"jaxyield: warning: {w}", file=sys.stderr)
-        if not a.accept_warnings:
-            print("jaxyield: error: the posterior is doubtful (warnings above; --accept-warnings exits 0)",
-                  file=sys.stderr)
-            return 1
-    return 0
+    return _fit_exit(True, p.laplace.warnings + p.warnings, a, "posterior")
 
 
 def _fit(a):

@@ -419,14 +419,8 @@ def posterior_figure(post, path, n=200):
     axr.set_xlabel(r"strain $\bar\gamma$")
     axr.set_ylabel("data − median")
     axr.legend(fontsize=7)
-    ax.set_ylabel(r"$\Sigma$ [G]")
-    ax.set_title(", ".join(f"{k} = {post.table[k]['mean']:.4g} ± {post.table[k]['sd']:.2g}" for k in post.free),
-                 fontsize=8)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, ", ".join(f"{k} = {post.table[k]['mean']:.4g} ± {post.table[k]['sd']:.2g}"
+                                            for k in post.free))
 
 
 def curves_fit_figure(fit, path):
@@ -441,9 +435,16 @@ def curves_fit_figure(fit, path):
         own = ", ".join(f"{k}={v:.3g}" for k, v in fit.per_curve[i].items())
         ax.plot(x, f, "-", color=c, lw=1, label=own)
     ax.set_xlabel(r"strain $\bar\gamma$")
+    return _finish(fig, ax, path, "shared: " + ", ".join(f"{k}={fit.values[k]:.4g}" for k in fit.free
+                                                        if k not in fit.per_curve_free))
+
+
+def _finish(fig, ax, path, title):
+    """A fit figure's stress axis, title and legend; saved to path and closed."""
+    import matplotlib.pyplot as plt
+
     ax.set_ylabel(r"$\Sigma$ [G]")
-    ax.set_title("shared: " + ", ".join(f"{k}={fit.values[k]:.4g}" for k in fit.free if k not in fit.per_curve_free),
-                 fontsize=8)
+    ax.set_title(title, fontsize=8)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
