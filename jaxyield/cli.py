@@ -222,7 +222,8 @@ def _fit_curve(a):
 
     if not _figure_and_json(a, curve_fit_figure, r, s):
         print(f"{r.model} curve fit to {a.data} ({r.strain.size} points, {data.seeds}): rms residual "
-              f"{r.rms_residual:.4g} (noise {r.noise:.3g}, {r.noise_source}), R^2 {r.r2:.6f}, "
+              f"{r.rms_residual:.4g} (noise {'unknown' if r.noise is None else format(r.noise, '.3g')}, "
+              f"{r.noise_source}), R^2 {r.r2:.6f}, "
               f"{r.iterations} iterations{'' if r.converged else ', NOT converged'}")
         for k in r.free:
             sd = "std not defined" if r.std[k] is None else f"+- {r.std[k]:.3g}"

@@ -319,6 +319,8 @@ def test_fit_warnings_bound_misfit_and_a_clean_fit():
     assert 0.006 < r.noise < 0.014 and abs(r.values["tw"] / 1e6 - 1) < 3 * r.rel_std["tw"]
     s = r.summary()
     assert s["warnings"] == [] and s["ok"] and "optimiser's criterion" in s["converged_means"]
+    r = fit.fit_curve(STRAIN100[[10, 40, 70]], clean[[10, 40, 70]], free=("tw",), gdot=1e-3)
+    assert r.noise is None and any("too few to estimate their noise" in w for w in r.warnings), r.warnings
 
 
 def test_replicates_fit_as_their_mean():

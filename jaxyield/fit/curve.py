@@ -198,7 +198,10 @@ def fit_curve(strain=None, stress=None, *, data=None, seeds="mean", model="fluid
         warnings.append("the model's curve did not solve at the fitted parameters")
     rms = float(np.sqrt(np.mean(r**2)))
     noise, source = (noise, "given") if noise is not None else _noise_level(strain, stress)
-    if rms > MISFIT_RATIO * noise and rms > 1e-12 * float(np.max(np.abs(stress))):
+    if not np.isfinite(noise):
+        warnings.append(f"{stress.size} data points are too few to estimate their noise level, so the fit "
+                        "cannot be judged against it (give noise)")
+    elif rms > MISFIT_RATIO * noise and rms > 1e-12 * float(np.max(np.abs(stress))):
         warnings.append(f"the rms residual {rms:.3g} is {rms / noise:.3g}x the noise level {noise:.3g} "
                         f"({source}): the model misses the data's shape")
     wall = time.perf_counter() - t0
@@ -208,7 +211,7 @@ def fit_curve(strain=None, stress=None, *, data=None, seeds="mean", model="fluid
     return CurveFit(name, free, vals, std, rel, corr, rms,
                     1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else float("nan"), int(it),
                     bool(ok) and bool(solved), float(loss), strain, stress, pred, wall, protocol, method,
-                    warnings, float(noise), source, described)
+                    warnings, float(noise) if np.isfinite(noise) else None, source, described)
 
 
 def _uncertainties(H, s2, frac, free, values, bounds):
