@@ -195,7 +195,9 @@ def _fit_curve(a):
     from .io import read_curve
 
     m = _fitted(a.model, a.protocol, "curve_fit", "fit curve")
-    seeds = a.seeds if a.seeds in ("mean", "all") else _int_arg("seeds", a.seeds, lo=0)
+    if a.seeds not in ("mean", "all") and not a.seeds.isdigit():
+        raise ValueError(f"--seeds must be mean, all or a seed's index (got {a.seeds!r})")
+    seeds = a.seeds if a.seeds in ("mean", "all") else int(a.seeds)
     columns = None if a.columns is None else tuple(_int_arg("columns", c, lo=0) for c in a.columns.split(","))
     paths = [x.strip() for x in a.data.split(",") if x.strip()]
     read = [read_curve(p, seeds=seeds, columns=columns, model=m.family, protocol=m.variant_value or None,
