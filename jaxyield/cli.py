@@ -254,7 +254,7 @@ def _fit_curves(a, paths, read):
     for p, d, g in zip(paths, read, gd):
         if g is None and "gdot" not in free and (d.meta or {}).get("gdot") is None:
             raise ValueError(f"give --gdot (one rate a file): {p} has no jaxyield header naming it")
-        curves.append(dict(data=d, **fixed, **({} if g is None else dict(gdot=g))))
+        curves.append(dict(fixed, data=d, **({} if g is None else dict(gdot=g))))
     r = fit_curves(curves, model=a.model, free=free, per_curve=per, protocol=a.protocol, method=a.method,
                    init=_pairs("init", a.init), max_iter=_int_arg("max-iter", a.max_iter, lo=1))
     s = dict(r.summary(), data=paths)

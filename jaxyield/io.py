@@ -123,8 +123,7 @@ def _numbers(parts):
 def _plain_table(text, path):
     """Rows of numbers of a plain table: comma, semicolon, tab or blank separated, decimal
     points or (with tab or semicolon separators) decimal commas; '#' comment lines and up
-    to 5 leading lines of column names and units skipped.  Returns (array (T, C), the
-    skipped heading lines)."""
+    to 5 leading lines of column names and units skipped.  Returns the array (T, C)."""
     lines = [ln.strip() for ln in text.splitlines()]
     lines = [ln for ln in lines if ln and not ln.startswith("#")]
     if not lines:
@@ -150,7 +149,7 @@ def _plain_table(text, path):
         rows.append(vals)
     if not rows:
         raise ValueError(f"data file {path}: no data rows")
-    return np.asarray(rows, np.float64), heading
+    return np.asarray(rows, np.float64)
 
 
 def _package_file(path, text=None):
@@ -167,7 +166,7 @@ def _package_file(path, text=None):
         meta = json.loads(lines[1][2:])
     except (IndexError, ValueError):
         raise ValueError(f"data file {path}: its jaxyield header is not JSON") from None
-    table, _ = _plain_table("\n".join(lines[2:]), path)
+    table = _plain_table("\n".join(lines[2:]), path)
     if table.shape[1] < 3 or table.shape[1] % 2 == 0:
         raise ValueError(f"data file {path}: {table.shape[1]} columns, not strain, stress and banding per seed")
     k = (table.shape[1] - 1) // 2
@@ -227,7 +226,7 @@ def read_curve(path, *, seeds="mean", columns=None, model=None, protocol=None, c
         return CurveData(strain, stress, str(path), meta, what)
     if seeds not in ("mean", 0):
         raise ValueError(f"seeds applies to files written by jaxyield run --out ({path} is a plain table)")
-    table, _ = _plain_table(text, path)
+    table = _plain_table(text, path)
     c = table.shape[1]
     if c < 2:
         raise ValueError(f"data file {path}: {c} column(s), need strain and stress")

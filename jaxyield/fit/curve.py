@@ -198,12 +198,7 @@ def fit_curve(strain=None, stress=None, *, data=None, seeds="mean", model="fluid
         warnings.append("the model's curve did not solve at the fitted parameters")
     rms = float(np.sqrt(np.mean(r**2)))
     noise, source = (noise, "given") if noise is not None else _noise_level(strain, stress)
-    if not np.isfinite(noise):
-        warnings.append(f"{stress.size} data points are too few to estimate their noise level, so the fit "
-                        "cannot be judged against it (give noise)")
-    elif rms > MISFIT_RATIO * noise and rms > 1e-12 * float(np.max(np.abs(stress))):
-        warnings.append(f"the rms residual {rms:.3g} is {rms / noise:.3g}x the noise level {noise:.3g} "
-                        f"({source}): the model misses the data's shape")
+    warnings += _judge(rms, noise, source, stress)
     wall = time.perf_counter() - t0
     ss_tot = float(np.sum((stress - stress.mean()) ** 2))
     std = {kk: (None if np.isnan(sd[i]) else float(vals[kk] * sd[i])) for i, kk in enumerate(free)}
@@ -255,6 +250,20 @@ def _uncertainties(H, s2, frac, free, values, bounds):
                     warnings.append(f"log {free[inner[a]]} and log {free[inner[b]]} are correlated at {c:.5f}: "
                                     "only a combination of them is determined")
     return sd, corr, warnings
+
+
+def _judge(rms, noise, source, stress, what=None):
+    """The warning (a list of none or one) on a fit's rms residual against the noise level:
+    too few points to estimate that level, or the residual over MISFIT_RATIO times it;
+    ``what`` names the curve where there are several."""
+    pre = "" if what is None else f"{what}: "
+    if not np.isfinite(noise):
+        return [f"{pre}{stress.size} data points are too few to estimate their noise level, so the fit cannot "
+                "be judged against it (give noise)"]
+    if rms > MISFIT_RATIO * noise and rms > 1e-12 * float(np.max(np.abs(stress))):
+        return [f"{pre}the rms residual {rms:.3g} is {rms / noise:.3g}x the noise level {noise:.3g} "
+                f"({source}): the model misses the data's shape"]
+    return []
 
 
 def _noise_level(strain, stress):

@@ -18,7 +18,7 @@ from .. import _validate as V
 from .._runtime import x64
 from ..io import CurveData, check_curve, read_curve
 from ._optim import forward_grad, lbfgs
-from .curve import CONVERGED_MEANS, MISFIT_RATIO, _noise_level, _uncertainties
+from .curve import CONVERGED_MEANS, _judge, _noise_level, _uncertainties
 from .overshoot import _fitted
 
 _COMPILED = {}
@@ -187,12 +187,10 @@ def fit_curves(curves, *, model="fluidity", free=("tw",), per_curve=(), protocol
         rm = float(np.sqrt(np.mean(x**2)))
         nz, src = _noise_level(d[0], d[1])
         rms.append(rm), noise.append(nz), source.append(src)
-        if rm > MISFIT_RATIO * nz and rm > 1e-12 * float(np.max(np.abs(d[1]))):
-            warnings.append(f"curve {i}: the rms residual {rm:.3g} is {rm / nz:.3g}x its noise level {nz:.3g} "
-                            f"({src}): the model misses its shape")
+        warnings += _judge(rm, nz, src, d[1], f"curve {i}")
     values = dict(spec.defaults, **{k: vals[k] for k in shared})
-    per = [dict({k: v for k, v in fixed_c[i].items() if k not in spec.defaults or k in curves[i] or k == "gdot"},
-                **{k: vals[f"{k}[{i}]"] for k in per_curve}) for i in range(n_c)]
+    per = [dict({k: fixed_c[i][k] for k in data[i][2]}, **{k: vals[f"{k}[{i}]"] for k in per_curve})
+           for i in range(n_c)]
     std = {n: (None if np.isnan(sd[j]) else float(vals[n] * sd[j])) for j, n in enumerate(names)}
     rel = {n: (None if np.isnan(sd[j]) else float(sd[j])) for j, n in enumerate(names)}
     return CurvesFit(name, protocol, method, free, per_curve, values, per, std, rel, corr, names, rms, noise, source,
