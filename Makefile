@@ -11,7 +11,7 @@ export MPLBACKEND ?= Agg
 venv: $(STAMP)
 
 # the install compiles the native kernel (setup.py; JAXYIELD_NATIVE=0 make venv: without it)
-$(STAMP): pyproject.toml setup.py $(wildcard jaxyield/_native/*.cc)
+$(STAMP): pyproject.toml setup.py $(wildcard jaxyield/_native/*.cc jaxyield/_native/*.h)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test,docs,posterior]'

@@ -11,7 +11,7 @@ import os
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-SOURCES = ["jaxyield/_native/thermal_queue.cc", "jaxyield/_native/module.cc"]
+SOURCES = ["jaxyield/_native/thermal_queue.cc", "jaxyield/_native/athermal_queue.cc", "jaxyield/_native/module.cc"]
 PURE = os.environ.get("JAXYIELD_NATIVE", "1").strip().lower() in ("0", "false", "no", "off")
 
 
@@ -34,7 +34,8 @@ class build_native(build_ext):
 
 
 ext_modules = [] if PURE else [
-    Extension("jaxyield._native._kernels", SOURCES, language="c++", py_limited_api=True,
+    Extension("jaxyield._native._kernels", SOURCES, depends=["jaxyield/_native/queue_common.h"],
+              language="c++", py_limited_api=True,
               define_macros=[("Py_LIMITED_API", "0x030A0000")],
               extra_compile_args=["-O2", "-g0", "-fno-math-errno", "-std=c++17", "-fvisibility=hidden"]),
 ]

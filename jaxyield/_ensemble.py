@@ -62,6 +62,10 @@ class YieldLaw(eqx.Module):
     probability r dt); the paper's stepper then runs float64 Exp(1) clocks on it."""
 
     thermal = False
+    # the rebirth rule of an athermal law in the native queue's terms, (k, xg): a reborn
+    # element's threshold is sqrt(2 xg Exp(1) / k) (per-element laws), or none is drawn
+    # (uniform laws); None: a rule the native queue does not know (the XLA queue runs)
+    native_rebirth = None
 
     def start(self, key, n, m):
         raise NotImplementedError(f"{type(self).__name__} must define start(key, n, m) (the interface)")
@@ -75,6 +79,7 @@ class GaussianStart(YieldLaw):
 
     ltilde: jax.Array
     lc: jax.Array
+    native_rebirth = (1.0, 0.0)
 
     def start(self, key, n, m):
         l0 = (self.ltilde * jax.random.normal(key, (n * m,), dtype=jnp.float64)).astype(jnp.float32)

@@ -21,10 +21,11 @@ main queue's chunk-th (:func:`_earliest`, one pass; should they be more than a c
 second queue is sorted into the main one), sorts those few and takes the earliest chunk
 of the two (:func:`_merge_heads`); and the chunk is cut before its first entry kicked by
 an earlier entry of the same chunk.  Measured bias and cost: docs/models/sgr.md.  With
-``queue="native"`` (SGR ageing's default where it can run, see jaxyield.sgr.fast_config) a
-thermal step's queue runs instead in :mod:`jaxyield._native`: one yield at a time in exact
-time order from a binary heap, the same physics, its own random streams, about 3x cheaper
-a yield.
+``queue="native"`` (the models' default where it can run, DEFAULT_QUEUE) a thermal step's
+queue runs instead in :mod:`jaxyield._native`: one yield at a time in exact time order from
+a binary heap, the same physics, its own random streams, about 3x cheaper a yield.  An
+athermal step runs there whole (phase 1 and the queue, one yield at a time in queue order:
+the chunked loop's rule with chunks of one).
 
 What makes it fast:
 
@@ -167,10 +168,14 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
 
 
 QUEUES = ("auto", "native", "xla")
+# the fast method's yield queue unless one is given: the native kernel where it can run
+# (jaxyield._native: installed, on the CPU), else the XLA loop; one law, one set of step
+# settings, other random streams
+DEFAULT_QUEUE = "auto"
 
 
 def resolve_queue(queue):
-    """Whether a thermal run uses the native queue, for the option ``queue`` (see solve)."""
+    """Whether a run uses the native queue, for the option ``queue`` (see solve)."""
     from . import _native
 
     if queue not in QUEUES:
@@ -188,11 +193,17 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
     predict (0 <= predict < 1; 0: off): the rates of a step include its stress jumps,
     predicted as h times a running average of the jump rate (weight ``predict`` for the
     last step); lag_max then bounds the prediction's error instead of the jumps.
-    queue (thermal laws): "xla" (the chunked loop, this function's default), "native"
-    (the C++ queue, :mod:`jaxyield._native`, on the CPU; SGR ageing's default where it
-    can run: jaxyield.sgr.fast_config) or "auto" (native where it is available).
+    queue: "xla" (the chunked loop, this function's default), "native" (the C++ queue of
+    :mod:`jaxyield._native`, on the CPU, for thermal laws and athermal ones with a
+    ``native_rebirth`` rule; the models' default where it can run, DEFAULT_QUEUE) or
+    "auto" (native where it is available).
     Returns (stress, banding, n_steps, n_rebuilds, status code)."""
-    native = resolve_queue(queue) if law.thermal else False
+    if law.thermal or law.native_rebirth is not None:
+        native = resolve_queue(queue)
+    elif queue == "native":
+        raise ValueError(f"queue='native' does not apply to {type(law).__name__} (no native rebirth rule)")
+    else:
+        native = False
     s = n * m
     pad = max(block, 3 * chunk)
     w_target = min(s, max(2 * block, s // 256)) if w_target is None else w_target

@@ -52,7 +52,8 @@ class _Kicked(NamedTuple):
 
 def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=False):
     """Advance the state by h [tau0] (see the module docstring).  Returns (state, ok).
-    native (thermal laws only): phase 2 by the C++ queue of :mod:`jaxyield._native`."""
+    native: phase 2 by the C++ queue of :mod:`jaxyield._native` (thermal laws, and
+    athermal laws whose rebirth it knows: ``law.native_rebirth``)."""
     n = st.gamma.shape[0]
     s = n * m
     tau0 = p.tau0.astype(jnp.float32)
@@ -68,6 +69,9 @@ def step(p, law, st, h, m, homogeneous, *, block, chunk, predict=0.0, native=Fal
         hit = lambda x0, x1, dur, e, c: _thermal_hit(law, x0, x1, dur, e, c)
     else:
         hazard = _above_time
+
+    if native and not thermal:  # both phases in the kernel
+        return _native_athermal(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate)
 
     # ---- phase 1: every W element along its unkicked path over [0, h]
     def phase1(start, valid, c):
@@ -370,4 +374,19 @@ def _native_phase2(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_r
         st.t_left, sub)
     st = _finish(p, st, h, m, predict, g_end, jumps, key, l_rel=l_rel, clock=clock, slot=slot, wi=wi, wl=wl,
                  wc=wc, wlen=wlen, qpos=qpos, qty=qty, wthr=wthr, wq=wq)
+    return st, stats[0] == 0
+
+
+def _native_athermal(p, law, st, h, m, predict, g_end, ge32, gd32, gref32, decay_rate):
+    """Phases 1 and 2 of an athermal step by the native queue (one yield at a time in
+    queue order: the chunked loop's rule with chunks of one)."""
+    from . import _native
+
+    k, xg = law.native_rebirth
+    key, sub = _rng.split(st.key)
+    l_rel, slot, wi, wl, wc, wthr, wlen, jumps, stats = _native.athermal_queue(
+        st.l_rel, st.clock, st.slot, st.wi, st.wl, st.wc, st.wthr, st.wlen, st.thr,
+        ge32, gd32, gref32, st.margin, h, p.tau0, p.w, decay_rate, k, xg, sub)
+    st = _finish(p, st, h, m, predict, g_end, jumps, key, l_rel=l_rel, slot=slot, wi=wi, wl=wl, wc=wc,
+                 wlen=wlen, wthr=wthr)
     return st, stats[0] == 0

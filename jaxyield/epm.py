@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ensemble
+from . import _ensemble, _ensemble_fast
 from . import _validate as V
 from ._ensemble import (FAST_COMPILER_OPTIONS, EnsembleState, GaussianStart, check_paper_stability,
                         epm_jit, paper_init, paper_step)  # noqa: F401  (epm_jit, paper_step: re-exported)
@@ -154,6 +154,23 @@ def check_sweep(p, method, streamlines, options):
         check_paper_stability(p, V.number("dt", options.get("dt", PAPER_DT), lo=0, lo_open=True))
     else:  # options of the other scheme are refused by models.check_applies
         _ensemble.fast_options(**{k: options.get(k) for k in ("h_max", "dl_max", "lag_max", "predict")})
+        if options.get("queue") is not None:
+            _ensemble_fast.resolve_queue(options["queue"])
+
+
+def resolve_queue(queue):
+    """The fast method's yield queue that runs here for the option ``queue`` (None: the
+    default, DEFAULT_QUEUE): "native" or "xla"."""
+    native = _ensemble_fast.resolve_queue(_ensemble_fast.DEFAULT_QUEUE if queue is None else queue)
+    return "native" if native else "xla"
+
+
+def resolve_sweep_options(p, method, options):
+    """A sweep's options with the fast method's yield queue made explicit (recorded per
+    run, not part of a store's physics)."""
+    if method != "fast":
+        return options
+    return dict(options, queue=resolve_queue(options.get("queue")))
 
 
 def run_cost(p, strain_max):
@@ -268,9 +285,12 @@ def run_epm(gdot, ltilde, **kw):
 
 def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, streamlines, elements=80_000,
            chunk=512, h_max=10.0, dl_max=None, lag_max=None, predict=None, max_steps=2_000_000, dt=PAPER_DT,
-           memory_budget=4e9):
+           memory_budget=4e9, queue=None):
     """The EPM's methods for :func:`jaxyield._runner.run_point`."""
     from ._runner import Solved, keys_for, run_seeds
+
+    if queue is not None and method != "fast":
+        raise ValueError("queue applies to method='fast' only")
 
     n, m, chunk = _check_sizes(20 if streamlines is None else streamlines, elements, chunk)
     if method == "meanfield":
@@ -308,7 +328,7 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
     if core == "fast":
         opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
                                                             predict=predict),
-                    max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2))
+                    max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2), queue=resolve_queue(queue))
     else:
         opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
         check_paper_stability(p, opts["dt"])
@@ -319,7 +339,9 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
     batch = seeds if core == "fast" else batch_size(seeds, state, budget)
     curves, comp = run_seeds("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), one, p, keys,
                              strain, batch, _ensemble.FAST_COMPILER_OPTIONS if core == "fast" else None)
-    return Solved(trim(curves, t_real), dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m),
-                  comp, steady=None)
+    cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
+    if core == "fast":
+        cfg.update(queue=opts["queue"])
+    return Solved(trim(curves, t_real), cfg, comp, steady=None)
 
 

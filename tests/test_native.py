@@ -1,6 +1,6 @@
-"""The native thermal yield queue (jaxyield._native, C++ through XLA's FFI) against the
-bookkeeping the rest of the stepper relies on, and against the pure-XLA chunked queue in
-distribution, one step at a time from the same state."""
+"""The native yield queues (jaxyield._native, C++ through XLA's FFI), thermal and athermal,
+against the bookkeeping the rest of the stepper relies on, and against the pure-XLA
+chunked queue in distribution, one step at a time from the same state."""
 
 import os
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxyield as jy
-from jaxyield import _ensemble, _native, sgr
+from jaxyield import _ensemble, _native, epm, sgr
 from jaxyield import _ensemble_fast as F
 from jaxyield._runtime import x64
 
@@ -37,11 +37,32 @@ def test_the_installed_kernel_is_agings_default_with_the_same_step_settings():
     assert sgr.fast_config(age, {}) == dict(sgr.AGE_FAST_DEFAULTS, queue="native")
     assert sgr.fast_config(age, {"queue": "xla"}) == dict(sgr.AGE_FAST_DEFAULTS, queue="xla")
     assert sgr.fast_config(age, {"lag_max": 0.01, "queue": None})["lag_max"] == 0.01
-    assert "queue" not in sgr.fast_config(sgr.sgr_params(1e-2, 1.5, protocol="quench"), {"queue": None})
+    assert sgr.fast_config(sgr.sgr_params(1e-2, 1.5, protocol="quench"), {"queue": None}) == dict(
+        sgr.FAST_DEFAULTS, queue="native")
     with pytest.raises(ValueError, match="queue must be one of"):
         F.resolve_queue("gpu")
-    with pytest.raises(ValueError, match="queue applies to"):
-        jy.run("sgr", 1e-2, 1.5, protocol="quench", queue="native", streamlines=4, elements=500)
+    with pytest.raises(ValueError, match="does not apply to method paper"):
+        jy.run("sgr", 1e-2, 1.5, protocol="quench", method="paper", queue="native", streamlines=4, elements=500)
+
+
+def test_the_athermal_models_run_the_native_queue_by_default():
+    """The EPM and SGR's athermal protocols take the native queue by default and record it;
+    a law the kernel does not know (no native rebirth rule) is refused on it in one line."""
+    r = jy.run("epm", 1e-2, 0.1, streamlines=4, elements=500, strain_max=1.0)
+    assert r.finished.all() and r.config["queue"] == "native", r.config
+    assert jy.run("epm", 1e-2, 0.1, streamlines=4, elements=500, strain_max=1.0, queue="xla").config["queue"] == "xla"
+    q = jy.run("sgr", 1e-2, 1.5, protocol="quench", streamlines=4, elements=500, strain_max=1.0)
+    assert q.finished.all() and q.config["queue"] == "native", q.config
+    with pytest.raises(ValueError, match="does not apply to method master"):
+        jy.run("epm", 1e-2, 0.1, homogeneous=True, method="master", queue="xla")
+
+    class Custom(epm.GaussianStart):
+        native_rebirth = None
+
+    p = epm.epm_params(1e-2, 0.1)
+    with pytest.raises(ValueError, match="does not apply to Custom"):
+        F.solve(p, Custom(p.ltilde, p.lc), jax.random.PRNGKey(0), jnp.linspace(0.0, 0.1, 3), 4, 100, False,
+                queue="native")
 
 
 def test_auto_takes_the_xla_queue_off_the_cpu(monkeypatch):
@@ -130,6 +151,85 @@ def test_native_and_xla_queues_agree_step_by_step(young):
     ta, tb = a.sum(1), b.sum(1)
     assert abs(ta.mean() - tb.mean()) < 4 * np.sqrt(ta.var(ddof=1) / keys + tb.var(ddof=1) / keys)
     assert np.all(ta < 0)  # yields release strain
+
+
+@pytest.fixture(scope="module", params=["epm", "sgr-quench"])
+def athermal(request):
+    """A poorly annealed athermal sample (EPM l~ = 0.5: a twentieth of the elements start
+    above threshold; SGR quenched from x0 = 1.1 and strained by 1: a twentieth of the traps
+    too shallow to hold it) after one rebuild:
+    (params, law, state, jitted step(state, key words, native) -> (state, ok)).  The XLA
+    queue takes chunks of one: the native queue's rule, so only the random streams differ."""
+    with x64():
+        if request.param == "epm":
+            p = epm.epm_params(1e-2, 0.5)
+            law = epm.epm_law(p)
+        else:
+            p = sgr.sgr_params(1e-2, 1.1, protocol="quench")
+            law = sgr.sgr_law(p)
+        h = 0.5
+        st = F.init(p, law, jax.random.PRNGKey(5), N, M, pad=max(BLOCK, 3 * CHUNK))
+        if request.param != "epm":  # sheared by a strain of 1 with no yields: the shallowest traps above threshold
+            l_rel = st.l_rel + 1.0
+            st = eqx.tree_at(lambda t: (t.l_rel, t.lsum), st,
+                             (l_rel, jnp.sum(l_rel.reshape(N, M), axis=1, dtype=jnp.float64)))
+        m_floor = jnp.full((N,), 0.05)
+        st = jax.jit(lambda s: F.rebuild(p, s, M, 4 * BLOCK, m_floor, block=BLOCK, law=law))(st)
+
+        def step(s, words, native):
+            s = eqx.tree_at(lambda t: t.key, s, words)
+            return F.step(p, law, s, jnp.float64(h), M, False, block=BLOCK, chunk=1 if not native else CHUNK,
+                          native=native)
+
+        fns = {nat: _ensemble.epm_jit(lambda s, w, nat=nat: step(s, w, nat)) for nat in (True, False)}
+        yield p, law, st, fns
+
+
+def test_native_athermal_step_keeps_the_books(athermal):
+    """After native athermal steps: lsum equals the sum over each streamline's elements,
+    slot and the watch list point at each other, clocks are finite and non-negative (or
+    the queued mark cleared), per-element thresholds positive."""
+    p, law, st, fns = athermal
+    with x64():
+        for i in range(3):
+            st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(200 + i)).astype(jnp.uint32))
+            assert bool(ok)
+        assert float(jnp.sum(jnp.abs(st.jump))) > 0
+        rows = _element_strains(st).reshape(N, M).astype(np.float64).sum(axis=1)
+        np.testing.assert_allclose(np.asarray(st.lsum), rows, rtol=0, atol=2e-3)
+        wlen = int(st.wlen)
+        wi, slot = np.asarray(st.wi)[:wlen], np.asarray(st.slot)
+        np.testing.assert_array_equal(slot[wi], np.arange(wlen))
+        assert np.sum(slot >= 0) == wlen
+        wc = np.asarray(st.wc)[:wlen]
+        assert np.all(np.isfinite(wc)) and np.all(wc >= 0) and np.all(wc < 0.5 * F.BIG)
+        if np.ndim(st.wthr):
+            assert np.all(np.asarray(st.wthr)[:wlen] > 0)
+
+
+def test_native_and_xla_athermal_queues_agree_step_by_step(athermal):
+    """One step from the same state, 96 keys a queue: each streamline's mean stress-jump
+    strain, the total strain released and the watch list's length agree within 4 standard
+    errors (a false alarm about once in 16000 a quantity); the step yields, and kicked
+    outsiders join the list."""
+    p, law, st, fns = athermal
+    keys = 96
+    with x64():
+        out = {}
+        for nat in (True, False):
+            rows = []
+            for i in range(keys):
+                words = jax.random.key_data(jax.random.PRNGKey(3000 + 1000 * nat + i)).astype(jnp.uint32)
+                s2, ok = fns[nat](st, words)
+                assert bool(ok)
+                rows.append(np.concatenate([np.asarray(s2.jump), [float(s2.wlen)]]))
+            out[nat] = np.array(rows)
+    a, b = out[True], out[False]
+    a = np.concatenate([a, a[:, :N].sum(1, keepdims=True)], axis=1)
+    b = np.concatenate([b, b[:, :N].sum(1, keepdims=True)], axis=1)
+    se = np.sqrt(a.var(axis=0, ddof=1) / keys + b.var(axis=0, ddof=1) / keys)
+    assert np.all(np.abs(a.mean(0) - b.mean(0)) < 4 * se + 1e-9), ((a.mean(0) - b.mean(0)) / (se + 1e-12))
+    assert np.all(np.abs(a[:, :N]).sum(1) > 0) and a[:, N].mean() > int(st.wlen)  # yields; kicked outsiders joined
 
 
 def test_a_sweep_stores_the_queue_it_ran(tmp_path):

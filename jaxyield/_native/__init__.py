@@ -1,16 +1,18 @@
 """Native (C++) kernels called from jitted code through XLA's FFI, on the CPU.
 
-One kernel so far: the thermal yield queue of the fast ensemble stepper
-(``thermal_queue.cc``; what it computes: :func:`thermal_queue`).  It is compiled when the
-package is built (``pip install .``, ``make venv``; see setup.py) into the extension module
-``jaxyield._native._kernels``, so a wheel carries it and nothing is compiled at run time.
+Two kernels, the yield queues of the fast ensemble stepper (phase 2 of a step): the
+thermal queue (``thermal_queue.cc``, SGR ageing; :func:`thermal_queue`) and the athermal
+one (``athermal_queue.cc``, the EPM and SGR at x = 0; :func:`athermal_queue`).  They are
+compiled when the package is built (``pip install .``, ``make venv``; see setup.py) into
+the extension module ``jaxyield._native._kernels``, so a wheel carries them and nothing is
+compiled at run time.
 
-SGR ageing runs it by default (``queue="auto"``) where it is usable: installed, on the
-CPU, and not turned off by ``JAXYIELD_NATIVE=0`` at run time.  Elsewhere "auto" takes the
-pure-XLA queue, which has the same step settings and the same law (other random streams);
-:func:`available` says which, :func:`why_unavailable` why not.  A package installed
-without the kernel (``JAXYIELD_NATIVE=0`` at install) says so once, when this module is
-first imported.
+The fast method runs them by default (``queue="auto"``) where they are usable: installed,
+on the CPU, and not turned off by ``JAXYIELD_NATIVE=0`` at run time.  Elsewhere "auto"
+takes the pure-XLA queue, which has the same step settings and the same law (other random
+streams); :func:`available` says which, :func:`why_unavailable` why not.  A package
+installed without the kernels (``JAXYIELD_NATIVE=0`` at install) says so once, when this
+module is first imported.
 """
 
 from __future__ import annotations
@@ -25,11 +27,12 @@ import jax
 import jax.numpy as jnp
 
 TARGET = "jaxyield_thermal_queue"
+ATHERMAL_TARGET = "jaxyield_athermal_queue"
 
 _kernels = _MISSING = None
 if importlib.util.find_spec(f"{__name__}._kernels") is None:
     _MISSING = ("jaxyield is installed without its native kernel (JAXYIELD_NATIVE=0 at install); "
-                "SGR ageing runs the XLA yield queue")
+                "the fast method runs the XLA yield queue")
 else:
     try:
         _kernels = importlib.import_module(f"{__name__}._kernels")
@@ -66,10 +69,11 @@ def _reason():
 @functools.lru_cache(maxsize=None)
 def _register():
     jax.ffi.register_ffi_target(TARGET, _kernels.thermal_queue, platform="cpu")
+    jax.ffi.register_ffi_target(ATHERMAL_TARGET, _kernels.athermal_queue, platform="cpu")
 
 
 def available():
-    """Whether the native thermal queue can be used here."""
+    """Whether the native yield queues can be used here."""
     if _reason() is not None:
         return False
     _register()
@@ -107,3 +111,32 @@ def thermal_queue(l_rel, clock, slot, wi, wl, wc, wq, wthr, wlen, thr, qpos, qty
                jnp.asarray(seed).astype(jnp.uint32))
     (*arrays, wlen_o, jumps, stats) = out
     return (*arrays, wlen_o[0], jumps, stats)
+
+
+def athermal_queue(l_rel, clock, slot, wi, wl, wc, wthr, wlen, thr,
+                   ge, gd, gref, margin, h, tau0, w, decay_rate, k, xg, seed):
+    """Phases 1 and 2 of an athermal fast step (see jaxyield._ensemble_fast.step): the
+    list's yields along the unkicked paths, then every queued yield and the yields it
+    causes, in queue order.  Element arrays as in FastState
+    (float32 l_rel, clock; int32 slot, wi, wlen); thr / wthr: per element / per list entry
+    (then a reborn element draws the threshold sqrt(2 xg Exp(1) / k), SGR's TrapLaw), or
+    both the one uniform threshold (the EPM); per streamline ge (strain at the step
+    end), gd (rate), gref (strain at the last rebuild), margin; scalars h (step) and tau0
+    [tau0], w, decay_rate = G/eta [1/tau0]; seed uint32[2].  Returns (l_rel, slot, wi, wl,
+    wc, wthr, wlen, jumps (n, 2) float64 (plain, decayed to the step end), stats int32[3]:
+    (overflow (0/1), yields processed, argument buffers XLA did not alias and the kernel
+    copied))."""
+    if not available():
+        raise RuntimeError(f"the native athermal queue is unavailable: {why_unavailable()}")
+    n = ge.shape[0]
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
+    rowpar = jnp.stack([f32(ge), f32(gd), f32(gref), f32(margin)])
+    par = jnp.stack([f32(v) for v in (h, tau0, w, decay_rate, k, xg)])
+    mut = (l_rel, slot, wi, wl, wc, jnp.atleast_1d(wthr), jnp.asarray(wlen, jnp.int32).reshape(1))
+    out_types = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in mut] + [
+        jax.ShapeDtypeStruct((n, 2), jnp.float64), jax.ShapeDtypeStruct((3,), jnp.int32)]
+    call = jax.ffi.ffi_call(ATHERMAL_TARGET, out_types, input_output_aliases={i: i for i in range(len(mut))},
+                            vmap_method="sequential")
+    out = call(*mut, clock, jnp.atleast_1d(thr), rowpar, par, jnp.asarray(seed).astype(jnp.uint32))
+    l_rel, slot, wi, wl, wc, wthr_o, wlen_o, jumps, stats = out
+    return l_rel, slot, wi, wl, wc, wthr_o.reshape(jnp.shape(wthr)), wlen_o[0], jumps, stats

@@ -7,7 +7,7 @@ from . import available, build_info, why_unavailable
 if __name__ == "__main__":
     info = build_info()
     if info is None:
-        print(f"jaxyield: no native thermal queue ({why_unavailable()}); the XLA queue runs")
+        print(f"jaxyield: no native yield queues ({why_unavailable()}); the XLA queue runs")
     else:
         state = "in use" if available() else f"not used here: {why_unavailable()}"
-        print(f"jaxyield: native thermal queue {info['path']} (jaxlib {info['jaxlib']} headers; {state})")
+        print(f"jaxyield: native yield queues {info['path']} (jaxlib {info['jaxlib']} headers; {state})")

@@ -1,5 +1,5 @@
 // The Python extension module jaxyield._native._kernels: it hands the FFI handlers of the
-// kernels (thermal_queue.cc) to Python as capsules, for jax.ffi.register_ffi_target.
+// kernels (thermal_queue.cc, athermal_queue.cc) to Python as capsules, for jax.ffi.register_ffi_target.
 // Built with the package (setup.py) against the stable ABI, so one wheel serves every
 // Python from 3.10 on.
 
@@ -9,6 +9,7 @@
 #include "xla/ffi/api/c_api.h"
 
 extern "C" XLA_FFI_Error* JyThermalQueue(XLA_FFI_CallFrame* call_frame);
+extern "C" XLA_FFI_Error* JyAthermalQueue(XLA_FFI_CallFrame* call_frame);
 
 #ifndef JY_JAXLIB_VERSION
 #define JY_JAXLIB_VERSION "unknown"
@@ -16,17 +17,24 @@ extern "C" XLA_FFI_Error* JyThermalQueue(XLA_FFI_CallFrame* call_frame);
 
 static struct PyModuleDef kernels_module = {
     PyModuleDef_HEAD_INIT, "_kernels",
-    "FFI handlers of jaxyield's native kernels (thermal_queue: SGR ageing's yield queue).", -1, nullptr,
+    "FFI handlers of jaxyield's native kernels (the yield queues of the fast ensemble stepper: "
+    "thermal_queue for SGR ageing, athermal_queue for the EPM and SGR at x = 0).", -1, nullptr,
 };
 
 PyMODINIT_FUNC PyInit__kernels(void) {
   PyObject* m = PyModule_Create(&kernels_module);
   if (m == nullptr) return nullptr;
-  PyObject* cap = PyCapsule_New(reinterpret_cast<void*>(&JyThermalQueue), nullptr, nullptr);
-  if (cap == nullptr || PyModule_AddObject(m, "thermal_queue", cap) < 0) {
-    Py_XDECREF(cap);
-    Py_DECREF(m);
-    return nullptr;
+  const struct { const char* name; void* fn; } handlers[] = {
+      {"thermal_queue", reinterpret_cast<void*>(&JyThermalQueue)},
+      {"athermal_queue", reinterpret_cast<void*>(&JyAthermalQueue)},
+  };
+  for (const auto& hd : handlers) {
+    PyObject* cap = PyCapsule_New(hd.fn, nullptr, nullptr);
+    if (cap == nullptr || PyModule_AddObject(m, hd.name, cap) < 0) {
+      Py_XDECREF(cap);
+      Py_DECREF(m);
+      return nullptr;
+    }
   }
   // the jaxlib whose FFI headers the handlers were compiled against
   if (PyModule_AddStringConstant(m, "jaxlib_version", JY_JAXLIB_VERSION) < 0) {

@@ -23,6 +23,8 @@ ENSEMBLE_STEPPER_OPTIONS = (
            methods=PAPER),
     Option("max_steps", "fast method's cap on steps (default 2000000)", kind="int", default=2_000_000,
            methods=("fast",)),
+    Option("queue", "fast method's yield queue: auto (default: native where it can run, else xla), "
+           "native (C++, on the CPU) or xla; same physics", kind="str", methods=("fast",)),
 )
 
 

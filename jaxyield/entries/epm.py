@@ -53,7 +53,7 @@ MODEL = register(Model(
     compiler_options=lambda method: epm.FAST_COMPILER_OPTIONS if method == "fast" else None,
     homogeneous_options=epm.master_options,
     overshoot_levels=tuple(round(0.05 * k, 2) for k in range(1, 12)), steady=epm.steady_value,
-    check=epm.check_sweep,
+    check=epm.check_sweep, resolve=epm.resolve_sweep_options, recorded_options=("queue",),
     annealing_axis=(r"annealing $1/\tilde l$", True),
     options=(
         Option("eta", f"solvent viscosity [G tau0] (> 0), default {ETA}"),

@@ -141,10 +141,7 @@ _COMMON = (
     Option("elements", "elements per streamline M (>= 1), default 80000", kind="int", default=80_000),
     Option("dstrain", "save spacing in strain (default 0.005)"),
 ) + ENSEMBLE_STEPPER_OPTIONS
-_OWN = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),
-                 Option("queue", "fast method's thermal yield queue: auto (default: native where it can run, "
-                        "else xla), native (C++, 1.7-1.8x faster a run on the CPU) or xla; same physics",
-                        kind="str", methods=("fast",))),
+_OWN = dict(age=(Option("x", "noise temperature during ageing and shear (>= 0), default 0.3"),),
             cool=(Option("x0", "equilibration temperature before cooling (> 1), default 5"),),
             quench=())
 _HELP = dict(tw="ageing time before shear [tau0] (>= 0)", alpha="cooling rate [1/tau0] (> 0)",

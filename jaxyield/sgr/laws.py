@@ -139,6 +139,10 @@ class TrapLaw(YieldLaw):
         E = self.xg * jax.random.exponential(key, rows.shape, dtype=jnp.float32)
         return jnp.sqrt(2.0 * E / self.k)
 
+    @property
+    def native_rebirth(self):
+        return (self.k, self.xg)
+
 
 class ThermalTrapLaw(YieldLaw):
     """SGR at temperature x >= 0 for the paper's stepper: l = 0 at the start, trap depths E

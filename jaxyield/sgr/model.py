@@ -33,32 +33,29 @@ FAST_DEFAULTS = dict(h_max=10.0, dl_max=0.01, lag_max=0.0025, predict=0.3)
 # lag_max never binds.
 AGE_FAST_DEFAULTS = dict(FAST_DEFAULTS, lag_max=1e-3)
 
-# Ageing's yield queue: "auto" runs the native kernel where it can run (jaxyield._native:
-# installed, on the CPU), else the XLA queue.  Both follow one law with one set of step
-# settings; only the random streams differ.
-AGE_QUEUE = "auto"
+# The yield queue of every protocol: "auto" runs the native kernel where it can run
+# (jaxyield._native: installed, on the CPU), else the XLA queue.  Both follow one law with
+# one set of step settings; only the random streams differ.
+AGE_QUEUE = _ensemble_fast.DEFAULT_QUEUE
 
 
 def _check_queue(p, method, queue):
-    """ValueError for a yield queue given where none applies (only the fast method at
-    protocol age has one)."""
-    if queue is not None and (method != "fast" or p.protocol != "age"):
-        raise ValueError("queue applies to method='fast' with protocol='age' only")
+    """ValueError for a yield queue given where none applies (the fast method has one)."""
+    if queue is not None and method != "fast":
+        raise ValueError("queue applies to method='fast' only")
 
 
 def fast_config(p, fast):
     """The fast method's resolved settings for a run of ``p`` with the given options (dict;
     None or absent: the default): h_max, dl_max, lag_max, predict from FAST_DEFAULTS
-    (ageing: AGE_FAST_DEFAULTS, whichever queue), and for ageing the queue that runs
-    ("native" or "xla", from ``queue``, default AGE_QUEUE).  ValueError for a queue given
-    to another protocol, an unknown one, or native where it cannot run."""
+    (ageing: AGE_FAST_DEFAULTS, whichever queue), and the queue that runs ("native" or
+    "xla", from ``queue``, default AGE_QUEUE).  ValueError for an unknown queue or native
+    where it cannot run."""
     fast = {k: v for k, v in fast.items() if v is not None}
     queue = fast.pop("queue", None)
-    _check_queue(p, "fast", queue)
-    if p.protocol != "age":
-        return dict(FAST_DEFAULTS, **fast)
     native = _ensemble_fast.resolve_queue(AGE_QUEUE if queue is None else queue)
-    return {**AGE_FAST_DEFAULTS, **fast, "queue": "native" if native else "xla"}
+    defaults = AGE_FAST_DEFAULTS if p.protocol == "age" else FAST_DEFAULTS
+    return {**defaults, **fast, "queue": "native" if native else "xla"}
 
 
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
@@ -147,7 +144,7 @@ def member_bytes(method, streamlines, options, capacity):
 
 def resolve_sweep_options(p, method, options):
     """A sweep's options with the fast method's step settings resolved (:func:`fast_config`),
-    so that a store records them and is not resumed with other ones, and ageing's yield queue
+    so that a store records them and is not resumed with other ones, and the yield queue
     made explicit ("native" or "xla"; recorded, not part of the store's physics)."""
     if method != "fast":
         return options
@@ -176,9 +173,9 @@ def run_sgr(gdot, annealing=None, *, protocol=None, **kw):
     own parameter.  Banded: method "fast" (ours, the default) or "paper" (Dt = ``dt``).
     homogeneous=True: method "renewal" (default; the deterministic curve, any x, see
     :func:`homogeneous_curves`), or the ensemble with gdot_n = gdot ("fast", "paper").
-    queue (fast method, ``age``): None or "auto" (the default: the C++ yield queue of
-    :mod:`jaxyield._native` where it can run, 1.7-1.8x faster a run, else the XLA one),
-    "native" or "xla" (the chunked loop); the step settings are the same for both.
+    queue (fast method): None or "auto" (the default: the C++ yield queue of
+    :mod:`jaxyield._native` where it can run, else the XLA one), "native" or "xla" (the
+    chunked loop); the step settings are the same for both.
     ``config`` records the queue that ran and the resolved step settings."""
     from ..models import get_model, run
 

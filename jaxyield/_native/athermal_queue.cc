@@ -1,0 +1,258 @@
+// The athermal yield queue of the fast ensemble stepper (one step's phases 1 and 2), as an
+// XLA FFI custom call on the CPU: what jaxyield/_fast_step.py:step does for an athermal
+// law (the EPM, SGR at x = 0), with the queue taken one yield at a time in queue order.
+// Phase 1 spends every watch-list member's clock along its unkicked path over the step and
+// queues those whose clock runs out (in list order); phase 2 takes the queue.
+// An element above its threshold yields when its clock (Exp(1) of above-threshold time,
+// units tau0) runs out; a yield releases its strain, is reborn at l = 0 with a fresh clock
+// (and, with per-element thresholds, a fresh threshold sqrt(2 xg Exp(1) / k)) and kicks one
+// random element on each of its streamline and the two neighbouring ones by w l (-1, 2, -1).
+// A kicked watch-list member's clock is re-accounted along its new path over the rest of
+// the step and, if it runs out there, the member is queued (a cascade); a kicked outsider
+// that lands within its streamline's margin of threshold joins the watch list.
+//
+// Phase 1 is here too: for the EPM the list is a few thousand entries, and the XLA pass
+// over it costs more in per-operation overhead than in arithmetic.
+// The XLA loop takes its queue 256 yields at a time (a chunk's yields do not see each
+// other's kicks); here each yield sees every earlier one: the chunk-of-one limit of the
+// same rule.  Units: time in tau0 units, strains in units of the yield strain, float32
+// per element as in the Python code.
+
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <utility>
+#include <vector>
+
+#include "queue_common.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using jy::above_time;
+using jy::BIG;
+using jy::inplace;
+using jy::Rng;
+
+// first time the linear path x0 -> x1 (taking dur) is at |x| > lc (dur if never)
+float entry_time(float x0, float x1, float dur, float lc) {
+  if (std::fabs(x0) > lc) return 0.0f;
+  const float d = x1 - x0;
+  float f = 1.0f;
+  if (d > 0.0f) f = (lc - x0) / d;
+  else if (d < 0.0f) f = (x0 + lc) / (-d);
+  return dur * std::min(std::max(f, 0.0f), 1.0f);
+}
+
+ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ffi::AnyBuffer wi_in,
+                             ffi::AnyBuffer wl_in, ffi::AnyBuffer wc_in, ffi::AnyBuffer wthr_in,
+                             ffi::AnyBuffer wlen_in, ffi::AnyBuffer clock_b, ffi::AnyBuffer thr_b,
+                             ffi::AnyBuffer rowpar_b, ffi::AnyBuffer par_b, ffi::AnyBuffer seed_b,
+                             ffi::Result<ffi::AnyBuffer> l_rel_out, ffi::Result<ffi::AnyBuffer> slot_out,
+                             ffi::Result<ffi::AnyBuffer> wi_out, ffi::Result<ffi::AnyBuffer> wl_out,
+                             ffi::Result<ffi::AnyBuffer> wc_out, ffi::Result<ffi::AnyBuffer> wthr_out,
+                             ffi::Result<ffi::AnyBuffer> wlen_out, ffi::Result<ffi::AnyBuffer> jumps_out,
+                             ffi::Result<ffi::AnyBuffer> stats_out) {
+  const auto t_start = std::chrono::steady_clock::now();
+  int copies = 0;
+  float* l_rel = inplace<float>(l_rel_in, l_rel_out, copies);
+  int32_t* slot = inplace<int32_t>(slot_in, slot_out, copies);
+  int32_t* wi = inplace<int32_t>(wi_in, wi_out, copies);
+  float* wl = inplace<float>(wl_in, wl_out, copies);
+  float* wc = inplace<float>(wc_in, wc_out, copies);
+  float* wthr = inplace<float>(wthr_in, wthr_out, copies);
+  int32_t* wlen_p = inplace<int32_t>(wlen_in, wlen_out, copies);
+  const float* clock = clock_b.typed_data<float>();
+  const float* thr = thr_b.typed_data<float>();
+  const float* rowpar = rowpar_b.typed_data<float>();
+  const float* par = par_b.typed_data<float>();
+  const uint32_t* seed = seed_b.typed_data<uint32_t>();
+  double* jumps = jumps_out->typed_data<double>();
+  int32_t* stats = stats_out->typed_data<int32_t>();
+
+  const int64_t s = static_cast<int64_t>(l_rel_in.element_count());
+  const int64_t cap = static_cast<int64_t>(wi_in.element_count());
+  const int64_t n = static_cast<int64_t>(rowpar_b.element_count()) / 4;
+  // per-element thresholds: thr has one per element and wthr one per list entry; else
+  // both are the one uniform threshold
+  const bool per_element = thr_b.element_count() != 1;
+  const bool thr_ok = per_element ? (thr_b.element_count() == static_cast<size_t>(s) &&
+                                     wthr_in.element_count() == static_cast<size_t>(cap))
+                                  : wthr_in.element_count() == 1;
+  if (n < 1 || s % n != 0 || !thr_ok) return ffi::Error::InvalidArgument("athermal_queue: bad sizes");
+  const int64_t m = s / n;
+  const float* ge = rowpar;
+  const float* gd = rowpar + n;
+  const float* gref = rowpar + 2 * n;
+  const float* margin = rowpar + 3 * n;
+  const float h = par[0], tau0 = par[1], w = par[2], decay_rate = par[3], k = par[4], xg = par[5];
+  const float kw[3] = {-1.0f, 2.0f, -1.0f};
+  Rng rng((static_cast<uint64_t>(seed[0]) << 32) | seed[1]);
+  auto thr_at = [&](int64_t e) { return per_element ? thr[e] : thr[0]; };
+  auto lc_at = [&](int64_t tp) { return per_element ? wthr[tp] : wthr[0]; };
+
+  std::fill(jumps, jumps + 2 * n, 0.0);
+  int64_t wlen = wlen_p[0];
+  bool over = false;
+  int64_t events = 0;
+  const int64_t max_events = 8 * s + 1024;  // an endless avalanche is an error
+
+  // row of element e without an integer division (most of phase 1's cost otherwise)
+  const double inv_m = 1.0 / static_cast<double>(m);
+  auto row_of = [&](int64_t e) {
+    int64_t r = static_cast<int64_t>(static_cast<double>(e) * inv_m);
+    if (r * m > e) --r;
+    else if ((r + 1) * m <= e) ++r;
+    return r;
+  };
+
+  // the queue: phase 1's yields in W order, then the cascades they cause, first in first
+  // out; an entry's kicked columns are drawn as it is queued, so that their data can be
+  // fetched a few yields ahead of its turn (the random reads of the element arrays are
+  // most of a yield's cost)
+  struct Entry {
+    int32_t wp;
+    float ty;
+    int64_t row;
+    int32_t col[3];
+  };
+  thread_local std::vector<Entry> queue;
+  queue.clear();
+  auto push = [&](int32_t wp, float ty) {
+    Entry en{wp, ty, row_of(std::min<int64_t>(wi[wp], s - 1)), {0, 0, 0}};
+    for (int kk = 0; kk < 3; ++kk) en.col[kk] = rng.below(static_cast<int32_t>(m));
+    queue.push_back(en);
+  };
+  auto target = [&](const Entry& en, int kk, int64_t& trow) {
+    trow = (en.row + kk - 1 + n) % n;
+    return trow * m + en.col[kk];
+  };
+  constexpr size_t AHEAD = 8;
+  auto prefetch = [&](size_t at) {
+    if (at >= queue.size()) return;
+    int64_t trow;
+    for (int kk = 0; kk < 3; ++kk) {
+      const int64_t tgt = target(queue[at], kk, trow);
+      __builtin_prefetch(&slot[tgt]);
+      __builtin_prefetch(&l_rel[tgt]);
+      if (per_element) __builtin_prefetch(&thr[tgt]);
+    }
+  };
+  // phase 1: every member along its unkicked path over [0, h]
+  for (int64_t j = 0; j < wlen; ++j) {
+    const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1));
+    const float x1 = wl[j] + ge[row];
+    const float x0 = x1 - gd[row] * h;
+    const float lc = lc_at(j);
+    // most of the list stays below threshold all step (no time above it: clock unchanged)
+    if (std::max(std::fabs(x0), std::fabs(x1)) <= lc) continue;
+    const float ck = wc[j];
+    const float left = ck - above_time(x0, x1, h, lc) / tau0;
+    if (left <= 0.0f) {
+      wc[j] = BIG;
+      push(static_cast<int32_t>(j), std::min(entry_time(x0, x1, h, lc) + ck * tau0, h));
+    } else {
+      wc[j] = left;
+    }
+  }
+  const int64_t qlen = static_cast<int64_t>(queue.size());
+  const auto t_phase2 = std::chrono::steady_clock::now();
+  for (size_t at = 0; at < AHEAD; ++at) prefetch(at);
+
+  for (size_t head = 0; head < queue.size(); ++head) {
+    prefetch(head + AHEAD);
+    const Entry en = queue[head];  // a copy: push() may reallocate the queue
+    const int32_t wp = en.wp;
+    const float ty = en.ty;
+    if (++events > max_events) { over = true; break; }
+    const int64_t row = en.row;
+    // yield: the strain released, reborn at ty (l = 0) and advected to the step end
+    const float after = gd[row] * (h - ty);
+    const float l_y = wl[wp] + ge[row] - after;
+    wl[wp] = after - ge[row];
+    wc[wp] = rng.exponential();
+    if (per_element) wthr[wp] = std::sqrt(2.0f * (xg * rng.exponential()) / k);
+    const float decay = std::exp(-decay_rate * (h - ty));
+    jumps[2 * row] += -static_cast<double>(l_y);
+    jumps[2 * row + 1] += -static_cast<double>(l_y) * static_cast<double>(decay);
+    const float rest = h - ty;
+    for (int kk = 0; kk < 3; ++kk) {
+      int64_t trow;
+      const int64_t tgt = target(en, kk, trow);
+      const float kick = w * l_y * kw[kk];
+      jumps[2 * trow] += static_cast<double>(kick);
+      jumps[2 * trow + 1] += static_cast<double>(kick) * static_cast<double>(decay);
+      int32_t tp = slot[tgt];
+      if (tp >= 0) {
+        wl[tp] += kick;
+      } else {
+        // an outsider: joins W if kicked to within its streamline's margin of threshold
+        l_rel[tgt] += kick;
+        const float lt = l_rel[tgt];
+        const float thr_t = thr_at(tgt);
+        if (!((thr_t - std::fabs(lt + gref[trow])) < margin[trow] + 1e-6f)) continue;
+        if (wlen >= cap) { over = true; continue; }
+        tp = static_cast<int32_t>(wlen++);
+        wi[tp] = static_cast<int32_t>(tgt);
+        wl[tp] = lt;
+        wc[tp] = clock[tgt];  // an outsider's clock is untouched within a step
+        if (per_element) wthr[tp] = thr_t;
+        slot[tgt] = tp;
+      }
+      // the clock left at the kick (what the unkicked path would have spent over the rest
+      // of the step given back), spent along the kicked path; a member already queued
+      // (clock BIG) keeps its yield
+      const float xe = wl[tp] + ge[trow];
+      const float xn = xe - gd[trow] * rest;  // just after the kick
+      const float xo = xn - kick;             // where it would have been unkicked
+      const float lc = lc_at(tp);
+      const float ck = wc[tp] + above_time(xo, xo + gd[trow] * rest, rest, lc) / tau0;
+      const float left = ck - above_time(xn, xe, rest, lc) / tau0;
+      if (left <= 0.0f) {
+        wc[tp] = BIG;
+        push(tp, std::min(ty + entry_time(xn, xe, rest, lc) + ck * tau0, h));
+      } else {
+        wc[tp] = left;
+      }
+    }
+  }
+  wlen_p[0] = static_cast<int32_t>(wlen);
+  stats[0] = over ? 1 : 0;
+  stats[1] = static_cast<int32_t>(std::min<int64_t>(events, INT32_MAX));
+  stats[2] = copies;
+  if (std::getenv("JAXYIELD_NATIVE_DEBUG")) {  // one line a call: for profiling by hand
+    const double us = std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - t_start).count();
+    const double us1 = std::chrono::duration<double, std::micro>(t_phase2 - t_start).count();
+    std::fprintf(stderr, "athermal_queue: %lld first, %lld yields, %d copies, W %lld, %.0f us (phase 1 %.0f us)\n",
+                 static_cast<long long>(qlen), static_cast<long long>(events), copies,
+                 static_cast<long long>(wlen), us, us1);
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JyAthermalQueue, AthermalQueueImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // l_rel
+                                  .Arg<ffi::AnyBuffer>()  // slot
+                                  .Arg<ffi::AnyBuffer>()  // wi
+                                  .Arg<ffi::AnyBuffer>()  // wl
+                                  .Arg<ffi::AnyBuffer>()  // wc
+                                  .Arg<ffi::AnyBuffer>()  // wthr (per list entry, or the one threshold)
+                                  .Arg<ffi::AnyBuffer>()  // wlen
+                                  .Arg<ffi::AnyBuffer>()  // clock
+                                  .Arg<ffi::AnyBuffer>()  // thr (per element, or the one threshold)
+                                  .Arg<ffi::AnyBuffer>()  // rowpar (4, n)
+                                  .Arg<ffi::AnyBuffer>()  // par (6,)
+                                  .Arg<ffi::AnyBuffer>()  // seed (2,)
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()  // jumps (n, 2) float64
+                                  .Ret<ffi::AnyBuffer>());  // stats: (overflow, yields, copied buffers)

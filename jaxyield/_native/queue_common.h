@@ -1,0 +1,69 @@
+// Pieces shared by the native yield queues (thermal_queue.cc, athermal_queue.cc): the
+// queued-clock sentinel, the random stream, the time a linear path spends above a
+// threshold, and the in-place output buffers of aliased arguments.
+
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+#include <algorithm>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace jy {
+
+namespace ffi = xla::ffi;
+
+constexpr float BIG = 3.0e38f;  // clock of an element queued to yield in this step
+
+// time a linear path from x0 to x1 (taking dur) spends at |x| > lc
+inline float above_time(float x0, float x1, float dur, float lc) {
+  float ad = std::max(std::fabs(x1 - x0), 1e-30f);
+  float up = std::min(std::max((std::max(x0, x1) - lc) / ad, 0.0f), 1.0f);
+  float lo = std::min(std::max((-lc - std::min(x0, x1)) / ad, 0.0f), 1.0f);
+  return dur * (up + lo);
+}
+
+// splitmix64 seeded xoshiro256** (a stream per call from the step's key words)
+struct Rng {
+  uint64_t s[4];
+  static uint64_t splitmix(uint64_t& z) {
+    uint64_t r = (z += 0x9E3779B97F4A7C15ULL);
+    r = (r ^ (r >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    r = (r ^ (r >> 27)) * 0x94D049BB133111EBULL;
+    return r ^ (r >> 31);
+  }
+  explicit Rng(uint64_t seed) {
+    for (auto& v : s) v = splitmix(seed);
+  }
+  static uint64_t rotl(uint64_t v, int r) { return (v << r) | (v >> (64 - r)); }
+  uint64_t next() {
+    uint64_t out = rotl(s[1] * 5, 7) * 9, t = s[1] << 17;
+    s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45);
+    return out;
+  }
+  float exponential() {  // Exp(1) from a uniform on (0, 1) (32 bits), in float: the clocks are float32
+    const float u = static_cast<float>((static_cast<double>(next() >> 32) + 0.5) * 0x1.0p-32);
+    return 0.0f - std::log(u);  // +0 where u rounds to 1
+  }
+  int32_t below(int32_t m) {  // uniform on [0, m)
+    return static_cast<int32_t>(((next() >> 32) * static_cast<uint64_t>(m)) >> 32);
+  }
+};
+
+// the output buffer of an aliased argument: XLA normally hands over the same memory; where
+// it did not (the input still live elsewhere), the input is copied first
+template <typename T>
+T* inplace(ffi::AnyBuffer in, ffi::Result<ffi::AnyBuffer> out, int& copies) {
+  T* dst = out->typed_data<T>();
+  const T* src = in.typed_data<T>();
+  if (dst != src) {
+    std::memcpy(dst, src, in.size_bytes());
+    ++copies;
+  }
+  return dst;
+}
+
+}  // namespace jy
