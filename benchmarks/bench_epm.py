@@ -3,7 +3,8 @@
 Cases (gdot, ltilde) = (1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421); the
 paper scheme (Dt = 0.05, the reference) and ours at three accuracy settings (dl_max, h_max)
 = (1e-2, 10) coarse, (2.5e-3, 10) unpredicted (the earlier default), (1e-2, 10)
-with the stress jumps predicted (the default), (5e-4, 1) fine.  Strain windows (saved every
+with the stress jumps predicted (the default; also on the XLA yield queue, the others running
+the default queue, native on the CPU), (5e-4, 1) fine.  Strain windows (saved every
 0.005): 3.0 at gdot = 1e-2 (the brittle drop is at strain ~1.3, the steady state after),
 2.0 at gdot = 1e-4 (drop at ~1.27 / peak at ~1.0, then part of the steady state).
 
@@ -37,7 +38,7 @@ errors at gdot = 1e-4 come from both methods at a reduced size the paper can aff
 (--small-elements, default M = 2000), rows labelled with their M.
 
     python benchmarks/bench_epm.py [--elements M] [--seeds K] [--strain-max S] [--quick]
-                                [--estimate-slow] [--out FILE]
+                                [--estimate-slow] [--cases 1,2,3,4] [--out FILE]
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ CASES = [(1e-2, 0.0562), (1e-2, 0.421), (1e-4, 0.0562), (1e-4, 0.421)]
 # (jaxyield.epm.FAST_DEFAULTS); "unpredicted" is the default before that
 FAST = [("coarse", 1e-2, 10.0, 0.0, 1e-2), ("unpredicted", 2.5e-3, 10.0, 0.0, 2.5e-3),
         ("default", 1e-2, 10.0, 0.3, 2.5e-3), ("fine", 5e-4, 1.0, 0.0, 5e-4)]
+# the rows above run the default yield queue (native on the CPU); the default setting also on the XLA queue
+XLA_ROW = ("default, XLA queue", 1e-2, 10.0, 0.3, 2.5e-3)
 N = 20
 DT = 0.05
 DSTRAIN = 0.005
@@ -179,9 +182,11 @@ def ensemble_block(case, m, strain, k, repeats, floor, estimate_only=False, esti
         rows.append(row(case, m, strain, "paper (estimated)", f"Dt {DT:g}", paper_wall,
                         kind=f"estimated: {1e3 * per_step:.3g} ms/step x steps",
                         ms_per_step=1e3 * per_step, steps=float(paper_steps(gdot, strain))))
-    for name, dl, hm, pr, lag in FAST:
+    for name, dl, hm, pr, lag in FAST + [XLA_ROW]:
+        queue = "xla" if "XLA" in name else None
         log(f"{tag}: ours, {name} (dl_max {dl:g}, h_max {hm:g}, predict {pr:g}, lag_max {lag:g}), {k} seeds")
-        exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm, predict=pr, lag_max=lag)
+        exe, tc = compiled(p, strain, m, "fast", keys_fast, dl_max=dl, h_max=hm, predict=pr, lag_max=lag,
+                           queue=queue)
         r, w, walls = timed_exe(exe, keys_fast, repeats)
         st = stats(strain, r)
         rows.append(row(case, m, strain, f"ours, {name}", f"dl {dl:g}, h {hm:g}" + (f", predict {pr:g}, lag {lag:g}" if pr else ""), w / k, st, ref,
@@ -233,6 +238,8 @@ def main(argv=None):
                     help="skip the second paper ensemble (noise floor of the errors)")
     ap.add_argument("--quick", action="store_true",
                     help="smoke test: M=2000 (1e-4 errors at M=500), 2 seeds, 2 repeats, short windows")
+    ap.add_argument("--cases", default=None,
+                    help="comma-separated case numbers 1-4 of CASES (default: all)")
     ap.add_argument("--out", default="out/bench_epm.md")
     a = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -250,7 +257,11 @@ def main(argv=None):
     floor = not a.no_floor
     cmd = "python benchmarks/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
-    for case in CASES:
+    try:
+        cases = CASES if a.cases is None else [CASES[int(i) - 1] for i in a.cases.split(",") if int(i) >= 1]
+    except (ValueError, IndexError):
+        ap.error(f"--cases must be numbers 1-{len(CASES)}, comma-separated (got {a.cases!r})")
+    for case in cases:
         gdot, _ = case
         slow = gdot < 1e-3
         strain = grid(windows[gdot])
@@ -258,7 +269,7 @@ def main(argv=None):
                                estimate=a.estimate_slow)
         if slow:
             rows += ensemble_block(case, m_small, grid(small_window), k, repeats, floor)
-        if case != CASES[-1]:  # partial results survive an interrupted run
+        if case != cases[-1]:  # partial results survive an interrupted run
             write(a.out, cmd, rows, time.perf_counter() - t_start, m, m_small, k, repeats, final=False)
     total = time.perf_counter() - t_start
     text = write(a.out, cmd, rows, total, m, m_small, k, repeats, final=True)

@@ -84,14 +84,33 @@ def keys_for(seed, seeds):
     return jax.random.split(jax.random.PRNGKey(seed), seeds)
 
 
-def run_seeds(kind, static, solve_one, p, keys, strain, batch, compiler_options=None):
+def bucket(seeds):
+    """The batch a sequential stepper compiles for ``seeds`` members: the next power of two
+    from 2 (1 and 2 seeds share one program, 3 and 4 the next, ...), so that a user
+    changing the seed count reuses a compiled program."""
+    return max(2, 1 << max(0, int(seeds) - 1).bit_length())
+
+
+def run_seeds(kind, static, solve_one, p, keys, strain, batch, compiler_options=None, sequential=False):
     """Every seed of one state point through one compiled kernel: ``solve_one(p, key,
     strain) -> Curves`` vmapped over keys in batches of ``batch`` (the last padded by
-    repeating its key), compiled once per (kind, static, shapes).  Returns (Curves of
-    numpy arrays over the len(keys) seeds, compile seconds)."""
+    repeating its key), compiled once per (kind, static, shapes).  sequential (members run
+    one after another under vmap: the fast ensemble steppers): one batch of
+    :func:`bucket` (seeds) members, the padding members given a save grid of zeros, on
+    which they take no step (they cost their initial state, about 1% of a run).  Returns
+    (Curves of numpy arrays over the len(keys) seeds, compile seconds)."""
     import jax.numpy as jnp
 
     seeds = keys.shape[0]
+    if sequential:
+        size = bucket(seeds)
+        padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], size - seeds, 0)])
+        grids = jnp.stack([jnp.asarray(strain)] * seeds + [jnp.zeros_like(jnp.asarray(strain))] * (size - seeds))
+        fn = jax.vmap(solve_one, in_axes=(None, 0, 0))
+        exe, comp = compiled(kind, static + ("bucket",), fn, p, padded, grids, out=lambda leaves: Curves(*leaves),
+                             compiler_options=compiler_options)
+        run = jax.tree_util.tree_map(np.asarray, exe(p, padded, grids))
+        return jax.tree_util.tree_map(lambda a: a[:seeds], run), comp
     n_batches = -(-seeds // batch)
     padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - seeds, 0)])
     fn = jax.vmap(solve_one, in_axes=(None, 0, None))

@@ -116,7 +116,8 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
 
     method="fast" (default, as in :func:`run_epm`): our continuous-time active-set scheme
     (:mod:`jaxyield._ensemble_fast`); keyword options there (h_max [tau0], dl_max: most strain
-    of any streamline per step, lag_max, predict, max_steps, ...; defaults FAST_DEFAULTS).  method="paper": fixed Dt = ``dt``
+    of any streamline per step, lag_max, predict, max_steps, queue ("auto", the default:
+    the native queue where it can run, "native" or "xla"), ...; defaults FAST_DEFAULTS).  method="paper": fixed Dt = ``dt``
     (refused where unstable, see :func:`check_paper_stability`); ``chunk``: yields
     processed per inner iteration.  observe (paper method only): a function
     ``observe(p, state) -> pytree`` evaluated on the :class:`EPMState` at every save after
@@ -130,7 +131,7 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
     if method == "fast":
         if observe is not None:
             raise ValueError("observe applies to method='paper' only")
-        cfg = tuple(sorted({**FAST_DEFAULTS, **fast}.items()))
+        cfg = tuple(sorted({**FAST_DEFAULTS, **fast, "queue": resolve_queue(fast.get("queue"))}.items()))
         return _ensemble.fast_solver(n, m, homogeneous, cfg)(p, epm_law(p), key, strain)
     if fast:
         raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
@@ -338,7 +339,8 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
     budget = V.number("memory_budget", memory_budget, lo=state)
     batch = seeds if core == "fast" else batch_size(seeds, state, budget)
     curves, comp = run_seeds("epm-" + core, (n, m, homogeneous) + tuple(sorted(opts.items())), one, p, keys,
-                             strain, batch, _ensemble.FAST_COMPILER_OPTIONS if core == "fast" else None)
+                             strain, batch, _ensemble.FAST_COMPILER_OPTIONS if core == "fast" else None,
+                             sequential=core == "fast")
     cfg = dict(homogeneous=homogeneous, method=method, streamlines=n, elements=m)
     if core == "fast":
         cfg.update(queue=opts["queue"])

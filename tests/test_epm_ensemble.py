@@ -185,3 +185,19 @@ def test_batch_larger_than_memory_budget_is_split():
     np.testing.assert_array_equal(np.asarray(split.stress), np.asarray(whole.stress))
     with pytest.raises(ValueError, match="memory_budget"):
         epm.run_epm(1e-2, 0.1, memory_budget=10.0, **kw)
+
+
+def test_seed_counts_share_compiled_programs_by_bucket():
+    """The fast stepper compiles one program per power-of-two bucket of seeds (1 and 2 share
+    one, 3 and 4 the next): a seed count in a bucket already compiled reuses it, and the
+    runs padded to the bucket (members on a save grid of zeros) are the same each time."""
+    from jaxyield._runner import bucket
+
+    assert [bucket(s) for s in (1, 2, 3, 4, 5, 8, 9, 50)] == [2, 2, 4, 4, 8, 8, 16, 64]
+    kw = dict(streamlines=4, elements=500, strain_max=1.0, seed=7)
+    two = epm.run_epm(1e-2, 0.1, seeds=2, **kw)
+    one = epm.run_epm(1e-2, 0.1, seeds=1, **kw)
+    assert one.compile_s == 0.0 and np.all(np.asarray(one.n_steps) > 0)
+    again = epm.run_epm(1e-2, 0.1, seeds=1, **kw)
+    np.testing.assert_array_equal(np.asarray(one.stress), np.asarray(again.stress))
+    assert two.stress.shape[0] == 2 and one.stress.shape[0] == 1

@@ -217,5 +217,6 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
     one = lambda q, k, s: solve_sgr(q, k, s, streamlines=n, elements=m, method=method,
                                     homogeneous=homogeneous, **opts)
     curves, comp = run_seeds("sgr-" + method, (n, m, homogeneous) + tuple(sorted(opts.items())), one, p, keys,
-                             strain, batch, FAST_COMPILER_OPTIONS if method == "fast" else None)
+                             strain, batch, FAST_COMPILER_OPTIONS if method == "fast" else None,
+                             sequential=method == "fast")
     return Solved(trim(curves, t_real), cfg, comp)
