@@ -11,10 +11,11 @@ One case per protocol at gdot = 1e-2 (so the paper's step is exactly Dt = 0.05 =
   (1e-2, 10, 0, 1e-2) coarse, (2.5e-3, 10, 0, 2.5e-3) unpredicted (the earlier
   default), (1e-2, 10, 0.3, 2.5e-3) default (jaxyield.sgr.FAST_DEFAULTS: the step's
   stress jumps predicted), (5e-4, 1, 0, 5e-4) fine.  --cases picks a subset.
-  Ageing's default has lag_max 1e-3 (jaxyield.sgr.AGE_FAST_DEFAULTS); it runs these four
-  settings on the XLA thermal yield queue (queue="xla"), and adds the row "ours, default,
-  native queue": the same settings on the native queue (jaxyield._native), at both sizes,
-  so the two queues' speeds and errors stand side by side at one physics.
+  Ageing's default has lag_max 1e-3 (jaxyield.sgr.AGE_FAST_DEFAULTS).  The four settings
+  run on the XLA yield queue (queue="xla"), and every case adds the row "ours, default,
+  native queue": the same settings on the native queue (jaxyield._native: thermal for
+  ageing, athermal for quench and cooling), at both sizes, so the two queues' speeds and
+  errors stand side by side at one physics.
 
 Per row: wall time per run (warm: Run.wall_s - Run.compile_s, so compilation is excluded;
 a batch of K seeds divided by K; the paper: median of the reference and the
@@ -112,8 +113,8 @@ def setting(dl, hm, pr, lag=None):
 
 
 def queue_opts(case):
-    """Ageing's settings rows run the XLA thermal queue (the default picks the native one)."""
-    return dict(queue="xla") if case[0] == "age" else {}
+    """The settings rows run the XLA yield queue (the default picks the native one)."""
+    return dict(queue="xla")
 
 
 def fast_rows(case):
@@ -129,8 +130,8 @@ def default_row(case):
 
 
 def native_default(case, m, k, window, repeats):
-    """Ageing's default settings on the native queue: (runs, warm wall of a batch, warm
-    walls, the setting, the queue that ran)."""
+    """The default settings on the native queue: (runs, warm wall of a batch, warm walls,
+    the setting, the queue that ran)."""
     _, dl, hm, pr, lag = default_row(case)
     rf, w, ws = timed_batch(lambda: run(case, "fast", m, k, SEED_OURS, window, queue="native"), repeats)
     assert all(rf.config[k] == v for k, v in dict(dl_max=dl, h_max=hm, predict=pr, lag_max=lag).items()), rf.config
@@ -241,13 +242,13 @@ def case_block(case, m, k, repeats, floor, big, short_steps, big_budget, measure
         log(f"{tag}: ours, {name}: {w / k:.3g} s/run (warm batches {[round(x, 2) for x in ws]} s), ok={st['ok']}")
         if name == "default":
             default_wall = w / k
-    if case[0] == "age":  # the default settings on the native thermal queue (beside the XLA one's rows)
-        rf, w, ws, st_name, q = native_default(case, m, k, window, repeats)
-        st = stats(rf)
-        rows.append(row(case, m, window, f"ours, default, {q} queue", st_name, w / k, st, ref,
-                        compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k),
-                        xla_over_native=ratio(default_wall, w / k)))
-        log(f"{tag}: ours, default, {q} queue: {w / k:.3g} s/run (XLA {default_wall:.3g}), ok={st['ok']}")
+    # the default settings on the native queue (beside the XLA one's rows)
+    rf, w, ws, st_name, q = native_default(case, m, k, window, repeats)
+    st = stats(rf)
+    rows.append(row(case, m, window, f"ours, default, {q} queue", st_name, w / k, st, ref,
+                    compile_s=rf.compile_s, walls=[x / k for x in ws], ratio=ratio(paper_wall, w / k),
+                    xla_over_native=ratio(default_wall, w / k)))
+    log(f"{tag}: ours, default, {q} queue: {w / k:.3g} s/run (XLA {default_wall:.3g}), ok={st['ok']}")
     if big:
         rows += big_block(case, big, repeats, short_steps, default_wall * big / m, big_budget, (calib, m),
                           measure_paper)
@@ -311,13 +312,13 @@ def big_block(case, mb, repeats, short_steps, predicted, big_budget, calib, meas
                     timing="measured, 1 seed", compile_s=rf.compile_s, walls=ws, ratio=ratio(paper_wall, w),
                     ratio_est_lo=ratio(est, w), ratio_est_hi=ratio(est_hi, w)))
     log(f"{tag}: ours: {w:.3g} s/run, ok={bool(np.all(rf.ok))}")
-    if protocol == "age":
-        log(f"{tag}: ours, {name}, native queue, 1 seed")
-        rx, wx, wxs, st_name, q = native_default(case, mb, 1, window, 1)
-        rows.append(row(case, mb, window, f"ours, {name}, {q} queue", st_name, wx, stats(rx),
-                        timing="measured, 1 seed", compile_s=rx.compile_s, walls=wxs, ratio=ratio(paper_wall, wx),
-                        ratio_est_lo=ratio(est, wx), ratio_est_hi=ratio(est_hi, wx), xla_over_native=ratio(w, wx)))
-        log(f"{tag}: ours, native queue: {wx:.3g} s/run (XLA {w:.3g}: {w / wx:.3g}x), ok={bool(np.all(rx.ok))}")
+    # the default settings on the native queue
+    log(f"{tag}: ours, {name}, native queue, 1 seed")
+    rx, wx, wxs, st_name, q = native_default(case, mb, 1, window, 1)
+    rows.append(row(case, mb, window, f"ours, {name}, {q} queue", st_name, wx, stats(rx),
+                    timing="measured, 1 seed", compile_s=rx.compile_s, walls=wxs, ratio=ratio(paper_wall, wx),
+                    ratio_est_lo=ratio(est, wx), ratio_est_hi=ratio(est_hi, wx), xla_over_native=ratio(w, wx)))
+    log(f"{tag}: ours, native queue: {wx:.3g} s/run (XLA {w:.3g}: {w / wx:.3g}x), ok={bool(np.all(rx.ok))}")
     return rows
 
 

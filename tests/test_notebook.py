@@ -12,10 +12,10 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 ALL = sorted(NOTEBOOKS.glob("*.ipynb"))
 each = pytest.mark.parametrize("notebook", ALL, ids=[p.stem for p in ALL])
-# Executing a notebook costs a fresh kernel and its own compilations: 70-110 s for these three
-# on 2 cores (60-80 s for the other two), too much for the default suite.  `make test-slow` runs them; the default
-# suite runs the other notebooks (and checks every notebook's form above and below).
-SLOW_TO_RUN = {"02_epm", "03_phase_diagrams", "05_stability_and_fitting"}
+# Executing a notebook costs a fresh kernel and its own compilations: 70-110 s for the first
+# three on 2 cores, 30-40 s for SGR's, too much for the default suite.  `make test-slow` runs them;
+# the default suite runs the fluidity notebook (and checks every notebook's form above and below).
+SLOW_TO_RUN = {"02_epm", "03_phase_diagrams", "05_stability_and_fitting", "04_sgr"}
 each_run = pytest.mark.parametrize(
     "notebook", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW_TO_RUN else p for p in ALL],
     ids=[p.stem for p in ALL])

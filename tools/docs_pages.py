@@ -266,6 +266,16 @@ def _phase(name, d):
     return out + _table(d["rows"], bench_phase.COLUMNS)
 
 
+def _versus(name, d):
+    import bench_versus
+
+    out = [f"`{d['command']}`; {_when(name, d)}. Each case's CLI phase diagram in a fresh process with an "
+           f"empty compile cache, in a worktree of {d['base']} (its own venv, made by its own `make venv`) and "
+           f"in this checkout ({d['new']}), one after the other on this machine (median of {d['repeats']}).", ""]
+    out += [f"- {n}" for n in d.get("notes", [])] + ([""] if d.get("notes") else [])
+    return out + _table(d["rows"], bench_versus.COLUMNS)
+
+
 def _fit(name, d):
     pts = ", ".join(f"({g:g}, {t:g})" for g, t in d["points"])
     out = [f"`make bench-fit` (`python benchmarks/bench_fit.py --repeats 7`); {_when(name, d)}.", "",
@@ -323,9 +333,11 @@ BENCHES = [  # (file, section title, renderer)
     ("bench_fluidity_homogeneous.json", "Fluidity: the homogeneous solve", _fluidity),
     ("bench_fluidity_brittle.json", "Fluidity: fast against the paper's scheme at brittle points", _brittle),
     ("bench_epm.json", "Elastoplastic model: speed against error", _epm),
+    ("bench_epm_queue.json", "Elastoplastic model: both yield queues at γ̇̄ = 1e-2", _epm),
     ("bench_sgr.json", "SGR: speed against error, quench and cooling", _sgr_athermal),
     ("bench_sgr_age.json", "SGR: thermal ageing on both yield queues", _sgr),
     ("bench_phase.json", "Phase diagrams end to end", _phase),
+    ("bench_versus.json", "Phase diagrams against an earlier commit", _versus),
     ("bench_fit.json", "Gradients and fits", _fit),
     ("bench_posterior.json", "Posteriors of curve fits", _posterior),
 ]

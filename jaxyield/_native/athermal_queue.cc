@@ -88,6 +88,7 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
   const float* margin = rowpar + 3 * n;
   const float h = par[0], tau0 = par[1], w = par[2], decay_rate = par[3], k = par[4], xg = par[5];
   const float kw[3] = {-1.0f, 2.0f, -1.0f};
+  const float h_tau0 = h / tau0;
   Rng rng((static_cast<uint64_t>(seed[0]) << 32) | seed[1]);
   auto thr_at = [&](int64_t e) { return per_element ? thr[e] : thr[0]; };
   auto lc_at = [&](int64_t tp) { return per_element ? wthr[tp] : wthr[0]; };
@@ -139,16 +140,31 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
       if (per_element) __builtin_prefetch(&thr[tgt]);
     }
   };
-  // phase 1: every member along its unkicked path over [0, h]
+  // phase 1: every member along its unkicked path over [0, h].  Most of the list stays
+  // below threshold all step (no time above it: its clock is unchanged), so a first pass
+  // without branches lists the others, and only they are decided (a branch per entry,
+  // taken at random, cost more than the arithmetic)
+  thread_local std::vector<int32_t> cand;
+  cand.resize(static_cast<size_t>(wlen) + 1);
+  int64_t nc = 0;
   for (int64_t j = 0; j < wlen; ++j) {
     const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1));
     const float x1 = wl[j] + ge[row];
     const float x0 = x1 - gd[row] * h;
+    cand[nc] = static_cast<int32_t>(j);
+    nc += std::max(std::fabs(x0), std::fabs(x1)) > lc_at(j) ? 1 : 0;
+  }
+  for (int64_t c = 0; c < nc; ++c) {
+    const int64_t j = cand[c];
+    const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1));
+    const float x1 = wl[j] + ge[row];
+    const float x0 = x1 - gd[row] * h;
     const float lc = lc_at(j);
-    // most of the list stays below threshold all step (no time above it: clock unchanged)
-    if (std::max(std::fabs(x0), std::fabs(x1)) <= lc) continue;
     const float ck = wc[j];
-    const float left = ck - above_time(x0, x1, h, lc) / tau0;
+    // in a band most of them are above threshold all step: the time above is the step (what
+    // above_time gives there to the bit), without its divisions
+    const bool above_all = std::min(x0, x1) >= lc || std::max(x0, x1) <= -lc;
+    const float left = ck - (above_all ? h_tau0 : above_time(x0, x1, h, lc) / tau0);
     if (left <= 0.0f) {
       wc[j] = BIG;
       push(static_cast<int32_t>(j), std::min(entry_time(x0, x1, h, lc) + ck * tau0, h));
