@@ -426,9 +426,12 @@ print("fallback ok")
 """
 
 
+@pytest.mark.slow
 def test_ageing_falls_back_to_the_xla_queue_without_the_kernel():
-    """Where the native kernel is unavailable (here: turned off), ageing's default runs the
-    XLA queue with the same step settings, and asking for native is a clear ValueError."""
+    """Where the native kernel is unavailable (here: turned off in a fresh process), ageing's
+    default runs the XLA queue with the same step settings, and asking for native is a clear
+    ValueError.  (The default suite checks the same choice in this process:
+    tests/test_native.py::test_auto_takes_the_xla_queue_off_the_cpu.)"""
     import os
     import subprocess
     import sys
