@@ -97,7 +97,7 @@ def run_seeds(kind, static, solve_one, p, keys, strain, batch, compiler_options=
     repeating its key), compiled once per (kind, static, shapes).  sequential (members run
     one after another under vmap: the fast ensemble steppers): one batch of
     :func:`bucket` (seeds) members, the padding members given a save grid of zeros, on
-    which they take no step (they cost their initial state, about 1% of a run).  Returns
+    which they take no step (they cost only drawing their initial state).  Returns
     (Curves of numpy arrays over the len(keys) seeds, compile seconds)."""
     import jax.numpy as jnp
 

@@ -103,6 +103,22 @@ def _element_strains(st):
     return l
 
 
+def _check_books(st):
+    """The bookkeeping after steps: there were yields, each streamline's lsum equals the sum
+    over its elements, slot and the watch list point at each other, the list's clocks are
+    finite and non-negative.  Returns those clocks."""
+    assert float(jnp.sum(jnp.abs(st.jump))) > 0
+    rows = _element_strains(st).reshape(N, M).astype(np.float64).sum(axis=1)
+    np.testing.assert_allclose(np.asarray(st.lsum), rows, rtol=0, atol=2e-3)
+    wlen = int(st.wlen)
+    wi, slot = np.asarray(st.wi)[:wlen], np.asarray(st.slot)
+    np.testing.assert_array_equal(slot[wi], np.arange(wlen))
+    assert np.sum(slot >= 0) == wlen
+    wc = np.asarray(st.wc)[:wlen]
+    assert np.all(np.isfinite(wc)) and np.all(wc >= 0)
+    return wc
+
+
 def test_native_step_keeps_the_books(young):
     """After native steps: each streamline's running sum of strains (lsum, updated from the
     step's jumps) equals the sum over its elements; slot and the watch list point at each
@@ -112,16 +128,9 @@ def test_native_step_keeps_the_books(young):
         for i in range(3):
             st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(100 + i)).astype(jnp.uint32))
             assert bool(ok)
-        assert float(jnp.sum(jnp.abs(st.jump))) > 0  # there were yields
-        rows = _element_strains(st).reshape(N, M).astype(np.float64).sum(axis=1)
-        np.testing.assert_allclose(np.asarray(st.lsum), rows, rtol=0, atol=2e-3)
-        wlen = int(st.wlen)
-        wi, slot = np.asarray(st.wi)[:wlen], np.asarray(st.slot)
-        np.testing.assert_array_equal(slot[wi], np.arange(wlen))
-        assert np.sum(slot >= 0) == wlen
-        wc = np.asarray(st.wc)[:wlen]
-        assert np.all(np.isfinite(wc)) and np.all(wc >= 0) and np.all(np.asarray(st.clock) >= 0)
-        assert np.all(np.asarray(st.wthr)[:wlen] > 0) and np.all(np.asarray(st.thr) > 0)
+        _check_books(st)
+        assert np.all(np.asarray(st.clock) >= 0)
+        assert np.all(np.asarray(st.wthr)[:int(st.wlen)] > 0) and np.all(np.asarray(st.thr) > 0)
 
 
 def test_native_and_xla_queues_agree_step_by_step(young):
@@ -194,17 +203,10 @@ def test_native_athermal_step_keeps_the_books(athermal):
         for i in range(3):
             st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(200 + i)).astype(jnp.uint32))
             assert bool(ok)
-        assert float(jnp.sum(jnp.abs(st.jump))) > 0
-        rows = _element_strains(st).reshape(N, M).astype(np.float64).sum(axis=1)
-        np.testing.assert_allclose(np.asarray(st.lsum), rows, rtol=0, atol=2e-3)
-        wlen = int(st.wlen)
-        wi, slot = np.asarray(st.wi)[:wlen], np.asarray(st.slot)
-        np.testing.assert_array_equal(slot[wi], np.arange(wlen))
-        assert np.sum(slot >= 0) == wlen
-        wc = np.asarray(st.wc)[:wlen]
-        assert np.all(np.isfinite(wc)) and np.all(wc >= 0) and np.all(wc < 0.5 * F.BIG)
+        wc = _check_books(st)
+        assert np.all(wc < 0.5 * F.BIG)  # nothing left marked as queued
         if np.ndim(st.wthr):
-            assert np.all(np.asarray(st.wthr)[:wlen] > 0)
+            assert np.all(np.asarray(st.wthr)[:int(st.wlen)] > 0)
 
 
 def test_native_and_xla_athermal_queues_agree_step_by_step(athermal):
