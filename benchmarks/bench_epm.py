@@ -258,8 +258,11 @@ def main(argv=None):
     cmd = "python benchmarks/bench_epm.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = []
     try:
-        cases = CASES if a.cases is None else [CASES[int(i) - 1] for i in a.cases.split(",") if int(i) >= 1]
-    except (ValueError, IndexError):
+        picks = None if a.cases is None else [int(i) for i in a.cases.split(",")]
+        if picks is not None and not all(1 <= i <= len(CASES) for i in picks):
+            raise ValueError
+        cases = CASES if picks is None else [CASES[i - 1] for i in picks]
+    except ValueError:
         ap.error(f"--cases must be numbers 1-{len(CASES)}, comma-separated (got {a.cases!r})")
     for case in cases:
         gdot, _ = case
