@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: venv demo test test-slow docs notebooks lab bench bench-brittle bench-epm bench-phase bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
+.PHONY: venv demo test test-slow docs notebooks lab bench bench-brittle bench-epm bench-phase bench-versus bench-sgr bench-fit figures figures-epm figures-sgr figures-sgr-planes figures-stability clean
 
 venv: $(STAMP)
 
@@ -59,6 +59,11 @@ bench-epm: $(STAMP)
 # scaling with points, devices and Dask workers, and the paper scheme's estimated cost
 bench-phase: $(STAMP)
 	$(BIN)/python benchmarks/bench_phase.py --out out
+
+# Fig. 5, one EPM point and Fig. 3 end to end against an earlier commit (688610d; a worktree
+# with its own venv under out/versus), one after the other: docs/benchmarks.md
+bench-versus: $(STAMP)
+	$(BIN)/python benchmarks/bench_versus.py --out out/bench_versus.md
 
 figures: $(STAMP)
 	$(BIN)/python scripts/fig2_fluidity.py --out out
