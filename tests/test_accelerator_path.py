@@ -30,7 +30,9 @@ RUNS = [pytest.param("fluidity", 1e-2, 1e4, dict(streamlines=8), marks=pytest.ma
 @pytest.fixture
 def programs(monkeypatch):
     """The (kind, fn, args) of every program compiled while the fixture is active, from an
-    empty in-process cache."""
+    empty in-process cache (and empty JAX trace caches: a library function traced earlier in
+    the process under other settings would otherwise be reused as it was)."""
+    jax.clear_caches()
     seen = []
     compile_ = _runtime._compile
 
@@ -44,7 +46,9 @@ def programs(monkeypatch):
 
 
 def _export_for_cuda(fn, args):
-    with _runtime.x64():
+    """The program as a default run traces it (float64, equinox's checks as NaN results:
+    see jaxyield._runtime), lowered for CUDA."""
+    with _runtime.x64(), _runtime._errors_as_nan():
         return jax.export.export(jax.jit(fn), platforms=["cuda"])(*args).mlir_module()
 
 
