@@ -174,6 +174,12 @@ QUEUES = ("auto", "native", "xla")
 DEFAULT_QUEUE = "auto"
 
 
+def queue_that_runs(queue):
+    """The yield queue that runs here for the option ``queue`` (None: DEFAULT_QUEUE):
+    "native" or "xla"."""
+    return "native" if resolve_queue(DEFAULT_QUEUE if queue is None else queue) else "xla"
+
+
 def resolve_queue(queue):
     """Whether a run uses the native queue, for the option ``queue`` (see solve)."""
     from . import _native

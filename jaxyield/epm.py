@@ -131,7 +131,7 @@ def solve_epm(p: EPMParams, key, strain, *, method="fast", streamlines=20, eleme
     if method == "fast":
         if observe is not None:
             raise ValueError("observe applies to method='paper' only")
-        cfg = tuple(sorted({**FAST_DEFAULTS, **fast, "queue": resolve_queue(fast.get("queue"))}.items()))
+        cfg = tuple(sorted({**FAST_DEFAULTS, **fast, "queue": _ensemble_fast.queue_that_runs(fast.get("queue"))}.items()))
         return _ensemble.fast_solver(n, m, homogeneous, cfg)(p, epm_law(p), key, strain)
     if fast:
         raise ValueError(f"options {sorted(fast)} apply to method='fast' only")
@@ -159,19 +159,12 @@ def check_sweep(p, method, streamlines, options):
             _ensemble_fast.resolve_queue(options["queue"])
 
 
-def resolve_queue(queue):
-    """The fast method's yield queue that runs here for the option ``queue`` (None: the
-    default, DEFAULT_QUEUE): "native" or "xla"."""
-    native = _ensemble_fast.resolve_queue(_ensemble_fast.DEFAULT_QUEUE if queue is None else queue)
-    return "native" if native else "xla"
-
-
 def resolve_sweep_options(p, method, options):
     """A sweep's options with the fast method's yield queue made explicit (recorded per
     run, not part of a store's physics)."""
     if method != "fast":
         return options
-    return dict(options, queue=resolve_queue(options.get("queue")))
+    return dict(options, queue=_ensemble_fast.queue_that_runs(options.get("queue")))
 
 
 def run_cost(p, strain_max):
@@ -329,7 +322,7 @@ def runner(model, p, *, homogeneous, method, seeds, seed, strain_max, dstrain, s
     if core == "fast":
         opts = dict(FAST_DEFAULTS, **_ensemble.fast_options(h_max=h_max, dl_max=dl_max, lag_max=lag_max,
                                                             predict=predict),
-                    max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2), queue=resolve_queue(queue))
+                    max_steps=V.integer("max_steps", max_steps, lo=1, hi=2**31 - 2), queue=_ensemble_fast.queue_that_runs(queue))
     else:
         opts = dict(chunk=chunk, dt=V.number("dt", dt, lo=0, lo_open=True))
         check_paper_stability(p, opts["dt"])

@@ -53,9 +53,8 @@ def fast_config(p, fast):
     where it cannot run."""
     fast = {k: v for k, v in fast.items() if v is not None}
     queue = fast.pop("queue", None)
-    native = _ensemble_fast.resolve_queue(AGE_QUEUE if queue is None else queue)
     defaults = AGE_FAST_DEFAULTS if p.protocol == "age" else FAST_DEFAULTS
-    return {**defaults, **fast, "queue": "native" if native else "xla"}
+    return {**defaults, **fast, "queue": _ensemble_fast.queue_that_runs(AGE_QUEUE if queue is None else queue)}
 
 
 def solve_sgr(p: SGRParams, key, strain, *, method="fast", streamlines=20, elements=80_000,
