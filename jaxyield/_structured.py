@@ -23,6 +23,7 @@ import jax
 import jax.lax as lax
 import jax.numpy as jnp
 import lineax as lx
+import optimistix as optx
 
 
 class _State(eqx.Module):
@@ -168,3 +169,19 @@ class StructuredSolver(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return True
+
+
+class StageChord(optx.Chord):
+    """Chord iterations that start from the state handed over in ``options["init_state"]``.
+
+    diffrax's ESDIRK solvers (Kvaerno5) compute the Jacobian state once a step, at the
+    second stage, and pass it to every later stage's root find that way; optimistix's
+    Chord ignores the option and linearises and factorises again at every stage (for
+    :class:`StructuredSolver`: ten Jacobian products and a probe each time).  Without the
+    option this is Chord itself."""
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        state = options.get("init_state") if options else None
+        if state is not None:
+            return state
+        return super().init(fn, y, args, options, f_struct, aux_struct, tags)

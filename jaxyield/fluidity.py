@@ -42,7 +42,8 @@ from . import observables as obs
 from ._flow import force_balance, total_stress
 from ._runtime import as_f64 as _f64
 from ._runtime import check_strain, compiled, require_x64, save_grid
-from ._structured import StructuredSolver
+from ._brownian import DyadicBrownianPath
+from ._structured import StageChord, StructuredSolver
 from .results import Curves, make_curves, solver_status, trim
 
 TAU_FLOOR = 1e-3  # [tau0]: the least tw accepted (tau = 0 is singular: sigma/tau)
@@ -318,6 +319,7 @@ def _fast_mode_path(p, key, ts):
     return jnp.concatenate([z0[None], zs])
 
 
+BROWNIAN_DEPTH = 30
 _SCHEMES = {"euler": (dfx.ImplicitEuler, 1.5), "kvaerno5": (dfx.Kvaerno5, 5.0)}
 
 
@@ -332,10 +334,10 @@ def _solve_fast(p, key, strain, n, rtol, dstrain_max, max_steps, scheme="kvaerno
     phi = jnp.cos(jnp.pi * _cells(n))
     k_slow, k_fast = jax.random.split(key)
     zs = _fast_mode_path(p, k_fast, ts)
-    # The Brownian path is resolved to a strain of 1e-6, far below any accepted step.
-    bm = dfx.VirtualBrownianTree(ts[0], ts[-1], tol=1e-6 / p.gdot, shape=(), key=k_slow)
+    # Resolved to 2**-30 of the window (1e-7 strain in a window of 100), far below any step.
+    bm = DyadicBrownianPath(ts[0], ts[-1], k_slow, depth=BROWNIAN_DEPTH)
     terms = dfx.MultiTerm(dfx.ODETerm(_slow_vf), dfx.ControlTerm(_slow_diffusion, bm))
-    root = dfx.with_stepsize_controller_tols(optx.Chord)(linear_solver=StructuredSolver())
+    root = dfx.with_stepsize_controller_tols(StageChord)(linear_solver=StructuredSolver())
     solver_cls, order = _SCHEMES[scheme]
     ctrl = dfx.PIDController(rtol=rtol, atol=rtol, dtmax=dstrain_max / p.gdot, error_order=order)
     dt_save = ts[1] - ts[0]
@@ -438,8 +440,14 @@ def _streamlines(method, streamlines, grid):
     return V.integer("streamlines", STREAMLINES[method] if n is None else n, lo=2, hi=100_000)
 
 
-def homogeneous_curves(p: FluidityParams, strain, *, rtol=1e-10, max_steps=100_000):
-    """The registry's deterministic homogeneous kernel: :func:`solve_homogeneous`."""
+def homogeneous_curves(p: FluidityParams, strain, *, rtol=1e-10, max_steps=100_000, exact=False):
+    """The registry's deterministic homogeneous kernel: :func:`solve_homogeneous`, or with
+    ``exact=True`` the closed form :func:`homogeneous_exact` on the same grid (no steps;
+    what sweeps run: the ODE agrees with it to ~1e-9 and costs 50 ms a member)."""
+    if exact:
+        check_strain(strain)
+        stress = homogeneous_exact(p, jnp.asarray(strain, jnp.float64))
+        return make_curves(strain, stress, jnp.zeros_like(stress), 0)
     return solve_homogeneous(p, strain, rtol=rtol, atol=rtol, max_steps=max_steps)
 
 

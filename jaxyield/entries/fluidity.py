@@ -108,6 +108,7 @@ MODEL = register(Model(
     annealing="tw", annealing_help="sample age before shear [tau0] (>= 1e-3)",
     params=fl.fluidity_params, solve=fl.solve_banded,
     solve_homogeneous=fl.homogeneous_curves, runner=fl.runner,
+    homogeneous_options=lambda strain_max: dict(exact=True),
     methods=("fast", "paper"), homogeneous_methods=(fl.HOMOGENEOUS_METHOD,),
     banding=banding_range, banding_name="banding_range",
     banding_definition="B = (gdot_max - gdot_min)/gdot",
