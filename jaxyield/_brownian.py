@@ -4,8 +4,8 @@
 is drawn first, then the value at the midpoint of every dyadic interval from its two end
 values plus an independent bridge normal, down to ``depth`` levels (interval
 (t1 - t0) / 2**depth), and the path is linear inside the finest intervals.  Every value
-is a deterministic function of t (the normal of interval j at level l comes from a key
-folded with (l, j)), so a rejected and retried step sees the same path, which is what an
+is a deterministic function of t (the normal of interval j at level l comes from level
+l's key folded with j), so a rejected and retried step sees the same path, which is what an
 adaptive step-size controller needs.
 
 diffrax's :class:`~diffrax.VirtualBrownianTree` gives the same guarantee, but by a

@@ -220,3 +220,36 @@ def test_noise_floor_of_banding_fast_matches_paper_scheme_at_small_dt():
                                  strain_max=3.0)) * np.sqrt(1.0 - dt / eta / 2.0)
     se = np.sqrt(fast.var(ddof=1) / fast.size + ref.var(ddof=1) / ref.size)
     assert abs(fast.mean() - ref.mean()) < 4 * se, (fast.mean(), ref.mean(), se)
+
+
+def test_kvaerno5_stages_reuse_the_steps_jacobian_and_agree_with_fresh_ones(monkeypatch):
+    """StageChord: two structured probes a step (the step start's and the second stage's),
+    where optimistix's Chord probes again at every stage, and the same curve within the
+    step tolerance."""
+    import jax
+    import optimistix as optx
+
+    import jaxyield._structured as S
+    import jaxyield.fluidity as F
+
+    calls = {"probe": 0}
+    probe = S._probe_pair
+
+    def counted(op):
+        jax.debug.callback(lambda: calls.__setitem__("probe", calls["probe"] + 1))
+        return probe(op)
+
+    monkeypatch.setattr(S, "_probe_pair", counted)
+    with jax.enable_x64(True):
+        p = jy.fluidity_params(1e-2, 1e8)
+        strain = F.strain_grid(8.0)
+        key = jax.random.PRNGKey(4)
+        solve = lambda: jax.jit(lambda k: F.solve_banded(p, k, strain, streamlines=16))(key)
+        reused = jax.block_until_ready(solve())
+        n_reused, steps = calls["probe"], int(reused.n_steps)
+        monkeypatch.setattr(F, "StageChord", optx.Chord)
+        calls["probe"] = 0
+        fresh = jax.block_until_ready(solve())
+    assert n_reused == 2 * steps, (n_reused, steps)
+    assert calls["probe"] > 4 * int(fresh.n_steps)  # the plain Chord: every stage
+    np.testing.assert_allclose(np.asarray(reused.stress), np.asarray(fresh.stress), rtol=1e-4)
