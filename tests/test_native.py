@@ -209,6 +209,26 @@ def test_native_athermal_step_keeps_the_books(athermal):
             assert np.all(np.asarray(st.wthr)[:int(st.wlen)] > 0)
 
 
+def test_the_simd_passes_of_phase_one_agree_to_the_bit_with_the_scalar_one(athermal, monkeypatch):
+    """Three native athermal steps with phase 1's pass forced scalar, SSE2 and AVX2 (where
+    the CPU has them; JAXYIELD_NATIVE_SIMD, read at each call): the same state to the bit,
+    watch list, clocks and stress jumps included."""
+    p, law, st0, fns = athermal
+    out = {}
+    with x64():
+        for simd in ("scalar", "sse2", "avx2"):
+            monkeypatch.setenv("JAXYIELD_NATIVE_SIMD", simd)
+            st = st0
+            for i in range(3):
+                st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(700 + i)).astype(jnp.uint32))
+                assert bool(ok)
+            out[simd] = [np.asarray(x) for x in jax.tree.leaves(st)]
+    assert int(st0.wlen) >= 64  # the passes run on full vectors
+    for simd in ("sse2", "avx2"):
+        for a, b in zip(out["scalar"], out[simd]):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_native_and_xla_athermal_queues_agree_step_by_step(athermal):
     """One step from the same state, 96 keys a queue: each streamline's mean stress-jump
     strain, the total strain released and the watch list's length agree within 4 standard

@@ -21,6 +21,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <utility>
 #include <vector>
 
@@ -43,6 +44,149 @@ float entry_time(float x0, float x1, float dur, float lc) {
   if (d > 0.0f) f = (lc - x0) / d;
   else if (d < 0.0f) f = (x0 + lc) / (-d);
   return dur * std::min(std::max(f, 0.0f), 1.0f);
+}
+
+// Phase 1's pass: every list entry [j0, j1) along its unkicked path over the step (x from
+// x0 = x1 - gd h to x1 = wl + ge on its streamline); its clock spends the time above
+// threshold (an entry below it all step spends nothing); an entry whose clock runs out gets
+// BIG and is listed, with its clock before the step, in list order.  No branch per entry
+// (taken at random, they cost more than the arithmetic); the SIMD versions compute the same
+// IEEE operations lane by lane, so all three agree to the bit.
+struct Pass1 {
+  const int32_t* wi;
+  const float* wl;
+  float* wc;
+  const float* wthr;  // per entry, or the one threshold
+  bool per_element;
+  const float* ge;
+  const float* gd;
+  float h, h_tau0;
+  int64_t s, m;
+  int32_t* ran_out;
+  float* ran_out_ck;
+};
+
+// streamline of element e (0 <= e < s) without an integer division
+inline int64_t row_of(int64_t e, int64_t m, double inv_m) {
+  int64_t r = static_cast<int64_t>(static_cast<double>(e) * inv_m);
+  if (r * m > e) --r;
+  else if ((r + 1) * m <= e) ++r;
+  return r;
+}
+
+int64_t pass1_scalar(const Pass1& q, int64_t j0, int64_t j1, int64_t ny) {
+  const double inv_m = 1.0 / static_cast<double>(q.m);
+  for (int64_t j = j0; j < j1; ++j) {
+    const int64_t row = row_of(std::min<int64_t>(q.wi[j], q.s - 1), q.m, inv_m);
+    const float x1 = q.wl[j] + q.ge[row];
+    const float x0 = x1 - q.gd[row] * q.h;
+    const float lc = q.per_element ? q.wthr[j] : q.wthr[0];
+    const float ck = q.wc[j];
+    const float inv_ad = 1.0f / std::max(std::fabs(x1 - x0), 1e-30f);
+    const float frac = jy::clamp01((std::max(x0, x1) - lc) * inv_ad) + jy::clamp01((-lc - std::min(x0, x1)) * inv_ad);
+    const float left = ck - frac * q.h_tau0;
+    const bool out = left <= 0.0f;
+    q.wc[j] = out ? BIG : left;
+    q.ran_out[ny] = static_cast<int32_t>(j);
+    q.ran_out_ck[ny] = ck;
+    ny += out ? 1 : 0;
+  }
+  return ny;
+}
+
+#if defined(__x86_64__) || defined(_M_X64)
+// streamlines in float: exact while s + m <= 2^24 (the caller checks); the scalar max/min
+// pick the same operand as maxps/minps for the finite values here
+int64_t pass1_sse2(const Pass1& q, int64_t& j, int64_t j1, int64_t ny) {
+  const __m128 vinv_m = _mm_set1_ps(1.0f / static_cast<float>(q.m)), vm = _mm_set1_ps(static_cast<float>(q.m));
+  const __m128 vsmax = _mm_set1_ps(static_cast<float>(q.s - 1)), one = _mm_set1_ps(1.0f), zero = _mm_setzero_ps();
+  const __m128 tiny = _mm_set1_ps(1e-30f), vh = _mm_set1_ps(q.h), vht = _mm_set1_ps(q.h_tau0), vbig = _mm_set1_ps(BIG);
+  const __m128 absmask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff)), lc0 = _mm_set1_ps(q.wthr[0]);
+  alignas(16) int32_t rr[4];
+  alignas(16) float c4[4];
+  for (; j + 4 <= j1; j += 4) {
+    const __m128 ef = _mm_min_ps(_mm_cvtepi32_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(q.wi + j))), vsmax);
+    __m128 rf = _mm_cvtepi32_ps(_mm_cvttps_epi32(_mm_mul_ps(ef, vinv_m)));
+    rf = _mm_sub_ps(rf, _mm_and_ps(_mm_cmpgt_ps(_mm_mul_ps(rf, vm), ef), one));
+    rf = _mm_add_ps(rf, _mm_and_ps(_mm_cmple_ps(_mm_mul_ps(_mm_add_ps(rf, one), vm), ef), one));
+    _mm_store_si128(reinterpret_cast<__m128i*>(rr), _mm_cvttps_epi32(rf));
+    const __m128 g_e = _mm_setr_ps(q.ge[rr[0]], q.ge[rr[1]], q.ge[rr[2]], q.ge[rr[3]]);
+    const __m128 g_d = _mm_setr_ps(q.gd[rr[0]], q.gd[rr[1]], q.gd[rr[2]], q.gd[rr[3]]);
+    const __m128 x1 = _mm_add_ps(_mm_loadu_ps(q.wl + j), g_e);
+    const __m128 x0 = _mm_sub_ps(x1, _mm_mul_ps(g_d, vh));
+    const __m128 lc = q.per_element ? _mm_loadu_ps(q.wthr + j) : lc0;
+    const __m128 ck = _mm_loadu_ps(q.wc + j);
+    const __m128 inv_ad = _mm_div_ps(one, _mm_max_ps(_mm_and_ps(_mm_sub_ps(x1, x0), absmask), tiny));
+    const __m128 up = _mm_min_ps(_mm_max_ps(_mm_mul_ps(_mm_sub_ps(_mm_max_ps(x0, x1), lc), inv_ad), zero), one);
+    const __m128 lo = _mm_min_ps(_mm_max_ps(_mm_mul_ps(_mm_sub_ps(_mm_sub_ps(zero, lc), _mm_min_ps(x0, x1)), inv_ad), zero), one);
+    const __m128 left = _mm_sub_ps(ck, _mm_mul_ps(_mm_add_ps(up, lo), vht));
+    const __m128 out = _mm_cmple_ps(left, zero);
+    _mm_storeu_ps(q.wc + j, _mm_or_ps(_mm_and_ps(out, vbig), _mm_andnot_ps(out, left)));
+    int bits = _mm_movemask_ps(out);
+    if (bits) {
+      _mm_store_ps(c4, ck);
+      for (; bits; bits &= bits - 1) {
+        const int b = __builtin_ctz(bits);
+        q.ran_out[ny] = static_cast<int32_t>(j + b);
+        q.ran_out_ck[ny++] = c4[b];
+      }
+    }
+  }
+  return ny;
+}
+
+__attribute__((target("avx2"))) int64_t pass1_avx2(const Pass1& q, int64_t& j, int64_t j1, int64_t ny) {
+  const __m256 vinv_m = _mm256_set1_ps(1.0f / static_cast<float>(q.m)), vm = _mm256_set1_ps(static_cast<float>(q.m));
+  const __m256 vsmax = _mm256_set1_ps(static_cast<float>(q.s - 1)), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+  const __m256 tiny = _mm256_set1_ps(1e-30f), vh = _mm256_set1_ps(q.h), vht = _mm256_set1_ps(q.h_tau0);
+  const __m256 vbig = _mm256_set1_ps(BIG), lc0 = _mm256_set1_ps(q.wthr[0]);
+  const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  alignas(32) float c8[8];
+  for (; j + 8 <= j1; j += 8) {
+    const __m256 ef = _mm256_min_ps(_mm256_cvtepi32_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(q.wi + j))), vsmax);
+    __m256 rf = _mm256_round_ps(_mm256_mul_ps(ef, vinv_m), _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC);
+    rf = _mm256_sub_ps(rf, _mm256_and_ps(_mm256_cmp_ps(_mm256_mul_ps(rf, vm), ef, _CMP_GT_OQ), one));
+    rf = _mm256_add_ps(rf, _mm256_and_ps(_mm256_cmp_ps(_mm256_mul_ps(_mm256_add_ps(rf, one), vm), ef, _CMP_LE_OQ), one));
+    const __m256i ri = _mm256_cvttps_epi32(rf);
+    const __m256 x1 = _mm256_add_ps(_mm256_loadu_ps(q.wl + j), _mm256_i32gather_ps(q.ge, ri, 4));
+    const __m256 x0 = _mm256_sub_ps(x1, _mm256_mul_ps(_mm256_i32gather_ps(q.gd, ri, 4), vh));
+    const __m256 lc = q.per_element ? _mm256_loadu_ps(q.wthr + j) : lc0;
+    const __m256 ck = _mm256_loadu_ps(q.wc + j);
+    const __m256 inv_ad = _mm256_div_ps(one, _mm256_max_ps(_mm256_and_ps(_mm256_sub_ps(x1, x0), absmask), tiny));
+    const __m256 up = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_max_ps(x0, x1), lc), inv_ad), zero), one);
+    const __m256 lo = _mm256_min_ps(
+        _mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_sub_ps(zero, lc), _mm256_min_ps(x0, x1)), inv_ad), zero), one);
+    const __m256 left = _mm256_sub_ps(ck, _mm256_mul_ps(_mm256_add_ps(up, lo), vht));
+    const __m256 out = _mm256_cmp_ps(left, zero, _CMP_LE_OQ);
+    _mm256_storeu_ps(q.wc + j, _mm256_blendv_ps(left, vbig, out));
+    int bits = _mm256_movemask_ps(out);
+    if (bits) {
+      _mm256_store_ps(c8, ck);
+      for (; bits; bits &= bits - 1) {
+        const int b = __builtin_ctz(bits);
+        q.ran_out[ny] = static_cast<int32_t>(j + b);
+        q.ran_out_ck[ny++] = c8[b];
+      }
+    }
+  }
+  return ny;
+}
+#endif
+
+// the widest pass this CPU runs, unless JAXYIELD_NATIVE_SIMD (scalar, sse2, avx2) names a
+// narrower one (the tests compare them)
+int64_t pass1(const Pass1& q, int64_t wlen) {
+  int64_t j = 0, ny = 0;
+#if defined(__x86_64__) || defined(_M_X64)
+  if (q.s + q.m <= (int64_t{1} << 24)) {
+    const char* want = std::getenv("JAXYIELD_NATIVE_SIMD");
+    const bool scalar = want != nullptr && std::strcmp(want, "scalar") == 0;
+    const bool sse2_only = want != nullptr && std::strcmp(want, "sse2") == 0;
+    if (!scalar && !sse2_only && __builtin_cpu_supports("avx2")) ny = pass1_avx2(q, j, wlen, ny);
+    else if (!scalar) ny = pass1_sse2(q, j, wlen, ny);
+  }
+#endif
+  return pass1_scalar(q, j, wlen, ny);
 }
 
 ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ffi::AnyBuffer wi_in,
@@ -99,14 +243,7 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
   int64_t events = 0;
   const int64_t max_events = 8 * s + 1024;  // an endless avalanche is an error
 
-  // row of element e without an integer division (most of phase 1's cost otherwise)
   const double inv_m = 1.0 / static_cast<double>(m);
-  auto row_of = [&](int64_t e) {
-    int64_t r = static_cast<int64_t>(static_cast<double>(e) * inv_m);
-    if (r * m > e) --r;
-    else if ((r + 1) * m <= e) ++r;
-    return r;
-  };
 
   // the queue: phase 1's yields in W order, then the cascades they cause, first in first
   // out; an entry's kicked columns are drawn as it is queued, so that their data can be
@@ -121,7 +258,7 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
   thread_local std::vector<Entry> queue;
   queue.clear();
   auto push = [&](int32_t wp, float ty) {
-    Entry en{wp, ty, row_of(std::min<int64_t>(wi[wp], s - 1)), {0, 0, 0}};
+    Entry en{wp, ty, row_of(std::min<int64_t>(wi[wp], s - 1), m, inv_m), {0, 0, 0}};
     for (int kk = 0; kk < 3; ++kk) en.col[kk] = rng.below(static_cast<int32_t>(m));
     queue.push_back(en);
   };
@@ -140,37 +277,21 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
       if (per_element) __builtin_prefetch(&thr[tgt]);
     }
   };
-  // phase 1: every member along its unkicked path over [0, h].  Most of the list stays
-  // below threshold all step (no time above it: its clock is unchanged), so a first pass
-  // without branches lists the others, and only they are decided (a branch per entry,
-  // taken at random, cost more than the arithmetic)
-  thread_local std::vector<int32_t> cand;
-  cand.resize(static_cast<size_t>(wlen) + 1);
-  int64_t nc = 0;
-  for (int64_t j = 0; j < wlen; ++j) {
-    const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1));
+  // phase 1: every member along its unkicked path over [0, h] (pass1), then those whose
+  // clock ran out queued in list order
+  thread_local std::vector<int32_t> ran_out;
+  thread_local std::vector<float> ran_out_ck;
+  ran_out.resize(static_cast<size_t>(wlen) + 1);
+  ran_out_ck.resize(static_cast<size_t>(wlen) + 1);
+  const Pass1 p1{wi, wl, wc, wthr, per_element, ge, gd, h, h_tau0, s, m,
+                 ran_out.data(), ran_out_ck.data()};
+  const int64_t ny = pass1(p1, wlen);
+  for (int64_t c = 0; c < ny; ++c) {
+    const int64_t j = ran_out[c];
+    const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1), m, inv_m);
     const float x1 = wl[j] + ge[row];
     const float x0 = x1 - gd[row] * h;
-    cand[nc] = static_cast<int32_t>(j);
-    nc += std::max(std::fabs(x0), std::fabs(x1)) > lc_at(j) ? 1 : 0;
-  }
-  for (int64_t c = 0; c < nc; ++c) {
-    const int64_t j = cand[c];
-    const int64_t row = row_of(std::min<int64_t>(wi[j], s - 1));
-    const float x1 = wl[j] + ge[row];
-    const float x0 = x1 - gd[row] * h;
-    const float lc = lc_at(j);
-    const float ck = wc[j];
-    // in a band most of them are above threshold all step: the time above is the step (what
-    // above_time gives there to the bit), without its divisions
-    const bool above_all = std::min(x0, x1) >= lc || std::max(x0, x1) <= -lc;
-    const float left = ck - (above_all ? h_tau0 : above_time(x0, x1, h, lc) / tau0);
-    if (left <= 0.0f) {
-      wc[j] = BIG;
-      push(static_cast<int32_t>(j), std::min(entry_time(x0, x1, h, lc) + ck * tau0, h));
-    } else {
-      wc[j] = left;
-    }
+    push(static_cast<int32_t>(j), std::min(entry_time(x0, x1, h, lc_at(j)) + ran_out_ck[c] * tau0, h));
   }
   const int64_t qlen = static_cast<int64_t>(queue.size());
   const auto t_phase2 = std::chrono::steady_clock::now();

@@ -10,6 +10,10 @@
 
 #include <algorithm>
 
+#if defined(__SSE2__)
+#include <immintrin.h>
+#endif
+
 #include "xla/ffi/api/ffi.h"
 
 namespace jy {
@@ -18,11 +22,21 @@ namespace ffi = xla::ffi;
 
 constexpr float BIG = 3.0e38f;  // clock of an element queued to yield in this step
 
+// v clamped to [0, 1] as minss/maxss: GCC turns std::min(std::max(v, 0), 1) of a quotient
+// into two branches, which the phase-1 pass takes at random (most of its time, measured)
+inline float clamp01(float v) {
+#if defined(__SSE2__)
+  return _mm_cvtss_f32(_mm_min_ss(_mm_max_ss(_mm_set_ss(v), _mm_setzero_ps()), _mm_set_ss(1.0f)));
+#else
+  return std::min(std::max(v, 0.0f), 1.0f);
+#endif
+}
+
 // time a linear path from x0 to x1 (taking dur) spends at |x| > lc
 inline float above_time(float x0, float x1, float dur, float lc) {
   float ad = std::max(std::fabs(x1 - x0), 1e-30f);
-  float up = std::min(std::max((std::max(x0, x1) - lc) / ad, 0.0f), 1.0f);
-  float lo = std::min(std::max((-lc - std::min(x0, x1)) / ad, 0.0f), 1.0f);
+  float up = clamp01((std::max(x0, x1) - lc) / ad);
+  float lo = clamp01((-lc - std::min(x0, x1)) / ad);
   return dur * (up + lo);
 }
 
