@@ -82,7 +82,7 @@ from .results import Status
 # (the stepper's pieces are importable from here: tests exercise them one by one)
 
 
-def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, law=None, t_h=None):
+def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, law=None, t_h=None, native=False):
     """Rebuild the watch list: write W back to the element arrays, fold gamma into l_rel
     when it has grown past ``fold_at`` (float32 resolution), pick each streamline's margin,
     then gather the new list.  m_floor (N,): the least margin of each streamline (a few
@@ -97,11 +97,18 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
     before the next rebuild (one is forced when t_h has passed, by the solver).  Its clock
     minus the bound is again Exp(1) and independent of everything else, so it is stored as
     the element's fresh clock for the next rebuild; the clocks of the list, whose history
-    conditions them, are redrawn at write-back (the process is memoryless)."""
+    conditions them, are redrawn at write-back (the process is memoryless).
+
+    native (athermal laws): the write-back, the fold and the passes over the elements, and
+    the new list's gather, by :mod:`jaxyield._native` (the margins still chosen here): the
+    same list to the bit, the fold's float64 sums within rounding (docs/design.md: cost)."""
     n = st.gamma.shape[0]
     s = n * m
     thermal = law is not None and law.thermal
+    native = native and not thermal
     key, k_wb = _rng.split(st.key)
+    if native:
+        from . import _native
 
     def write_back(start, valid, c):
         l_rel, clock, slot, thr = c
@@ -115,6 +122,23 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         thr = _put(thr, i, _block(st.wthr, start, block))
         return l_rel, clock, slot.at[i].set(-1, mode="drop"), thr
 
+    if native:  # the write-back, then the fold (where due) in the pass that finds the list
+        l_rel, clock, slot, thr = _native.write_back(st.l_rel, st.clock, st.slot, st.thr, st.wi, st.wl, st.wc,
+                                                     st.wthr, st.wlen)
+        need = jnp.max(jnp.abs(st.gamma)) > fold_at
+        gf32 = jnp.where(need, st.gamma, 0.0).astype(jnp.float32)
+        d = gf32.astype(jnp.float64)
+        gamma = st.gamma - d
+        g32 = gamma.astype(jnp.float32)
+        l_rel, lsum_f, counts, cand, ncand = _native.near_scan(l_rel, thr, gf32, need, g32, m_ceil)
+        margin = _margins(counts / m_ceil, jnp.broadcast_to(jnp.minimum(m_floor, m_ceil), (n,)), m_ceil, w_target)
+        slot, wi, wl, wc, wthr, wlen = _native.near_fill(slot, st.wi, st.wl, st.wc, st.wthr, l_rel, clock, thr,
+                                                         cand, ncand, g32, margin.astype(jnp.float32))
+        return eqx.tree_at(
+            lambda t: (t.l_rel, t.clock, t.slot, t.wi, t.wl, t.wc, t.wlen, t.margin, t.gamma, t.gref, t.lsum,
+                       t.thr, t.wthr),
+            st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, jnp.where(need, lsum_f, st.lsum),
+                 thr, wthr))
     l_rel, clock, slot, thr = _blocks(st.wlen, block, write_back, (st.l_rel, st.clock, st.slot, st.thr))
 
     def fold(c):
@@ -140,9 +164,7 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
         words = _pack(near.ravel())
     else:
         dist = lambda l: thr_nm - jnp.abs(l.reshape(n, m) + g32[:, None])
-        rho = _row_counts(dist(l_rel) < m_ceil) / m_ceil
-        grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
-        margin = jnp.clip(m_floor * grow, m_floor, m_ceil)
+        margin = _margins(_row_counts(dist(l_rel) < m_ceil) / m_ceil, m_floor, m_ceil, w_target)
         # the barrier makes XLA compute the distances again instead of storing them
         # (a pass over 1.6M elements costs less than writing and reading them back)
         words = _pack((dist(jax.lax.optimization_barrier(l_rel)) < margin.astype(jnp.float32)[:, None]).ravel())
@@ -165,6 +187,14 @@ def rebuild(p, st, m, w_target, m_floor, m_ceil=0.1, block=1024, fold_at=0.25, l
                    t.thr, t.wthr, t.t_left, t.key),
         st, (l_rel, clock, slot, wi, wl, wc, wlen, margin, gamma, gamma, lsum, thr, wthr, t_left,
              key if thermal else st.key))
+
+
+def _margins(rho, m_floor, m_ceil, w_target):
+    """Each streamline's margin: m_floor widened towards m_ceil, in proportion, while the
+    list stays below about w_target elements (rho: elements per unit distance to threshold
+    within m_ceil, taken locally flat)."""
+    grow = jnp.maximum(w_target / jnp.maximum(jnp.sum(rho * m_floor), 1.0), 1.0)
+    return jnp.clip(m_floor * grow, m_floor, m_ceil)
 
 
 QUEUES = ("auto", "native", "xla")
@@ -251,9 +281,10 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         m_floor = margin_steps * jnp.maximum(adv, 0.1 * jnp.max(adv))
         st, _ = jax.lax.while_loop(
             lambda q: q[1],
-            lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h), False),
+            lambda q: (jax.named_scope("REBUILD")(rebuild)(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h,
+                               native=native), False),
             (st, need))
-        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict, native=native)
+        st, ok_i = jax.named_scope("STEP")(step)(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict, native=native)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 
     def save(c, k):
@@ -262,7 +293,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         st, t, ok, count, nreb, _ = jax.lax.while_loop(
             lambda c: (c[1] < c[5] * (1 - 1e-12)) & (c[3] < max_steps), one_step,
             (st, t, ok, count, nreb, t_end))
-        return (st, t, ok, count, nreb), readout(p, st, m, homogeneous, predict > 0)
+        return (st, t, ok, count, nreb), jax.named_scope("READOUT")(readout)(p, st, m, homogeneous, predict > 0)
 
     z = jnp.zeros((), jnp.int32)
     init_c = (st0, jnp.zeros(()), jnp.array(True), z, z)

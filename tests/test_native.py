@@ -229,6 +229,36 @@ def test_the_simd_passes_of_phase_one_agree_to_the_bit_with_the_scalar_one(ather
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("fold_at, w_target", [(0.25, 1), (1e-4, 4 * BLOCK)])
+def test_the_native_rebuild_gives_the_xla_rebuilds_list_to_the_bit(athermal, fold_at, w_target, monkeypatch):
+    """After three native steps, one rebuild each way, with each streamline's own margin
+    (w_target 1) or the margins widened to the ceiling, and without or with the fold
+    (fold_at 1e-4: due, and taken in the native pass): the same
+    element arrays, watch list, slots, margins and strains to the bit, the streamlines'
+    float64 sums within rounding; the same with the native passes forced scalar."""
+    p, law, st, fns = athermal
+    with x64():
+        for i in range(3):
+            st, ok = fns[True](st, jax.random.key_data(jax.random.PRNGKey(900 + i)).astype(jnp.uint32))
+        m_floor = jnp.linspace(0.01, 0.09, N)
+        reb = {nat: jax.jit(lambda s, nat=nat: F.rebuild(p, s, M, w_target, m_floor, block=BLOCK, law=law,
+                                                          fold_at=fold_at, native=nat)) for nat in (True, False)}
+        want = reb[False](st)
+        for simd in ("avx2", "scalar"):
+            monkeypatch.setenv("JAXYIELD_NATIVE_SIMD", simd)
+            got = reb[True](st)
+            wlen = int(want.wlen)
+            assert int(got.wlen) == wlen > 30
+            for f in ("l_rel", "clock", "slot", "thr", "margin", "gamma", "gref"):
+                np.testing.assert_array_equal(np.asarray(getattr(got, f)), np.asarray(getattr(want, f)), err_msg=f)
+            for f in ("wi", "wl", "wc") + (("wthr",) if np.ndim(want.wthr) else ()):
+                np.testing.assert_array_equal(np.asarray(getattr(got, f))[:wlen], np.asarray(getattr(want, f))[:wlen],
+                                              err_msg=f)
+            np.testing.assert_allclose(np.asarray(got.lsum), np.asarray(want.lsum), rtol=1e-12)
+        assert (fold_at < 1e-3) == bool(np.any(np.asarray(want.lsum) != np.asarray(st.lsum)))
+        assert len(set(np.round(np.asarray(want.margin), 9))) == (N if w_target == 1 else 1)
+
+
 def test_native_and_xla_athermal_queues_agree_step_by_step(athermal):
     """One step from the same state, 96 keys a queue: each streamline's mean stress-jump
     strain, the total strain released and the watch list's length agree within 4 standard

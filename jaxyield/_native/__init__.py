@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 TARGET = "jaxyield_thermal_queue"
 ATHERMAL_TARGET = "jaxyield_athermal_queue"
+REBUILD_TARGETS = {name: f"jaxyield_{name}" for name in ("write_back", "near_scan", "near_fill")}
 
 _kernels = _MISSING = None
 if importlib.util.find_spec(f"{__name__}._kernels") is None:
@@ -70,6 +71,8 @@ def _reason():
 def _register():
     jax.ffi.register_ffi_target(TARGET, _kernels.thermal_queue, platform="cpu")
     jax.ffi.register_ffi_target(ATHERMAL_TARGET, _kernels.athermal_queue, platform="cpu")
+    for name, target in REBUILD_TARGETS.items():
+        jax.ffi.register_ffi_target(target, getattr(_kernels, name), platform="cpu")
 
 
 def available():
@@ -140,3 +143,46 @@ def athermal_queue(l_rel, clock, slot, wi, wl, wc, wthr, wlen, thr,
     out = call(*mut, clock, jnp.atleast_1d(thr), rowpar, par, jnp.asarray(seed).astype(jnp.uint32))
     l_rel, slot, wi, wl, wc, wthr_o, wlen_o, jumps, stats = out
     return l_rel, slot, wi, wl, wc, wthr_o.reshape(jnp.shape(wthr)), wlen_o[0], jumps, stats
+
+
+def _call(name, mut, out_types, *args):
+    if not available():
+        raise RuntimeError(f"the native athermal rebuild is unavailable: {why_unavailable()}")
+    types = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in mut] + list(out_types)
+    call = jax.ffi.ffi_call(REBUILD_TARGETS[name], types, input_output_aliases={i: i for i in range(len(mut))},
+                            vmap_method="sequential")
+    return call(*mut, *args)
+
+
+def write_back(l_rel, clock, slot, thr, wi, wl, wc, wthr, wlen):
+    """The watch list's entries [0, wlen) written back into the element arrays (l_rel,
+    clock, and thr where thresholds are per element) and their slots set to -1 (see
+    jaxyield._ensemble_fast.rebuild).  Returns (l_rel, clock, slot, thr)."""
+    l_rel, clock, slot, thr_o = _call("write_back", (l_rel, clock, slot, jnp.atleast_1d(thr)), (),
+                                      wi, wl, wc, jnp.atleast_1d(wthr), jnp.asarray(wlen, jnp.int32).reshape(1))
+    return l_rel, clock, slot, thr_o.reshape(jnp.shape(thr))
+
+
+def near_scan(l_rel, thr, gf32, fold, g32, ceil):
+    """One pass over the elements (flat, n streamlines of l_rel.size / n): where ``fold``
+    (a bool), l_rel += gf32 per streamline first and lsum its float64 sums; then each
+    streamline's count of elements at distance d = thr - |l_rel + g32| < ceil from
+    threshold (int32 (n,)), their indices in index order (int32, the first ncand of a
+    buffer of l_rel.size) and ncand.  Returns (l_rel, lsum, counts, cand, ncand)."""
+    s, n = l_rel.shape[0], g32.shape[0]
+    par = jnp.stack([jnp.asarray(ceil, jnp.float32), jnp.asarray(fold, jnp.float32)])
+    return _call("near_scan", (l_rel,), (jax.ShapeDtypeStruct((n,), jnp.float64),
+                                         jax.ShapeDtypeStruct((n,), jnp.int32),
+                                         jax.ShapeDtypeStruct((s,), jnp.int32),
+                                         jax.ShapeDtypeStruct((1,), jnp.int32)),
+                 jnp.atleast_1d(thr), gf32.astype(jnp.float32), g32.astype(jnp.float32), par)
+
+
+def near_fill(slot, wi, wl, wc, wthr, l_rel, clock, thr, cand, ncand, g32, margin32):
+    """The new watch list: the candidates of :func:`near_scan` with d < their streamline's
+    margin (float32 (n,)), in index order, with their l_rel, clock and threshold, and
+    their slots.  Returns (slot, wi, wl, wc, wthr, wlen)."""
+    slot, wi, wl, wc, wthr_o, wlen = _call(
+        "near_fill", (slot, wi, wl, wc, jnp.atleast_1d(wthr)), (jax.ShapeDtypeStruct((1,), jnp.int32),),
+        l_rel, clock, jnp.atleast_1d(thr), cand, ncand, g32.astype(jnp.float32), margin32.astype(jnp.float32))
+    return slot, wi, wl, wc, wthr_o.reshape(jnp.shape(wthr)), wlen[0]
