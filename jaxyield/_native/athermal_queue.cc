@@ -135,13 +135,16 @@ int64_t pass1_sse2(const Pass1& q, int64_t& j, int64_t j1, int64_t ny) {
   return ny;
 }
 
-__attribute__((target("avx2"))) int64_t pass1_avx2(const Pass1& q, int64_t& j, int64_t j1, int64_t ny) {
+// writes whole vectors into the lists (up to 7 entries past their count: they hold wlen + 8)
+__attribute__((target("avx2,popcnt"))) int64_t pass1_avx2(const Pass1& q, int64_t& j, int64_t j1, int64_t ny) {
   const __m256 vinv_m = _mm256_set1_ps(1.0f / static_cast<float>(q.m)), vm = _mm256_set1_ps(static_cast<float>(q.m));
   const __m256 vsmax = _mm256_set1_ps(static_cast<float>(q.s - 1)), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
   const __m256 tiny = _mm256_set1_ps(1e-30f), vh = _mm256_set1_ps(q.h), vht = _mm256_set1_ps(q.h_tau0);
   const __m256 vbig = _mm256_set1_ps(BIG), lc0 = _mm256_set1_ps(q.wthr[0]);
   const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
-  alignas(32) float c8[8];
+  const __m256i iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  int32_t* ran_out = q.ran_out;
+  float* ran_out_ck = q.ran_out_ck;
   for (; j + 8 <= j1; j += 8) {
     const __m256 ef = _mm256_min_ps(_mm256_cvtepi32_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(q.wi + j))), vsmax);
     __m256 rf = _mm256_round_ps(_mm256_mul_ps(ef, vinv_m), _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC);
@@ -159,15 +162,12 @@ __attribute__((target("avx2"))) int64_t pass1_avx2(const Pass1& q, int64_t& j, i
     const __m256 left = _mm256_sub_ps(ck, _mm256_mul_ps(_mm256_add_ps(up, lo), vht));
     const __m256 out = _mm256_cmp_ps(left, zero, _CMP_LE_OQ);
     _mm256_storeu_ps(q.wc + j, _mm256_blendv_ps(left, vbig, out));
-    int bits = _mm256_movemask_ps(out);
-    if (bits) {
-      _mm256_store_ps(c8, ck);
-      for (; bits; bits &= bits - 1) {
-        const int b = __builtin_ctz(bits);
-        q.ran_out[ny] = static_cast<int32_t>(j + b);
-        q.ran_out_ck[ny++] = c8[b];
-      }
-    }
+    const int bits = _mm256_movemask_ps(out);
+    const __m256i sel = _mm256_load_si256(reinterpret_cast<const __m256i*>(jy::pack_table.lanes[bits]));
+    const __m256i idx = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int32_t>(j)), iota);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(ran_out + ny), _mm256_permutevar8x32_epi32(idx, sel));
+    _mm256_storeu_ps(ran_out_ck + ny, _mm256_permutevar8x32_ps(ck, sel));
+    ny += __builtin_popcount(static_cast<unsigned>(bits));
   }
   return ny;
 }
@@ -281,8 +281,8 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
   // clock ran out queued in list order
   thread_local std::vector<int32_t> ran_out;
   thread_local std::vector<float> ran_out_ck;
-  ran_out.resize(static_cast<size_t>(wlen) + 1);
-  ran_out_ck.resize(static_cast<size_t>(wlen) + 1);
+  ran_out.resize(static_cast<size_t>(wlen) + 8);
+  ran_out_ck.resize(static_cast<size_t>(wlen) + 8);
   const Pass1 p1{wi, wl, wc, wthr, per_element, ge, gd, h, h_tau0, s, m,
                  ran_out.data(), ran_out_ck.data()};
   const int64_t ny = pass1(p1, wlen);

@@ -111,12 +111,15 @@ int64_t scan_row_sse2(float* l, const float* th, float th0, int64_t& c, int64_t 
   return k;
 }
 
+// writes whole vectors at out + k: up to 7 entries past the count, all within the elements
+// scanned so far (k <= c), so within a buffer of the elements' size
 template <bool FOLD>
-__attribute__((target("avx2"))) int64_t scan_row_avx2(float* l, const float* th, float th0, int64_t& c, int64_t m,
-                                                       float gf, float g, float ceil, int32_t base, int32_t* out,
-                                                       double& acc) {
+__attribute__((target("avx2,popcnt"))) int64_t scan_row_avx2(float* l, const float* th, float th0, int64_t& c,
+                                                              int64_t m, float gf, float g, float ceil, int32_t base,
+                                                              int32_t* out, double& acc) {
   const __m256 vgf = _mm256_set1_ps(gf), vg = _mm256_set1_ps(g), vc = _mm256_set1_ps(ceil);
   const __m256 vt0 = _mm256_set1_ps(th0), absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  const __m256i iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
   __m256d a0 = _mm256_setzero_pd(), a1 = _mm256_setzero_pd();
   int64_t k = 0;
   for (; c + 8 <= m; c += 8) {
@@ -129,8 +132,11 @@ __attribute__((target("avx2"))) int64_t scan_row_avx2(float* l, const float* th,
     }
     const __m256 t = th ? _mm256_loadu_ps(th + c) : vt0;
     const __m256 d = _mm256_sub_ps(t, _mm256_and_ps(_mm256_add_ps(v, vg), absmask));
-    for (int bits = _mm256_movemask_ps(_mm256_cmp_ps(d, vc, _CMP_LT_OQ)); bits; bits &= bits - 1)
-      out[k++] = base + static_cast<int32_t>(c + __builtin_ctz(bits));
+    const int bits = _mm256_movemask_ps(_mm256_cmp_ps(d, vc, _CMP_LT_OQ));
+    const __m256i idx = _mm256_add_epi32(_mm256_set1_epi32(base + static_cast<int32_t>(c)), iota);
+    const __m256i sel = _mm256_load_si256(reinterpret_cast<const __m256i*>(jy::pack_table.lanes[bits]));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + k), _mm256_permutevar8x32_epi32(idx, sel));
+    k += __builtin_popcount(static_cast<unsigned>(bits));
   }
   if (FOLD) {
     alignas(32) double t4[4];

@@ -67,6 +67,22 @@ struct Rng {
   }
 };
 
+// lane indices of the set bits of each 8-bit mask, in order (the rest 0): a vector's
+// selected lanes packed to its front by one permute, so the AVX2 passes have no branch on
+// the mask (taken at random, that branch was a third of the rebuild's pass, measured)
+struct PackTable {
+  alignas(32) int32_t lanes[256][8];
+  PackTable() {
+    for (int b = 0; b < 256; ++b) {
+      int k = 0;
+      for (int i = 0; i < 8; ++i) lanes[b][i] = 0;
+      for (int i = 0; i < 8; ++i)
+        if (b & (1 << i)) lanes[b][k++] = i;
+    }
+  }
+};
+inline const PackTable pack_table;
+
 // the output buffer of an aliased argument: XLA normally hands over the same memory; where
 // it did not (the input still live elsewhere), the input is copied first
 template <typename T>
