@@ -151,8 +151,19 @@ __attribute__((target("avx2,popcnt"))) int64_t pass1_avx2(const Pass1& q, int64_
     rf = _mm256_sub_ps(rf, _mm256_and_ps(_mm256_cmp_ps(_mm256_mul_ps(rf, vm), ef, _CMP_GT_OQ), one));
     rf = _mm256_add_ps(rf, _mm256_and_ps(_mm256_cmp_ps(_mm256_mul_ps(_mm256_add_ps(rf, one), vm), ef, _CMP_LE_OQ), one));
     const __m256i ri = _mm256_cvttps_epi32(rf);
-    const __m256 x1 = _mm256_add_ps(_mm256_loadu_ps(q.wl + j), _mm256_i32gather_ps(q.ge, ri, 4));
-    const __m256 x0 = _mm256_sub_ps(x1, _mm256_mul_ps(_mm256_i32gather_ps(q.gd, ri, 4), vh));
+    // the list is mostly in element order (rebuilds write it so): eight entries on one
+    // streamline take its strain and rate by broadcast instead of two gathers
+    __m256 g_e, g_d;
+    const int r0 = _mm256_cvtsi256_si32(ri);
+    if (_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(ri, _mm256_set1_epi32(r0)))) == 0xFF) {
+      g_e = _mm256_set1_ps(q.ge[r0]);
+      g_d = _mm256_set1_ps(q.gd[r0]);
+    } else {
+      g_e = _mm256_i32gather_ps(q.ge, ri, 4);
+      g_d = _mm256_i32gather_ps(q.gd, ri, 4);
+    }
+    const __m256 x1 = _mm256_add_ps(_mm256_loadu_ps(q.wl + j), g_e);
+    const __m256 x0 = _mm256_sub_ps(x1, _mm256_mul_ps(g_d, vh));
     const __m256 lc = q.per_element ? _mm256_loadu_ps(q.wthr + j) : lc0;
     const __m256 ck = _mm256_loadu_ps(q.wc + j);
     const __m256 inv_ad = _mm256_div_ps(one, _mm256_max_ps(_mm256_and_ps(_mm256_sub_ps(x1, x0), absmask), tiny));
