@@ -283,9 +283,9 @@ ffi::Error AthermalQueueImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer slot_in, ff
     int64_t trow;
     for (int kk = 0; kk < 3; ++kk) {
       const int64_t tgt = target(queue[at], kk, trow);
-      __builtin_prefetch(&slot[tgt]);
-      __builtin_prefetch(&l_rel[tgt]);
-      if (per_element) __builtin_prefetch(&thr[tgt]);
+      jy::prefetch(&slot[tgt]);
+      jy::prefetch(&l_rel[tgt]);
+      if (per_element) jy::prefetch(&thr[tgt]);
     }
   };
   // phase 1: every member along its unkicked path over [0, h] (pass1), then those whose

@@ -83,6 +83,16 @@ struct PackTable {
 };
 inline const PackTable pack_table;
 
+// a prefetch GCC keeps: it deletes __builtin_prefetch where nothing else in the block is
+// needed (the athermal queue's lookahead compiled to nothing, seen in its assembly)
+inline void prefetch(const void* p) {
+#if defined(__x86_64__) || defined(_M_X64)
+  asm volatile("prefetcht0 %0" : : "m"(*static_cast<const char*>(p)));
+#else
+  __builtin_prefetch(p);
+#endif
+}
+
 // the output buffer of an aliased argument: XLA normally hands over the same memory; where
 // it did not (the input still live elsewhere), the input is copied first
 template <typename T>
