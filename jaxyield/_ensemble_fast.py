@@ -281,10 +281,10 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         m_floor = margin_steps * jnp.maximum(adv, 0.1 * jnp.max(adv))
         st, _ = jax.lax.while_loop(
             lambda q: q[1],
-            lambda q: (jax.named_scope("REBUILD")(rebuild)(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h,
+            lambda q: (rebuild(p, q[0], m, w_target, m_floor, block=block, law=law, t_h=margin_steps * h,
                                native=native), False),
             (st, need))
-        st, ok_i = jax.named_scope("STEP")(step)(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict, native=native)
+        st, ok_i = step(p, law, st, h, m, homogeneous, block=block, chunk=chunk, predict=predict, native=native)
         return st, t + h, ok & ok_i, count + 1, nreb + need, t_end
 
     def save(c, k):
@@ -293,7 +293,7 @@ def solve(p, law, key, strain, n, m, homogeneous, *, h_max=10.0, dl_max=2.5e-3, 
         st, t, ok, count, nreb, _ = jax.lax.while_loop(
             lambda c: (c[1] < c[5] * (1 - 1e-12)) & (c[3] < max_steps), one_step,
             (st, t, ok, count, nreb, t_end))
-        return (st, t, ok, count, nreb), jax.named_scope("READOUT")(readout)(p, st, m, homogeneous, predict > 0)
+        return (st, t, ok, count, nreb), readout(p, st, m, homogeneous, predict > 0)
 
     z = jnp.zeros((), jnp.int32)
     init_c = (st0, jnp.zeros(()), jnp.array(True), z, z)
