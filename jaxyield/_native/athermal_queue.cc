@@ -184,17 +184,14 @@ __attribute__((target("avx2,popcnt"))) int64_t pass1_avx2(const Pass1& q, int64_
 }
 #endif
 
-// the widest pass this CPU runs, unless JAXYIELD_NATIVE_SIMD (scalar, sse2, avx2) names a
-// narrower one (the tests compare them)
+// the widest pass jy::simd_level allows (the vector ones need rows exact in float)
 int64_t pass1(const Pass1& q, int64_t wlen) {
   int64_t j = 0, ny = 0;
 #if defined(__x86_64__) || defined(_M_X64)
   if (q.s + q.m <= (int64_t{1} << 24)) {
-    const char* want = std::getenv("JAXYIELD_NATIVE_SIMD");
-    const bool scalar = want != nullptr && std::strcmp(want, "scalar") == 0;
-    const bool sse2_only = want != nullptr && std::strcmp(want, "sse2") == 0;
-    if (!scalar && !sse2_only && __builtin_cpu_supports("avx2")) ny = pass1_avx2(q, j, wlen, ny);
-    else if (!scalar) ny = pass1_sse2(q, j, wlen, ny);
+    const int simd = jy::simd_level();
+    if (simd == 2) ny = pass1_avx2(q, j, wlen, ny);
+    else if (simd == 1) ny = pass1_sse2(q, j, wlen, ny);
   }
 #endif
   return pass1_scalar(q, j, wlen, ny);

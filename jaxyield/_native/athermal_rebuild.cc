@@ -179,14 +179,7 @@ ffi::Error NearScanImpl(ffi::AnyBuffer l_rel_in, ffi::AnyBuffer thr_b, ffi::AnyB
       cand_out->element_count() != static_cast<size_t>(s) || s >= (int64_t{1} << 31))
     return ffi::Error::InvalidArgument("near_scan: bad sizes");
   const int64_t m = s / n;
-  const char* want = std::getenv("JAXYIELD_NATIVE_SIMD");
-  int simd = 0;
-#if defined(__x86_64__) || defined(_M_X64)
-  simd = (want != nullptr && std::strcmp(want, "scalar") == 0) ? 0
-         : (want != nullptr && std::strcmp(want, "sse2") == 0) ? 1
-         : __builtin_cpu_supports("avx2")                      ? 2
-                                                               : 1;
-#endif
+  const int simd = jy::simd_level();
   int64_t nc = 0;
   for (int64_t r = 0; r < n; ++r) {
     float* l = l_rel + r * m;

@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 
 #include <algorithm>
@@ -90,6 +91,19 @@ inline void prefetch(const void* p) {
   asm volatile("prefetcht0 %0" : : "m"(*static_cast<const char*>(p)));
 #else
   __builtin_prefetch(p);
+#endif
+}
+
+// the widest vector pass this CPU runs (0 scalar, 1 SSE2, 2 AVX2), unless
+// JAXYIELD_NATIVE_SIMD (scalar, sse2) names a narrower one (the tests compare them)
+inline int simd_level() {
+#if defined(__x86_64__) || defined(_M_X64)
+  const char* want = std::getenv("JAXYIELD_NATIVE_SIMD");
+  if (want != nullptr && std::strcmp(want, "scalar") == 0) return 0;
+  if (want != nullptr && std::strcmp(want, "sse2") == 0) return 1;
+  return __builtin_cpu_supports("avx2") ? 2 : 1;
+#else
+  return 0;
 #endif
 }
 
