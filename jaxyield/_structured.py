@@ -10,8 +10,9 @@ every shear rate depend on the mean stress, so any implicit-stage operator
 where S couples sigma_i only to sigma_i and tau_i (diagonal blocks) and tau_i to its
 neighbours (tridiagonal), and u is an arbitrary vector.  The solver recovers S and u
 from five matrix-vector products (whatever the operator's type: diffrax hands over
-Jacobian operators with no tags) and solves by block elimination plus
-Sherman-Morrison, in O(N) per solve instead of the dense O(N^3).
+Jacobian operators with no tags), factorises once (the Schur complement of the sigma
+block and Sherman-Morrison's S^{-1} u), and then solves by block elimination in O(N)
+per right-hand side instead of the dense O(N^3).
 """
 
 from __future__ import annotations
@@ -75,35 +76,67 @@ def _probe(operator) -> _State:
 
 
 def _probe_pair(operator):
-    """(M11, M12) of a tuple-structured stage operator [[M11, M12], [0, I]] from ten
-    products, traced as one vmapped product."""
+    """(M11, M12) of a tuple-structured stage operator [[M11, M12], [0, I]] from six
+    products (one vmapped product).  Both blocks are multiples of the drift Jacobian J:
+    an implicit stage of MultiTerm(ODETerm, ControlTerm) solves for the stage's drift f
+    and diffusion g with y = y0 + a (h f + dW g), so M11 = I - a h J and M12 = -a dW J
+    = k (M11 - I) with k = dW/h.  Five products give M11; one more, of M12 with the sum
+    of the probes, gives k (0 where M11 = I: then M12 = 0 too)."""
     first = operator.in_structure()[0]
     (two, n) = first.shape
     V, z, masks = _probe_vectors(n, first.dtype)
-    zeros = jnp.zeros_like(V)
-    a = jnp.concatenate([V, zeros])   # (v, 0): M11 v in the first output block
-    b = jnp.concatenate([zeros, V])   # (0, v): M12 v
+    v = jnp.sum(V, axis=0)
+    a = jnp.concatenate([V, jnp.zeros_like(v)[None]])   # (v, 0): M11 v in the first output block
+    b = jnp.concatenate([jnp.zeros_like(V), v[None]])   # (0, v): M12 v
     out = jax.vmap(lambda x, y: operator.mv((x, y))[0])(a, b)
-    return _from_probes(out[:5], z, masks), _from_probes(out[5:], z, masks)
+    m11 = _from_probes(out[:5], z, masks)
+    d = jnp.sum(out[:5], axis=0) - v   # (M11 - I) v
+    dd = jnp.sum(d * d)
+    k = jnp.where(dd > 0, jnp.sum(out[5] * d) / jnp.where(dd > 0, dd, 1.0), 0.0)
+    m12 = _State(k * (m11.dss - 1.0), k * m11.dst, k * m11.dts, k * m11.lo, k * (m11.di - 1.0),
+                 k * m11.up, k * m11.u, m11.w)
+    return m11, m12
 
 
-def _solve_s(s: _State, r):
-    """Solve S x = r for r of shape (2, N, k)."""
+class _Factored(eqx.Module):
+    """M = S + u w^T with the parts of its solve that do not depend on the right-hand
+    side computed once: the Schur complement's diagonal, and S^{-1} u with 1 + w^T S^{-1} u
+    for Sherman-Morrison (a chord iteration then costs one tridiagonal solve)."""
+
+    s: _State
+    ratio: jnp.ndarray  # dts / dss
+    schur: jnp.ndarray  # di - dts dst / dss: the tau block once sigma is eliminated
+    su: jnp.ndarray  # S^{-1} u, (2, N)
+    den: jnp.ndarray  # 1 + w^T S^{-1} u
+
+
+def _solve_s(s: _State, ratio, schur, r):
+    """Solve S x = r for r of shape (2, N)."""
     rs, rt = r[0], r[1]
-    ratio = (s.dts / s.dss)[:, None]
-    diag = s.di - s.dts * s.dst / s.dss
-    xt = lax.linalg.tridiagonal_solve(
-        s.lo, diag, s.up, rt - ratio * rs
-    )
-    xs = (rs - s.dst[:, None] * xt) / s.dss[:, None]
-    return jnp.stack([xs, xt])
+    xt = lax.linalg.tridiagonal_solve(s.lo, schur, s.up, (rt - ratio * rs)[:, None])[:, 0]
+    return jnp.stack([(rs - s.dst * xt) / s.dss, xt])
 
 
-def _solve_m(s: _State, r):
+def _factor(s: _State) -> _Factored:
+    ratio = s.dts / s.dss
+    schur = s.di - ratio * s.dst
+    su = _solve_s(s, ratio, schur, s.u)
+    return _Factored(s, ratio, schur, su, 1.0 + jnp.sum(s.w * su))
+
+
+def _identity(struct):
+    """(I factorised, 0) for (2, N) vectors ``struct``, without products."""
+    (two, n) = struct.shape
+    one, zero = jnp.ones((n,), struct.dtype), jnp.zeros((n,), struct.dtype)
+    w, u = jnp.stack([one / n, zero]), jnp.zeros((2, n), struct.dtype)
+    eye = _State(one, zero, zero, zero, one, zero, u, w)
+    return _Factored(eye, zero, one, u, jnp.ones((), struct.dtype)), _State(zero, zero, zero, zero, zero, zero, u, w)
+
+
+def _solve_m(f: _Factored, r):
     """Solve (S + u w^T) x = r by Sherman-Morrison."""
-    sol = _solve_s(s, jnp.stack([r, s.u], axis=-1))
-    a, b = sol[..., 0], sol[..., 1]
-    return a - (jnp.sum(s.w * a) / (1.0 + jnp.sum(s.w * b))) * b
+    x = _solve_s(f.s, f.ratio, f.schur, r)
+    return x - (jnp.sum(f.s.w * x) / f.den) * f.su
 
 
 def _transpose_state(s: _State) -> _State:
@@ -125,7 +158,7 @@ class _PairState(eqx.Module):
     MultiTerm(ODETerm, ControlTerm) with additive noise: M = [[M11, M12], [0, I]],
     where M12 is proportional to the drift Jacobian and so has the same structure."""
 
-    m11: _State
+    m11: _Factored
     m12: _State
     transposed: bool = eqx.field(static=True)
 
@@ -136,15 +169,23 @@ class StructuredSolver(lx.AbstractLinearSolver):
     Also accepts the tuple-structured operators of implicit Runge-Kutta stages on
     MultiTerm(ODETerm, ControlTerm) when the noise is additive (diffusion independent
     of the state): then M = [[M11, M12], [0, I]] and only M11 needs the structure.
-    Exact (not iterative); the tests check it against a dense LU.
+    Exact (not iterative); the tests check it against a dense LU.  ``identity``: a boolean
+    (array) saying the operator is the identity, whose state then costs no products.
     """
+
+    identity: Any = None
 
     def init(self, operator, options: dict[str, Any]):
         del options
-        if isinstance(operator.in_structure(), tuple):
-            m11, m12 = _probe_pair(operator)
-            return _PairState(m11, m12, False)
-        return _probe(operator)
+        pair = isinstance(operator.in_structure(), tuple)
+        if pair:
+            probe = lambda: (lambda m11, m12: (_factor(m11), m12))(*_probe_pair(operator))
+            eye = lambda: _identity(operator.in_structure()[0])
+        else:
+            probe = lambda: (_factor(_probe(operator)), None)
+            eye = lambda: (_identity(operator.in_structure())[0], None)
+        m11, m12 = probe() if self.identity is None else lax.cond(self.identity, eye, probe)
+        return _PairState(m11, m12, False) if pair else m11
 
     def compute(self, state, vector, options):
         del options
@@ -160,9 +201,9 @@ class StructuredSolver(lx.AbstractLinearSolver):
 
     def transpose(self, state, options):
         if isinstance(state, _PairState):
-            return _PairState(_transpose_state(state.m11), _transpose_state(state.m12),
+            return _PairState(_factor(_transpose_state(state.m11.s)), _transpose_state(state.m12),
                               not state.transposed), options
-        return _transpose_state(state), options
+        return _factor(_transpose_state(state.s)), options
 
     def conj(self, state, options):
         return state, options  # real operators only
@@ -177,11 +218,27 @@ class StageChord(optx.Chord):
     diffrax's ESDIRK solvers (Kvaerno5) compute the Jacobian state once a step, at the
     second stage, and pass it to every later stage's root find that way; optimistix's
     Chord ignores the option and linearises and factorises again at every stage (for
-    :class:`StructuredSolver`: ten Jacobian products and a probe each time).  Without the
-    option this is Chord itself."""
+    :class:`StructuredSolver`: six Jacobian products and a factorisation each time).  Without the
+    option this is Chord itself, except that an operator known to be the identity (a stage
+    coefficient of 0) is not probed."""
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         state = options.get("init_state") if options else None
         if state is not None:
             return state
+        diagonal = _stage_diagonal(args)
+        if diagonal is not None and isinstance(self.linear_solver, StructuredSolver):
+            # diffrax also linearises at every step's start, where the stage coefficient is 0
+            # and the operator the identity (for an ESDIRK step a placeholder, replaced at
+            # the second stage): its state then costs no products
+            self = eqx.tree_at(lambda c: c.linear_solver, self, StructuredSolver(identity=diagonal == 0))
         return super().init(fn, y, args, options, f_struct, aux_struct, tags)
+
+
+def _stage_diagonal(args):
+    """The stage's diagonal coefficient in diffrax's implicit-stage arguments (stage index,
+    coefficient, ...), or None where ``args`` is not laid out so."""
+    if isinstance(args, tuple) and len(args) > 2 and eqx.is_array(args[1]) and jnp.ndim(args[1]) == 0 \
+            and jnp.issubdtype(args[1].dtype, jnp.floating):
+        return args[1]
+    return None

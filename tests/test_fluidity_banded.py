@@ -15,18 +15,17 @@ GRID = 48  # small grid shared by the tests below so compiled functions are reus
 STRAIN_MAX = 40.0  # common window (and seeds=3): the banded runs below share one compiled function
 
 
-def test_structured_solver_matches_dense_lu():
+def _stage_state(n):
     p = jy.fluidity_params(1e-2, 1e6, l0=0.05)
-    n = 9
     y = jnp.stack([jnp.linspace(0.1, 2.0, n) + 0.05 * jnp.sin(jnp.arange(n)),
                    jnp.log(jnp.linspace(1e3, 1e5, n))])
-    c = 3.0
-    op = lx.linearise(lx.JacobianLinearOperator(
-        lambda z, a: z - c * _slow_vf(0.0, y + z, (p, jnp.cos(jnp.pi * _cells(n)))), jnp.zeros_like(y)))
+    return p, y, (p, jnp.cos(jnp.pi * _cells(n)))
+
+
+def _dense_check(op, solver, b):
+    """The solver's solution and transposed solution against a dense LU of ``op``."""
     # the dense reference in one compiled program (eagerly, some 170 small ones: 11 s)
     M = np.asarray(eqx.filter_jit(lambda o: o.as_matrix())(op))
-    b = jnp.asarray(np.random.default_rng(0).normal(size=(2, n)))
-    solver = StructuredSolver()
 
     @eqx.filter_jit
     def solve(o, b):
@@ -34,10 +33,42 @@ def test_structured_solver_matches_dense_lu():
         return solver.compute(state, b, {})[0], solver.compute(solver.transpose(state, {})[0], b, {})[0]
 
     x, xt = solve(op, b)
-    np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, np.asarray(b).ravel()),
-                               rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(xt).ravel(), np.linalg.solve(M.T, np.asarray(b).ravel()),
-                               rtol=1e-10, atol=1e-12)
+    flat = lambda t: np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(t)])
+    np.testing.assert_allclose(flat(x), np.linalg.solve(M, flat(b)), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(flat(xt), np.linalg.solve(M.T, flat(b)), rtol=1e-10, atol=1e-12)
+
+
+def test_structured_solver_matches_dense_lu():
+    n = 9
+    p, y, args = _stage_state(n)
+    c = 3.0
+    op = lx.linearise(lx.JacobianLinearOperator(lambda z, a: z - c * _slow_vf(0.0, y + z, args), jnp.zeros_like(y)))
+    b = jnp.asarray(np.random.default_rng(0).normal(size=(2, n)))
+    _dense_check(op, StructuredSolver(), b)
+
+
+@pytest.mark.parametrize("dw", [0.7, -0.3])
+def test_structured_solver_on_a_drift_and_diffusion_stage_matches_dense_lu(dw):
+    """The tuple operator of an implicit stage of MultiTerm(ODETerm, ControlTerm) with
+    additive noise, as diffrax forms it: unknowns (f, g), y = y0 + a (h f + dW g)."""
+    n = 9
+    p, y, args = _stage_state(n)
+    a, h = 0.43, 2.0
+    g0 = jnp.stack([jnp.zeros((n,)), 0.1 * jnp.cos(jnp.arange(n))])
+
+    def residual(fg, _):
+        f, g = fg
+        return f - _slow_vf(0.0, y + a * (h * f + dw * g), args), g - g0
+
+    op = lx.linearise(lx.JacobianLinearOperator(residual, (jnp.zeros_like(y), g0)))
+    rng = np.random.default_rng(1)
+    b = (jnp.asarray(rng.normal(size=(2, n))), jnp.asarray(rng.normal(size=(2, n))))
+    _dense_check(op, StructuredSolver(), b)
+    # the stage coefficient 0 (a step's start): the identity, without products
+    eye = lx.linearise(lx.JacobianLinearOperator(lambda fg, _: (fg[0] - _slow_vf(0.0, y, args), fg[1] - g0),
+                                                 (jnp.zeros_like(y), g0)))
+    _dense_check(eye, StructuredSolver(identity=jnp.array(True)), b)
+    _dense_check(eye, StructuredSolver(identity=jnp.array(False)), b)
 
 
 def test_laplacian_second_order():
@@ -223,9 +254,9 @@ def test_noise_floor_of_banding_fast_matches_paper_scheme_at_small_dt():
 
 
 def test_kvaerno5_stages_reuse_the_steps_jacobian_and_agree_with_fresh_ones(monkeypatch):
-    """StageChord: two structured probes a step (the step start's and the second stage's),
-    where optimistix's Chord probes again at every stage, and the same curve within the
-    step tolerance."""
+    """StageChord: one structured probe a step (the second stage's; the step start's
+    operator is the identity and costs none), where optimistix's Chord probes again at
+    every stage, and the same curve within the step tolerance."""
     import jax
     import optimistix as optx
 
@@ -250,6 +281,6 @@ def test_kvaerno5_stages_reuse_the_steps_jacobian_and_agree_with_fresh_ones(monk
         monkeypatch.setattr(F, "StageChord", optx.Chord)
         calls["probe"] = 0
         fresh = jax.block_until_ready(solve())
-    assert n_reused == 2 * steps, (n_reused, steps)
+    assert n_reused == steps, (n_reused, steps)
     assert calls["probe"] > 4 * int(fresh.n_steps)  # the plain Chord: every stage
     np.testing.assert_allclose(np.asarray(reused.stress), np.asarray(fresh.stress), rtol=1e-4)
