@@ -253,15 +253,19 @@ def test_noise_floor_of_banding_fast_matches_paper_scheme_at_small_dt():
     assert abs(fast.mean() - ref.mean()) < 4 * se, (fast.mean(), ref.mean(), se)
 
 
-def test_kvaerno5_stages_reuse_the_steps_jacobian_and_agree_with_fresh_ones(monkeypatch):
-    """StageChord: one structured probe a step (the second stage's; the step start's
-    operator is the identity and costs none), where optimistix's Chord probes again at
-    every stage, and the same curve within the step tolerance."""
-    import jax
-    import optimistix as optx
-
-    import jaxyield._structured as S
+def _kvaerno5_run():
     import jaxyield.fluidity as F
+
+    with jax.enable_x64(True):
+        p = jy.fluidity_params(1e-2, 1e8)
+        strain = F.strain_grid(8.0)
+        return jax.block_until_ready(jax.jit(lambda k: F.solve_banded(p, k, strain, streamlines=16))(jax.random.PRNGKey(4)))
+
+
+def test_kvaerno5_stages_reuse_the_steps_jacobian(monkeypatch):
+    """StageChord: one structured probe a step (the second stage's; the step start's
+    operator is the identity and costs none)."""
+    import jaxyield._structured as S
 
     calls = {"probe": 0}
     probe = S._probe_pair
@@ -271,16 +275,19 @@ def test_kvaerno5_stages_reuse_the_steps_jacobian_and_agree_with_fresh_ones(monk
         return probe(op)
 
     monkeypatch.setattr(S, "_probe_pair", counted)
-    with jax.enable_x64(True):
-        p = jy.fluidity_params(1e-2, 1e8)
-        strain = F.strain_grid(8.0)
-        key = jax.random.PRNGKey(4)
-        solve = lambda: jax.jit(lambda k: F.solve_banded(p, k, strain, streamlines=16))(key)
-        reused = jax.block_until_ready(solve())
-        n_reused, steps = calls["probe"], int(reused.n_steps)
-        monkeypatch.setattr(F, "StageChord", optx.Chord)
-        calls["probe"] = 0
-        fresh = jax.block_until_ready(solve())
-    assert n_reused == steps, (n_reused, steps)
-    assert calls["probe"] > 4 * int(fresh.n_steps)  # the plain Chord: every stage
+    run = _kvaerno5_run()
+    assert calls["probe"] == int(run.n_steps) > 10, (calls, int(run.n_steps))
+
+
+@pytest.mark.slow
+def test_kvaerno5_stages_on_the_steps_jacobian_agree_with_fresh_ones(monkeypatch):
+    """optimistix's Chord, which probes again at every stage, gives the same curve within
+    the step tolerance."""
+    import optimistix as optx
+
+    import jaxyield.fluidity as F
+
+    reused = _kvaerno5_run()
+    monkeypatch.setattr(F, "StageChord", optx.Chord)
+    fresh = _kvaerno5_run()
     np.testing.assert_allclose(np.asarray(reused.stress), np.asarray(fresh.stress), rtol=1e-4)

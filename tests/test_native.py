@@ -284,19 +284,27 @@ def test_native_and_xla_athermal_queues_agree_step_by_step(athermal):
     assert np.all(np.abs(a[:, :N]).sum(1) > 0) and a[:, N].mean() > int(st.wlen)  # yields; kicked outsiders joined
 
 
+SWEEP_KW = dict(protocol="age", tw=[1e3], seeds=1, streamlines=4, elements=500, strain_max=0.2, progress=False)
+
+
 def test_a_sweep_stores_the_queue_it_ran(tmp_path):
     """A phase-diagram store records the step settings as physics and the queue each run
-    took as a record: resuming with the other queue reuses the stored runs (same law) and
-    says which queues ran; other step settings are refused in one line."""
-    kw = dict(protocol="age", tw=[1e3], seeds=1, streamlines=4, elements=500, strain_max=0.2, progress=False)
-    ds = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **kw)
+    took as a record; other step settings are refused in one line."""
+    ds = jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **SWEEP_KW)
     assert ds.attrs["option_queue"] == "native" and bool(np.isfinite(ds.max_stress).all())
     assert ds.attrs["option_lag_max"] == sgr.AGE_FAST_DEFAULTS["lag_max"]
-    again = jy.phase_diagram("sgr", [1e-2, 2e-2], store=tmp_path / "s", queue="xla", **kw)
+    with pytest.raises(ValueError, match="other settings.*lag_max"):
+        jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", lag_max=2.5e-3, **SWEEP_KW)
+
+
+@pytest.mark.slow
+def test_a_sweep_resumed_on_the_other_queue_reuses_its_runs_and_says_which_ran(tmp_path):
+    """Resuming with the other queue reuses the stored runs (same law) and the store says
+    which queues ran."""
+    jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", **SWEEP_KW)
+    again = jy.phase_diagram("sgr", [1e-2, 2e-2], store=tmp_path / "s", queue="xla", **SWEEP_KW)
     assert again.attrs["n_reused"] == 1 and again.attrs["n_computed"] == 1
     assert again.attrs["option_queue"] == "native,xla"
-    with pytest.raises(ValueError, match="other settings.*lag_max"):
-        jy.phase_diagram("sgr", [1e-2], store=tmp_path / "s", lag_max=2.5e-3, **kw)
 
 
 AGREE_SEEDS = 48
