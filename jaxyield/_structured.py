@@ -130,7 +130,8 @@ def _identity(struct):
     one, zero = jnp.ones((n,), struct.dtype), jnp.zeros((n,), struct.dtype)
     w, u = jnp.stack([one / n, zero]), jnp.zeros((2, n), struct.dtype)
     eye = _State(one, zero, zero, zero, one, zero, u, w)
-    return _Factored(eye, zero, one, u, jnp.ones((), struct.dtype)), _State(zero, zero, zero, zero, zero, zero, u, w)
+    nil = _State(zero, zero, zero, zero, zero, zero, u, w)
+    return _Factored(eye, zero, one, u, jnp.ones((), struct.dtype)), nil
 
 
 def _solve_m(f: _Factored, r):
