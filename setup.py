@@ -12,7 +12,8 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 SOURCES = ["jaxyield/_native/thermal_queue.cc", "jaxyield/_native/athermal_queue.cc",
-           "jaxyield/_native/athermal_rebuild.cc", "jaxyield/_native/module.cc"]
+           "jaxyield/_native/athermal_rebuild.cc", "jaxyield/_native/struct_solve.cc",
+           "jaxyield/_native/module.cc"]
 PURE = os.environ.get("JAXYIELD_NATIVE", "1").strip().lower() in ("0", "false", "no", "off")
 
 

@@ -101,13 +101,30 @@ def _probe_pair(operator):
 class _Factored(eqx.Module):
     """M = S + u w^T with the parts of its solve that do not depend on the right-hand
     side computed once: the Schur complement's diagonal, and S^{-1} u with 1 + w^T S^{-1} u
-    for Sherman-Morrison (a chord iteration then costs one tridiagonal solve)."""
+    for Sherman-Morrison (a chord iteration then costs one tridiagonal solve).  lu: the
+    Schur complement's LU factors for the native solve (:func:`_native_lu`), else None."""
 
     s: _State
     ratio: jnp.ndarray  # dts / dss
     schur: jnp.ndarray  # di - dts dst / dss: the tau block once sigma is eliminated
     su: jnp.ndarray  # S^{-1} u, (2, N)
     den: jnp.ndarray  # 1 + w^T S^{-1} u
+    lu: Any = None
+
+
+def _native_lu(dtype):
+    """Whether this process solves the stages with the native kernels of
+    :mod:`jaxyield._native` (float64 on the CPU; elsewhere, and with JAXYIELD_NATIVE=0,
+    LAPACK's or the accelerator's tridiagonal solve inside XLA)."""
+    from . import _native
+
+    return dtype == jnp.float64 and _native.available()
+
+
+def _on_cpu(native, other, *args):
+    """``native(*args)`` where the program runs on the CPU, ``other(*args)`` elsewhere (a
+    program lowered for an accelerator holds no CPU custom call)."""
+    return lax.platform_dependent(*args, cpu=native, default=other)
 
 
 def _solve_s(s: _State, ratio, schur, r):
@@ -120,6 +137,15 @@ def _solve_s(s: _State, ratio, schur, r):
 def _factor(s: _State) -> _Factored:
     ratio = s.dts / s.dss
     schur = s.di - ratio * s.dst
+    if _native_lu(schur.dtype):
+        from . import _native
+
+        n = schur.shape[-1]
+        lu = _on_cpu(_native.struct_factor, lambda lo, d, up: jnp.zeros((5, n), d.dtype), s.lo, schur, s.up)
+        zero, one = jnp.zeros_like(s.u), jnp.ones((), schur.dtype)
+        su = _on_cpu(lambda lu, u: _native.struct_solve(lu, ratio, s.dss, s.dst, s.w, zero, one, u),
+                     lambda lu, u: _solve_s(s, ratio, schur, u), lu, s.u)
+        return _Factored(s, ratio, schur, su, 1.0 + jnp.sum(s.w * su), lu)
     su = _solve_s(s, ratio, schur, s.u)
     return _Factored(s, ratio, schur, su, 1.0 + jnp.sum(s.w * su))
 
@@ -131,13 +157,24 @@ def _identity(struct):
     w, u = jnp.stack([one / n, zero]), jnp.zeros((2, n), struct.dtype)
     eye = _State(one, zero, zero, zero, one, zero, u, w)
     nil = _State(zero, zero, zero, zero, zero, zero, u, w)
-    return _Factored(eye, zero, one, u, jnp.ones((), struct.dtype)), nil
+    # the identity's LU factors: no multipliers, 1 / diagonal = 1, no interchanges
+    lu = jnp.stack([zero, one, zero, zero, zero]) if _native_lu(struct.dtype) else None
+    return _Factored(eye, zero, one, u, jnp.ones((), struct.dtype), lu), nil
+
+
+def _solve_m_xla(f: _Factored, r):
+    x = _solve_s(f.s, f.ratio, f.schur, r)
+    return x - (jnp.sum(f.s.w * x) / f.den) * f.su
 
 
 def _solve_m(f: _Factored, r):
     """Solve (S + u w^T) x = r by Sherman-Morrison."""
-    x = _solve_s(f.s, f.ratio, f.schur, r)
-    return x - (jnp.sum(f.s.w * x) / f.den) * f.su
+    if f.lu is None:
+        return _solve_m_xla(f, r)
+    from . import _native
+
+    return _on_cpu(lambda r: _native.struct_solve(f.lu, f.ratio, f.s.dss, f.s.dst, f.s.w, f.su, f.den, r),
+                   lambda r: _solve_m_xla(f, r), r)
 
 
 def _transpose_state(s: _State) -> _State:

@@ -1,5 +1,7 @@
 """Banding-allowed fluidity runs: structure, limits, convergence, determinism, hard cases."""
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,7 @@ def _dense_check(op, solver, b):
     np.testing.assert_allclose(flat(xt), np.linalg.solve(M.T, flat(b)), rtol=1e-10, atol=1e-12)
 
 
-def test_structured_solver_matches_dense_lu():
+def test_structured_solver_matches_dense_lu(stage_solve):
     n = 9
     p, y, args = _stage_state(n)
     c = 3.0
@@ -47,8 +49,20 @@ def test_structured_solver_matches_dense_lu():
     _dense_check(op, StructuredSolver(), b)
 
 
+@pytest.fixture(params=["native", "xla"])
+def stage_solve(request, monkeypatch):
+    """The stage solve's two paths: the native kernels (where available) and XLA's."""
+    from jaxyield import _native, _structured
+
+    if request.param == "native" and not _native.available():
+        pytest.skip(f"the native kernels are not available here: {_native.why_unavailable()}")
+    if request.param == "xla":
+        monkeypatch.setattr(_structured, "_native_lu", lambda dtype: False)
+    return request.param
+
+
 @pytest.mark.parametrize("dw", [0.7, -0.3])
-def test_structured_solver_on_a_drift_and_diffusion_stage_matches_dense_lu(dw):
+def test_structured_solver_on_a_drift_and_diffusion_stage_matches_dense_lu(dw, stage_solve):
     """The tuple operator of an implicit stage of MultiTerm(ODETerm, ControlTerm) with
     additive noise, as diffrax forms it: unknowns (f, g), y = y0 + a (h f + dW g)."""
     n = 9
@@ -69,6 +83,77 @@ def test_structured_solver_on_a_drift_and_diffusion_stage_matches_dense_lu(dw):
                                                  (jnp.zeros_like(y), g0)))
     _dense_check(eye, StructuredSolver(identity=jnp.array(True)), b)
     _dense_check(eye, StructuredSolver(identity=jnp.array(False)), b)
+
+
+def _tridiagonal_batch(rng, b, n, interchange):
+    """b random tridiagonal systems (lo, d, up, rhs) and their dense matrices; with
+    ``interchange`` the sub-diagonal dominates, so that partial pivoting swaps rows."""
+    lo, d, up = (rng.normal(size=(b, n)) for _ in range(3))
+    if interchange:
+        lo *= 10.0
+    else:
+        d += 4.0 * np.sign(d)
+    lo[:, 0], up[:, -1] = 0.0, 0.0
+    dense = np.zeros((b, n, n))
+    i = np.arange(n)
+    dense[:, i, i] = d
+    dense[:, i[1:], i[:-1]] = lo[:, 1:]
+    dense[:, i[:-1], i[1:]] = up[:, :-1]
+    return lo, d, up, dense
+
+
+@pytest.mark.parametrize("interchange", [False, True])
+def test_native_stage_solve_matches_dense_solves_of_a_batch(interchange):
+    """The native factorisation and solve of the stage operator S + u w^T (sigma rows
+    diagonal, tau rows a tridiagonal), batch members interleaved, against numpy's dense
+    solves of each member; with and without row interchanges."""
+    from jaxyield import _native
+
+    if not _native.available():
+        pytest.skip(f"the native kernels are not available here: {_native.why_unavailable()}")
+    rng = np.random.default_rng(3)
+    b, n = 5, 11
+    lo, schur, up, tri = _tridiagonal_batch(rng, b, n, interchange)
+    dss, dst, dts = rng.uniform(1.0, 2.0, (b, n)), rng.normal(size=(b, n)), rng.normal(size=(b, n))
+    u, w, r = (rng.normal(size=(b, 2, n)) for _ in range(3))
+    ratio = dts / dss
+    # S: [[diag(dss), diag(dst)], [diag(dts), T + diag(ratio dst)]], so that its tau block's
+    # Schur complement is T (the factorised tridiagonal)
+    S = np.zeros((b, 2 * n, 2 * n))
+    i = np.arange(n)
+    S[:, i, i], S[:, i, n + i], S[:, n + i, i] = dss, dst, dts
+    S[:, n:, n:] = tri
+    S[:, n + i, n + i] += ratio * dst
+    fac = jax.jit(_native.struct_factor)(lo, schur, up)
+    assert bool(np.any(np.asarray(fac)[:, 4] != 0)) == interchange
+    su = jax.jit(_native.struct_solve)(fac, ratio, dss, dst, w, np.zeros_like(u), np.ones(b), u)
+    den = 1.0 + np.sum(w * np.asarray(su), axis=(1, 2))
+    x = jax.jit(jax.vmap(_native.struct_solve))(fac, ratio, dss, dst, w, su, den, r)
+    for k in range(b):
+        M = S[k] + np.outer(u[k].ravel(), w[k].ravel())
+        np.testing.assert_allclose(np.asarray(su[k]).ravel(), np.linalg.solve(S[k], u[k].ravel()), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(x[k]).ravel(), np.linalg.solve(M, r[k].ravel()), rtol=1e-10, atol=1e-12)
+
+
+def test_the_native_stage_solve_is_the_cpus_alone():
+    """On the CPU the stage solve lowers to the native kernels (no LAPACK gtsv); lowered
+    for CUDA the same program holds no CPU custom call (cuSPARSE's tridiagonal solve)."""
+    from jaxyield import _native
+    from jaxyield._structured import _factor, _probe, _solve_m
+
+    if not _native.available():
+        pytest.skip(f"the native kernels are not available here: {_native.why_unavailable()}")
+    n = 9
+    p, y, args = _stage_state(n)
+    op = lx.linearise(lx.JacobianLinearOperator(lambda z, a: z - 3.0 * _slow_vf(0.0, y + z, args), jnp.zeros_like(y)))
+    fn = jax.jit(lambda b: _solve_m(_factor(_probe(op)), b))
+    b = jnp.ones((2, n))
+    # the custom calls' targets (the text also names source files)
+    targets = lambda text: {a or b for a, b in re.findall(r'custom_call\s*@([\w.$-]+)|call_target_name\s*=\s*"([^"]+)"', text)}
+    cpu = targets(fn.lower(b).as_text())
+    cuda = targets(jax.export.export(fn, platforms=["cuda"])(b).mlir_module())
+    assert {"jaxyield_struct_solve", "jaxyield_struct_factor"} <= cpu and not [t for t in cpu if "gtsv" in t], cpu
+    assert not [t for t in cuda if "jaxyield" in t] and "cusparse_gtsv2_ffi" in cuda, cuda
 
 
 def test_laplacian_second_order():

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 TARGET = "jaxyield_thermal_queue"
 ATHERMAL_TARGET = "jaxyield_athermal_queue"
 REBUILD_TARGETS = {name: f"jaxyield_{name}" for name in ("write_back", "near_scan", "near_fill")}
+STRUCT_TARGETS = {name: f"jaxyield_{name}" for name in ("struct_factor", "struct_solve")}
 
 _kernels = _MISSING = None
 if importlib.util.find_spec(f"{__name__}._kernels") is None:
@@ -71,7 +72,7 @@ def _reason():
 def _register():
     jax.ffi.register_ffi_target(TARGET, _kernels.thermal_queue, platform="cpu")
     jax.ffi.register_ffi_target(ATHERMAL_TARGET, _kernels.athermal_queue, platform="cpu")
-    for name, target in REBUILD_TARGETS.items():
+    for name, target in {**REBUILD_TARGETS, **STRUCT_TARGETS}.items():
         jax.ffi.register_ffi_target(target, getattr(_kernels, name), platform="cpu")
 
 
@@ -186,3 +187,23 @@ def near_fill(slot, wi, wl, wc, wthr, l_rel, clock, thr, cand, ncand, g32, margi
         "near_fill", (slot, wi, wl, wc, jnp.atleast_1d(wthr)), (jax.ShapeDtypeStruct((1,), jnp.int32),),
         l_rel, clock, jnp.atleast_1d(thr), cand, ncand, g32.astype(jnp.float32), margin32.astype(jnp.float32))
     return slot, wi, wl, wc, wthr_o.reshape(jnp.shape(wthr)), wlen[0]
+
+
+def struct_factor(lo, di, up):
+    """LU factors with partial pivoting (float64 (..., 5, N)) of the tridiagonal matrices
+    with sub-diagonal lo (lo[..., 0] unused), diagonal di and super-diagonal up (up[..., -1]
+    unused), float64 (..., N); leading dimensions are batch members."""
+    call = jax.ffi.ffi_call(STRUCT_TARGETS["struct_factor"],
+                            jax.ShapeDtypeStruct(di.shape[:-1] + (5, di.shape[-1]), jnp.float64),
+                            vmap_method="broadcast_all")
+    return call(lo, di, up)
+
+
+def struct_solve(fac, ratio, dss, dst, w, su, den, r):
+    """x (float64 (..., 2, N)) with (S + u w^T) x = r, S the (sigma, tau) operator of
+    jaxyield._structured: sigma rows diagonal (dss, dst), tau rows dts sigma + a
+    tridiagonal whose Schur complement has the factors ``fac`` of :func:`struct_factor`;
+    ratio = dts / dss, su = S^-1 u and den = 1 + w^T S^-1 u (su = 0: x = S^-1 r)."""
+    call = jax.ffi.ffi_call(STRUCT_TARGETS["struct_solve"], jax.ShapeDtypeStruct(r.shape, jnp.float64),
+                            vmap_method="broadcast_all")
+    return call(fac, ratio, dss, dst, w, su, den, r)
