@@ -18,6 +18,10 @@ Cases (--cases, comma-separated; default fig5,epm1e-2,fig3):
   fig3       fluidity, 9 gdot (1e-5 ... 1e-1) x 11 t_w (1e2 ... 1e12) x 10 seeds, N = 300
   sgrage     SGR ageing at x = 0.3, 7 gdot (1e-4 ... 1e-1) x 7 t_w (1e2 ... 1e10) x 4 seeds, M = 80000
              (the plane of scripts/fig_sgr_planes.py)
+  sgrage1    the ageing plane at 1 seed a point (its runs are independent, one a device, so a
+             seed count changes the time in proportion)
+  si1b       SI Fig. 1 panel b: ageing at gdot = sqrt(2) 1e-3, 10 t_w (1e1 ... 1e10), M = 80000, at 5
+             seeds a point (the caption's 50 take ten times as long a side)
   sgrquench  SGR after a quench, 7 gdot (1e-4 ... 1e-1) x 7 x0 (1.1 ... 10) x 4 seeds, M = 80000
 
 Each row: the subprocesses' wall clocks (median over repeats), the sweeps' own wall_s
@@ -52,6 +56,10 @@ CASES = {
                           "--streamlines", "300"]),
     "sgrage": ("sgr", ["--protocol", "age", "--gdot", "1e-4:1e-1:7", "--tw", "1e2:1e10:7", "--seeds", "4",
                        "--elements", "80000"]),
+    "sgrage1": ("sgr", ["--protocol", "age", "--gdot", "1e-4:1e-1:7", "--tw", "1e2:1e10:7", "--seeds", "1",
+                        "--elements", "80000"]),
+    "si1b": ("sgr", ["--protocol", "age", "--gdot", "0.0014142135623730952", "--tw", "1e1:1e10:10", "--seeds", "5",
+                     "--elements", "80000"]),
     "sgrquench": ("sgr", ["--protocol", "quench", "--gdot", "1e-4:1e-1:7", "--x0", "1.1,1.25,1.5,2,3,5,10",
                           "--seeds", "4", "--elements", "80000"]),
 }

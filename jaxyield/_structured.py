@@ -12,7 +12,9 @@ neighbours (tridiagonal), and u is an arbitrary vector.  The solver recovers S a
 from five matrix-vector products (whatever the operator's type: diffrax hands over
 Jacobian operators with no tags), factorises once (the Schur complement of the sigma
 block and Sherman-Morrison's S^{-1} u), and then solves by block elimination in O(N)
-per right-hand side instead of the dense O(N^3).
+per right-hand side instead of the dense O(N^3).  On the CPU (float64) the factorisation
+and the solve run in the native kernels of :mod:`jaxyield._native` (``struct_solve.cc``:
+LU factors of the Schur complement kept for the step); elsewhere in XLA.
 """
 
 from __future__ import annotations

@@ -1,8 +1,11 @@
 """Native (C++) kernels called from jitted code through XLA's FFI, on the CPU.
 
-Two kernels, the yield queues of the fast ensemble stepper (phase 2 of a step): the
-thermal queue (``thermal_queue.cc``, SGR ageing; :func:`thermal_queue`) and the athermal
-one (``athermal_queue.cc``, the EPM and SGR at x = 0; :func:`athermal_queue`).  They are
+The yield queues of the fast ensemble stepper (phase 2 of a step): the thermal queue
+(``thermal_queue.cc``, SGR ageing; :func:`thermal_queue`) and the athermal one
+(``athermal_queue.cc``, the EPM and SGR at x = 0; :func:`athermal_queue`) with the athermal
+watch-list rebuild (``athermal_rebuild.cc``); and the fluidity model's implicit-stage solve
+(``struct_solve.cc``; :func:`struct_factor`, :func:`struct_solve`, called by
+jaxyield._structured where a program runs on the CPU).  They are
 compiled when the package is built (``pip install .``, ``make venv``; see setup.py) into
 the extension module ``jaxyield._native._kernels``, so a wheel carries them and nothing is
 compiled at run time.
