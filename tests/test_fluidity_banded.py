@@ -1,7 +1,5 @@
 """Banding-allowed fluidity runs: structure, limits, convergence, determinism, hard cases."""
 
-import re
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -148,10 +146,10 @@ def test_the_native_stage_solve_is_the_cpus_alone():
     op = lx.linearise(lx.JacobianLinearOperator(lambda z, a: z - 3.0 * _slow_vf(0.0, y + z, args), jnp.zeros_like(y)))
     fn = jax.jit(lambda b: _solve_m(_factor(_probe(op)), b))
     b = jnp.ones((2, n))
-    # the custom calls' targets (the text also names source files)
-    targets = lambda text: {a or b for a, b in re.findall(r'custom_call\s*@([\w.$-]+)|call_target_name\s*=\s*"([^"]+)"', text)}
-    cpu = targets(fn.lower(b).as_text())
-    cuda = targets(jax.export.export(fn, platforms=["cuda"])(b).mlir_module())
+    from test_accelerator_path import _targets
+
+    cpu = _targets(fn.lower(b).as_text())
+    cuda = _targets(jax.export.export(fn, platforms=["cuda"])(b).mlir_module())
     assert {"jaxyield_struct_solve", "jaxyield_struct_factor"} <= cpu and not [t for t in cpu if "gtsv" in t], cpu
     assert not [t for t in cuda if "jaxyield" in t] and "cusparse_gtsv2_ffi" in cuda, cuda
 

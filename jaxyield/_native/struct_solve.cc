@@ -66,7 +66,8 @@ void factor_one(const double* lo, const double* di, const double* up, int64_t n,
 // x = A^-1 b for the b members' factors f (member k at f + 5 n k) and right-hand sides
 // (member k at b + stride k; overwritten by x).  The members go in the inner loops: each
 // member's recurrences are chains of dependent operations, and interleaving the members
-// keeps several chains in flight (a few times faster than one member after another).
+// keeps several chains in flight (about twice as fast as one member after another for
+// 10 members of 300 cells).
 void lu_solve(const double* f, int64_t n, int64_t nb, double* b, int64_t stride) {
   for (int64_t i = 0; i + 1 < n; ++i) {
     for (int64_t k = 0; k < nb; ++k) {
